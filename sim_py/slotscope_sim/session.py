@@ -1,0 +1,100 @@
+"""One simulator episode stream, in the shape the Rust bridge reads.
+
+Every observation is a flat dict of contiguous numpy arrays (batch dim stripped) so the
+Rust side copies each buffer exactly once.
+"""
+
+import gymnasium as gym
+import numpy as np
+
+from . import envs as _envs
+from .runtime import check_render_device
+
+
+def _classify(name: str, is_link: bool) -> str:
+    """The object class the debugger colours by: cube, target, goal, robot, table, ground."""
+    if is_link:
+        return "robot"
+    return {
+        "cube": "cube",
+        "cubeA": "cube",
+        "cubeB": "target",
+        "goal_site": "goal",
+        "table-workspace": "table",
+        "ground": "ground",
+    }.get(name, "other")
+
+
+class Session:
+    """A two-camera env on physx_cpu with CPU rendering and absolute joint-position control."""
+
+    def __init__(
+        self,
+        env_id: str,
+        resolution: int = 224,
+        show_goal: bool = True,
+        max_episode_steps: int = _envs.DEFAULT_MAX_EPISODE_STEPS,
+    ):
+        if resolution not in (128, 224):
+            raise ValueError(f"resolution must be 128 or 224, got {resolution}")
+        check_render_device()
+        self.env_id = env_id
+        self.resolution = resolution
+        self.show_goal = show_goal
+        self.env = gym.make(
+            _envs.registered_id(env_id),
+            obs_mode="rgb+segmentation",
+            control_mode="pd_joint_pos",
+            sim_backend="physx_cpu",
+            render_backend="cpu",
+            sensor_configs=dict(width=resolution, height=resolution),
+            max_episode_steps=max_episode_steps,
+            show_goal=show_goal,
+        )
+        self.base = self.env.unwrapped
+        self.camera_names = list(_envs.CAMERAS)
+        self.segmentation = {
+            int(i): (obj.name, _classify(obj.name, type(obj).__name__ == "Link"))
+            for i, obj in sorted(self.base.segmentation_id_map.items())
+        }
+
+    # -- episode ---------------------------------------------------------------------------
+    def reset(self, seed: int) -> dict:
+        obs, info = self.env.reset(seed=int(seed))
+        return self._pack(obs, info)
+
+    def step(self, action) -> dict:
+        a = np.asarray(action, dtype=np.float32).reshape(8)
+        obs, _reward, _terminated, _truncated, info = self.env.step(a)
+        return self._pack(obs, info)
+
+    def state(self) -> np.ndarray:
+        """The full simulator state (flat float32), for bit-exact comparisons."""
+        return np.ascontiguousarray(self.base.get_state()[0].cpu().numpy(), dtype=np.float32)
+
+    def close(self) -> None:
+        self.env.close()
+
+    # -- packing ---------------------------------------------------------------------------
+    def _pack(self, obs: dict, info: dict) -> dict:
+        cameras = {}
+        for cam in self.camera_names:
+            data = obs["sensor_data"][cam]
+            param = obs["sensor_param"][cam]
+            cameras[cam] = {
+                "rgb": np.ascontiguousarray(data["rgb"][0].cpu().numpy()),
+                # Ids are non-negative; reinterpreting int16 as uint16 costs nothing.
+                "segmentation": np.ascontiguousarray(data["segmentation"][0, :, :, 0].cpu().numpy()).view(np.uint16),
+                "intrinsics": param["intrinsic_cv"][0].cpu().numpy().astype(np.float64),
+                "extrinsics": param["extrinsic_cv"][0].cpu().numpy().astype(np.float64),
+            }
+        qpos = obs["agent"]["qpos"][0].cpu().numpy().astype(np.float32)
+        return {
+            "cameras": cameras,
+            "qpos": np.ascontiguousarray(qpos),
+            "tcp_pose": self.base.agent.tcp.pose.raw_pose[0].cpu().numpy().astype(np.float32),
+            "goal": self.base.goal_position().astype(np.float32),
+            "is_grasped": self.base.is_grasped(info),
+            "success": bool(info["success"][0]),
+            "elapsed_steps": int(info["elapsed_steps"][0]) if np.ndim(info["elapsed_steps"]) else int(info["elapsed_steps"]),
+        }
