@@ -1,1 +1,239 @@
+//! End-to-end: the built `slotscope` binary against real ManiSkill episodes, with the
+//! `.rrd` files read back through Rerun's own `ChunkStore` and the `rerun` CLI.
 
+mod support;
+
+use rerun::components::{AnnotationContext, ImageBuffer, ImageFormat, Position2D, TextLogLevel};
+use slotscope::sim::{plan_expert, EnvId, Sim, SimConfig};
+use slotscope_core::mask_stats;
+use support::*;
+
+const LAYOUT: &[&str] = &[
+    "world",
+    "world/cameras/base",
+    "world/cameras/side",
+    "world/cameras/base/rgb",
+    "world/cameras/side/rgb",
+    "world/cameras/base/segmentation",
+    "world/cameras/side/segmentation",
+    "world/cameras/base/goal",
+    "world/cameras/side/goal",
+    "world/goal",
+    "world/tcp",
+    "robot/qpos/j1",
+    "robot/qpos/j7",
+    "robot/qpos/gripper",
+    "policy/action/j1",
+    "policy/action/gripper",
+    "episode/tcp_to_goal",
+    "episode/is_grasped",
+    "episode/outcome",
+];
+
+#[test]
+fn record_logs_the_layout_and_the_projected_goal_lands_on_the_marker() {
+    let dir = scratch("record");
+    let out = dir.join("one.rrd");
+    let o = run(&["record", "--episodes", "1", "--seed", "10000", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    for col in ["episodes", "successes", "steps", "wall time", "steps/s", "1/1"] {
+        assert!(stdout.contains(col), "summary lacks {col:?}:\n{stdout}");
+    }
+
+    // The rerun CLI accepts the file, footer included.
+    let verify = std::process::Command::new(rerun_cli()).args(["rrd", "verify"]).arg(&out).output().unwrap();
+    assert!(verify.status.success(), "rerun rrd verify: {}", text(&verify));
+
+    let recs = recordings(&out);
+    assert_eq!(recs.len(), 1, "one recording per episode");
+    let store = &recs[0];
+    let have = entities(store);
+    for e in LAYOUT {
+        assert!(have.contains(*e), "missing entity {e}; have {have:?}");
+    }
+
+    let outcome = rows::<rerun::components::Text>(store, "episode/outcome", rerun::TextLog::descriptor_text().component);
+    assert!(outcome.iter().any(|(_, t)| t[0].as_str().starts_with("success")), "{outcome:?}");
+    let levels = rows::<TextLogLevel>(store, "episode/outcome", rerun::TextLog::descriptor_level().component);
+    assert_eq!(levels.len(), 1);
+
+    // Which simulator ids are the goal sphere, from the file's own AnnotationContext.
+    let ctx = rows::<AnnotationContext>(store, "world/cameras", rerun::AnnotationContext::descriptor_context().component);
+    let ctx = &ctx.first().expect("an AnnotationContext on world/cameras").1[0];
+    let goal_ids: Vec<u16> = ctx
+        .0
+        .iter()
+        .filter(|e| e.class_description.info.label.as_ref().map(|l| l.as_str()) == Some("goal"))
+        .map(|e| e.class_id.0)
+        .collect();
+    assert_eq!(goal_ids.len(), 1, "one goal id in the annotation context");
+    for name in ["cube", "robot (panda_hand)", "table", "ground"] {
+        assert!(
+            ctx.0.iter().any(|e| e.class_description.info.label.as_ref().map(|l| l.as_str()) == Some(name)),
+            "annotation context lacks {name}"
+        );
+    }
+
+    for cam in ["base", "side"] {
+        let root = format!("world/cameras/{cam}");
+        let segs = rows::<ImageBuffer>(store, &format!("{root}/segmentation"), rerun::SegmentationImage::descriptor_buffer().component);
+        let fmts = rows::<ImageFormat>(store, &format!("{root}/segmentation"), rerun::SegmentationImage::descriptor_format().component);
+        let goals = rows::<Position2D>(store, &format!("{root}/goal"), rerun::Points2D::descriptor_positions().component);
+        assert!(segs.len() > 50, "{cam}: {} segmentation frames", segs.len());
+        let width = fmts[0].1[0].width;
+        assert_eq!(width, 224);
+        // Compare where the marker is fully in view: at least 90% of its largest area.
+        let frames: Vec<(i64, Vec<u16>)> = segs
+            .iter()
+            .map(|(t, b)| (*t, b[0].0.0.iter().as_slice().chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect()))
+            .collect();
+        let areas: Vec<usize> = frames.iter().map(|(_, s)| mask_stats(s, width, &goal_ids).map_or(0, |m| m.pixels)).collect();
+        let max_area = *areas.iter().max().unwrap();
+        assert!(max_area > 30, "{cam}: the goal marker is never visible (max {max_area} px)");
+        let mut checked = 0;
+        for ((t, seg), area) in frames.iter().zip(&areas) {
+            if (*area as f64) < 0.9 * max_area as f64 {
+                continue;
+            }
+            let m = mask_stats(seg, width, &goal_ids).unwrap();
+            let p = goals.iter().find(|(gt, _)| gt == t).unwrap_or_else(|| panic!("{cam}: no goal point at step {t}")).1[0];
+            let err = ((p.x() as f64 - m.centroid[0]).powi(2) + (p.y() as f64 - m.centroid[1]).powi(2)).sqrt();
+            assert!(err < 3.0, "{cam} step {t}: projected goal {p:?} is {err:.2} px from the marker centroid {:?}", m.centroid);
+            checked += 1;
+        }
+        assert!(checked > 0, "{cam}: no frame with the marker fully visible");
+    }
+}
+
+#[test]
+fn unknown_env_lists_the_valid_ids() {
+    let o = run(&["record", "--env", "PushCube-v1", "--out", "/tmp/never.rrd"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("PickCube-v1") && err.contains("StackCube-v1"), "{err}");
+}
+
+#[test]
+fn unwritable_out_fails_before_simulating() {
+    // Without a venv the simulator could not even start: failing on --out proves the order.
+    let o = bin()
+        .args(["record", "--out", "/proc/slotscope/out.rrd"])
+        .env("SLOTSCOPE_VENV", "/nonexistent-venv")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--out") && !err.contains("venv"), "{err}");
+}
+
+#[test]
+fn missing_venv_names_the_setup_command() {
+    let dir = scratch("novenv");
+    let o = bin()
+        .args(["record", "--out", dir.join("x.rrd").to_str().unwrap()])
+        .env("SLOTSCOPE_VENV", "/nonexistent-venv")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("/nonexistent-venv") && err.contains("scripts/setup.sh"), "{err}");
+}
+
+#[test]
+fn python_exceptions_carry_their_traceback() {
+    let dir = scratch("traceback");
+    let o = run(&["record", "--resolution", "100", "--episodes", "1", "--out", dir.join("x.rrd").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("ValueError: resolution must be 128 or 224"), "{err}");
+    assert!(err.contains("Traceback (most recent call last)") && err.contains("session.py"), "{err}");
+}
+
+#[test]
+fn ctrl_c_keeps_finished_episodes_readable() {
+    use std::io::{BufRead, BufReader};
+    let dir = scratch("sigint");
+    let out = dir.join("int.rrd");
+    let mut child = bin()
+        .args(["record", "--episodes", "3", "--resolution", "128", "--out", out.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let mut seen = Vec::new();
+    for line in BufReader::new(stderr).lines() {
+        let line = line.unwrap();
+        seen.push(line.clone());
+        if line.starts_with("seed 10000:") {
+            // The first episode is finished: interrupt the second.
+            unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+        }
+    }
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130), "{seen:?}");
+    let recs = recordings(&out);
+    assert!(!recs.is_empty() && recs.len() < 3, "{} recordings", recs.len());
+    let finished = recs.iter().filter(|s| {
+        rows::<rerun::components::Text>(s, "episode/outcome", rerun::TextLog::descriptor_text().component)
+            .iter()
+            .any(|(_, t)| t[0].as_str().starts_with("success"))
+    });
+    assert!(finished.count() >= 1, "the finished episode is not in the file");
+}
+
+#[test]
+fn same_seed_and_actions_give_identical_observations() {
+    let actions = plan_expert(EnvId::PickCube, 10002).unwrap().expect("a plan");
+    let mut config = SimConfig::new(EnvId::PickCube);
+    config.resolution = 128;
+    let mut sim = Sim::new(config).unwrap();
+    let run = |sim: &mut Sim| {
+        let mut obs = vec![sim.reset(10002).unwrap()];
+        for a in &actions[..30] {
+            obs.push(sim.step(a).unwrap());
+        }
+        (obs, sim.state().unwrap())
+    };
+    let (a, sa) = run(&mut sim);
+    sim.reset(10007).unwrap(); // another episode in between
+    let (b, sb) = run(&mut sim);
+    assert_eq!(sa, sb, "simulator states differ");
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.qpos, y.qpos);
+        assert_eq!(x.tcp, y.tcp);
+        for (cx, cy) in x.cameras.iter().zip(&y.cameras) {
+            assert!(cx.rgb == cy.rgb, "{} rgb differs at step {}", cx.name, x.elapsed_steps);
+            assert!(cx.segmentation == cy.segmentation, "{} segmentation differs", cx.name);
+        }
+    }
+    // Different seeds do differ.
+    let other = sim.reset(10003).unwrap();
+    assert_ne!(other.goal, a[0].goal);
+}
+
+#[test]
+fn bridge_observation_matches_the_simulator_conventions() {
+    let mut sim = Sim::new(SimConfig::new(EnvId::StackCube)).unwrap();
+    let obs = sim.reset(10000).unwrap();
+    assert_eq!(obs.cameras.len(), 2);
+    assert_eq!(obs.cameras[0].name, "base_camera");
+    assert_eq!(obs.cameras[1].name, "side_camera");
+    for c in &obs.cameras {
+        assert_eq!((c.width(), c.height()), (224, 224));
+        assert_eq!(c.rgb.len(), 224 * 224 * 3);
+        assert_eq!(c.segmentation.len(), 224 * 224);
+        // fov π/2 at 224²: fx = fy = 112, principal point at the centre.
+        let ([fx, fy], [cx, cy]) = c.camera.focal_and_principal();
+        assert!((fx - 112.0).abs() < 1e-3 && (fy - 112.0).abs() < 1e-3 && (cx - 112.0).abs() < 1e-3 && (cy - 112.0).abs() < 1e-3);
+        // The StackCube goal (cubeB + 4 cm) is in view of both cameras.
+        assert!(c.camera.project(obs.goal.map(f64::from)).unwrap().in_image(224, 224));
+    }
+    assert!(!obs.is_grasped && !obs.success && obs.elapsed_steps == 0);
+    assert!(sim.segmentation().segments.iter().any(|s| s.name == "cubeB"));
+    let a = [0.0f32; 8];
+    let mut bad = a;
+    bad[2] = f32::NAN;
+    assert!(sim.step(&bad).unwrap_err().to_string().contains("finite"));
+}

@@ -1,1 +1,13 @@
-pub fn x(){}
+//! slotscope-core: the pure computation behind slotscope.
+//!
+//! No Python, no Rerun, no GUI: geometry (camera projection for the 2D goal token),
+//! observation types, and segmentation statistics. Encoders, the policy and the failure
+//! taxonomy join here as they land.
+
+pub mod geometry;
+pub mod observation;
+pub mod segmentation;
+
+pub use geometry::{Camera, Projection, Rigid};
+pub use observation::{Action, CameraFrame, EpisodeInfo, Observation, Pose};
+pub use segmentation::{mask_stats, MaskStats, ObjectClass, Segment, SegmentationMap};

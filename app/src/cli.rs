@@ -1,0 +1,98 @@
+//! Command-line interface.
+
+use crate::sim::EnvId;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser, Debug)]
+#[command(name = "slotscope", version, about = "Record, replay and inspect object-centric visuomotor policies on ManiSkill3")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Step episodes in the simulator and log them to a Rerun .rrd file.
+    Record(RecordArgs),
+    /// Measure throughput.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Env steps per second with two cameras at 224² and 128², through the bridge and in Python alone.
+    Sim(BenchSimArgs),
+}
+
+/// Where actions come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PolicySource {
+    /// ManiSkill's motion-planning solution for each seed.
+    Expert,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct SimArgs {
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    /// Square camera resolution (224 as in the paper, or 128).
+    #[arg(long, default_value_t = 224)]
+    pub resolution: u32,
+    /// Hide PickCube's goal sphere from the cameras, as stock ManiSkill does.
+    #[arg(long)]
+    pub hide_goal: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct RecordArgs {
+    #[command(flatten)]
+    pub sim: SimArgs,
+    #[arg(long, value_enum, default_value = "expert")]
+    pub policy: PolicySource,
+    /// Number of episodes; seeds are --seed, --seed+1, …
+    #[arg(long, default_value_t = 3)]
+    pub episodes: u32,
+    /// First seed (evaluation seeds start at 10000; training uses 0–9999).
+    #[arg(long, default_value_t = 10000)]
+    pub seed: u64,
+    /// Stop an episode after this many control steps (motion-planner demos take 50–107).
+    #[arg(long, default_value_t = 200)]
+    pub max_steps: u32,
+    #[arg(long, default_value = "recordings/demo.rrd")]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchSimArgs {
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    /// Steps timed per resolution and per loop.
+    #[arg(long, default_value_t = 100)]
+    pub steps: u32,
+    /// Steps run first and not timed.
+    #[arg(long, default_value_t = 5)]
+    pub warmup: u32,
+}
+
+/// Exit code for an interrupted run (128 + SIGINT), as shells expect.
+pub const EXIT_INTERRUPTED: u8 = 130;
+
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Record(args) => crate::record::run(&args),
+        Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim(&args).map(|()| ExitCode::SUCCESS),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

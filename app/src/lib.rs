@@ -1,0 +1,10 @@
+//! slotscope: the binary's library. Every side effect lives here: the CLI, the embedded
+//! Python that drives ManiSkill, and Rerun logging. The math is in `slotscope-core`.
+
+pub mod bench;
+pub mod cli;
+pub mod python;
+pub mod record;
+pub mod recording;
+pub mod sim;
+pub mod summary;

@@ -1,0 +1,118 @@
+//! `slotscope record`: step episodes and log them to a `.rrd` file.
+
+use crate::cli::{PolicySource, RecordArgs, EXIT_INTERRUPTED};
+use crate::recording::{EpisodeLog, Outcome, RrdFile};
+use crate::sim::{self, Sim, SimConfig};
+use crate::summary::{episodes_table, EpisodeRow};
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use slotscope_core::{Action, EpisodeInfo};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+pub fn run(args: &RecordArgs) -> Result<ExitCode> {
+    // Fail on the output path before paying for the simulator.
+    let file = RrdFile::create(&args.out)?;
+    let interrupted = Arc::new(AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    }
+
+    let bar = ProgressBar::new(args.episodes as u64).with_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}").unwrap(),
+    );
+    bar.set_message("starting the simulator");
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    let mut config = SimConfig::new(args.sim.env);
+    config.resolution = args.sim.resolution;
+    config.show_goal = !args.sim.hide_goal;
+    config.max_episode_steps = args.max_steps.max(1);
+    let mut sim = Sim::new(config)?;
+
+    let run_id = format!("{:x}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_millis());
+    let start = Instant::now();
+    let mut rows = Vec::new();
+    for i in 0..args.episodes {
+        let seed = args.seed + i as u64;
+        bar.set_message(format!("seed {seed}: planning"));
+        let row = record_episode(&mut sim, &file, args, seed, i as u64, &run_id, &bar, &interrupted)?;
+        bar.inc(1);
+        // Printed even when stderr is not a terminal (where the bar itself is hidden).
+        bar.suspend(|| eprintln!("seed {seed}: {}", row.note));
+        let stop = row.note.starts_with("interrupted");
+        rows.push(row);
+        if stop {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    let wall = start.elapsed();
+    file.flush()?;
+    drop(file); // the footer is written here
+    println!("{}", episodes_table(&rows, wall));
+    println!("recording: {}", args.out.display());
+    if interrupted.load(Ordering::SeqCst) {
+        eprintln!("interrupted: the {} finished episode(s) above are in {}", rows.len().saturating_sub(1), args.out.display());
+        return Ok(ExitCode::from(EXIT_INTERRUPTED));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn record_episode(
+    sim: &mut Sim,
+    file: &RrdFile,
+    args: &RecordArgs,
+    seed: u64,
+    index: u64,
+    run_id: &str,
+    bar: &ProgressBar,
+    interrupted: &AtomicBool,
+) -> Result<EpisodeRow> {
+    let actions: Option<Vec<Action>> = match args.policy {
+        PolicySource::Expert => sim::plan_expert(args.sim.env, seed)?,
+    };
+    let info = EpisodeInfo {
+        env_id: args.sim.env.to_string(),
+        seed,
+        policy: "expert".into(),
+        segmentation: sim.segmentation().clone(),
+    };
+    let mut log = EpisodeLog::begin(file, &info, index, run_id)?;
+    let mut obs = sim.reset(seed)?;
+    let Some(actions) = actions else {
+        log.log_step(0, &obs, None)?;
+        let outcome = Outcome::Failure { steps: 0, reason: "the motion planner found no solution".into() };
+        log.end(0, &outcome)?;
+        return Ok(EpisodeRow { seed, steps: 0, success: false, note: outcome.text() });
+    };
+    let limit = (actions.len() as u32).min(args.max_steps);
+    let mut step = 0u32;
+    while step < limit {
+        if interrupted.load(Ordering::SeqCst) {
+            let outcome = Outcome::Interrupted { steps: step };
+            log.log_step(step, &obs, None)?;
+            log.end(step, &outcome)?;
+            return Ok(EpisodeRow { seed, steps: step, success: false, note: outcome.text() });
+        }
+        let action = &actions[step as usize];
+        log.log_step(step, &obs, Some(action))?;
+        obs = sim.step(action)?;
+        step += 1;
+        bar.set_message(format!("seed {seed}: step {step}/{limit}"));
+    }
+    log.log_step(step, &obs, None)?;
+    let outcome = if obs.success {
+        Outcome::Success { steps: step }
+    } else if step < actions.len() as u32 {
+        Outcome::Failure { steps: step, reason: format!("stopped at --max-steps {}", args.max_steps) }
+    } else {
+        Outcome::Failure { steps: step, reason: "not successful at the last step".into() }
+    };
+    log.end(step, &outcome)?;
+    file.flush()?;
+    Ok(EpisodeRow { seed, steps: step, success: obs.success, note: outcome.text() })
+}

@@ -1,0 +1,31 @@
+//! The default viewer layout for an episode: both cameras and the 3D scene on top, the
+//! robot, action and episode plots below, on the `step` timeline.
+
+use rerun::blueprint::{
+    Blueprint, BlueprintActivation, Horizontal, Spatial2DView, Spatial3DView, TextDocumentView, TextLogView,
+    TimePanel, TimeSeriesView, Vertical,
+};
+use rerun::RecordingStream;
+
+pub fn send(rec: &RecordingStream) -> rerun::RecordingStreamResult<()> {
+    let top = Horizontal::new([
+        Spatial2DView::new("base camera").with_origin("world/cameras/base").into(),
+        Spatial2DView::new("side camera").with_origin("world/cameras/side").into(),
+        Spatial3DView::new("world").with_origin("world").into(),
+    ]);
+    let plots = Horizontal::new([
+        TimeSeriesView::new("joint positions").with_origin("robot/qpos").into(),
+        TimeSeriesView::new("action").with_origin("policy/action").into(),
+        TimeSeriesView::new("TCP→goal (m), grasp")
+            .with_contents(["/episode/tcp_to_goal", "/episode/is_grasped"])
+            .into(),
+        Vertical::new([
+            TextDocumentView::new("episode").with_origin("episode/info").into(),
+            TextLogView::new("outcome").with_origin("episode").into(),
+        ])
+        .into(),
+    ]);
+    Blueprint::new(Vertical::new([top.into(), plots.into()]).with_row_shares([3.0, 2.0]))
+        .with_time_panel(TimePanel::new().with_timeline("step"))
+        .send(rec, BlueprintActivation { make_active: true, make_default: true })
+}

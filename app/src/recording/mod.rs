@@ -1,0 +1,16 @@
+//! Rerun recordings: one `.rrd` file, one Rerun recording per episode.
+//!
+//! Every episode is its own recording (recording id `{env}-seed{seed}-{run}`), so the
+//! viewer lists episodes separately and each has its own `step` timeline from 0. All of
+//! them stream into one shared file sink; each finished episode is flushed to disk, so an
+//! interrupted run keeps every finished episode readable.
+
+mod blueprint;
+mod episode;
+mod sink;
+
+pub use episode::{EpisodeLog, Outcome};
+pub use sink::RrdFile;
+
+/// The Rerun application id of every slotscope recording.
+pub const APP_ID: &str = "slotscope";

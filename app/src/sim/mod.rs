@@ -1,0 +1,140 @@
+//! The simulator, typed: ManiSkill envs with two cameras behind `reset(seed)` / `step(action)`.
+//!
+//! Python (`sim_py`, package `slotscope_sim`) builds the envs and packs each observation
+//! into contiguous numpy arrays; this module copies each buffer once into
+//! [`slotscope_core::Observation`].
+
+mod convert;
+
+use crate::python::{self, PyResultExt};
+use anyhow::{bail, Result};
+use pyo3::prelude::*;
+use slotscope_core::{Action, Observation, SegmentationMap};
+
+/// The tasks slotscope knows. The names are ManiSkill's ids.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum EnvId {
+    #[value(name = "PickCube-v1")]
+    PickCube,
+    #[value(name = "StackCube-v1")]
+    StackCube,
+}
+
+impl EnvId {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EnvId::PickCube => "PickCube-v1",
+            EnvId::StackCube => "StackCube-v1",
+        }
+    }
+}
+
+impl std::fmt::Display for EnvId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How to build an env.
+#[derive(Clone, Debug)]
+pub struct SimConfig {
+    pub env: EnvId,
+    /// Square camera resolution: 224 (the paper's) or 128.
+    pub resolution: u32,
+    /// Show PickCube's goal sphere to the cameras (stock ManiSkill hides it).
+    pub show_goal: bool,
+    /// ManiSkill's time limit for the env (truncation only; slotscope stops episodes itself).
+    pub max_episode_steps: u32,
+}
+
+impl SimConfig {
+    pub fn new(env: EnvId) -> SimConfig {
+        SimConfig { env, resolution: 224, show_goal: true, max_episode_steps: 200 }
+    }
+}
+
+/// One live env (one Python `slotscope_sim.Session`).
+pub struct Sim {
+    session: Py<PyAny>,
+    config: SimConfig,
+    segmentation: SegmentationMap,
+    cameras: Vec<String>,
+}
+
+impl Sim {
+    pub fn new(config: SimConfig) -> Result<Sim> {
+        python::init()?;
+        Python::attach(|py| {
+            let module = py.import("slotscope_sim").py(py)?;
+            let kwargs = pyo3::types::PyDict::new(py);
+            kwargs.set_item("resolution", config.resolution)?;
+            kwargs.set_item("show_goal", config.show_goal)?;
+            kwargs.set_item("max_episode_steps", config.max_episode_steps)?;
+            let session = module.getattr("Session")?.call((config.env.as_str(),), Some(&kwargs)).py(py)?;
+            let segmentation = convert::segmentation_map(&session.getattr("segmentation")?)?;
+            let cameras: Vec<String> = session.getattr("camera_names")?.extract()?;
+            Ok(Sim { session: session.unbind(), config, segmentation, cameras })
+        })
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    /// Simulator id → object, fixed for the life of this env.
+    pub fn segmentation(&self) -> &SegmentationMap {
+        &self.segmentation
+    }
+
+    /// The Python session object (for code that must run next to it, e.g. benchmarks).
+    pub fn session<'py>(&self, py: Python<'py>) -> Bound<'py, PyAny> {
+        self.session.bind(py).clone()
+    }
+
+    pub fn camera_names(&self) -> &[String] {
+        &self.cameras
+    }
+
+    /// Starts an episode. The same seed always gives the same initial state.
+    pub fn reset(&mut self, seed: u64) -> Result<Observation> {
+        Python::attach(|py| {
+            let obs = self.session.bind(py).call_method1("reset", (seed,)).py(py)?;
+            convert::observation(&obs)
+        })
+    }
+
+    /// One control step (5 physics substeps, 0.05 s).
+    pub fn step(&mut self, action: &Action) -> Result<Observation> {
+        if let Some(i) = action.iter().position(|a| !a.is_finite()) {
+            bail!("action component {i} is {}; actions must be finite", action[i]);
+        }
+        Python::attach(|py| {
+            let a = numpy::PyArray1::from_slice(py, action);
+            let obs = self.session.bind(py).call_method1("step", (a,)).py(py)?;
+            convert::observation(&obs)
+        })
+    }
+
+    /// The full simulator state (flat), for bit-exact comparisons.
+    pub fn state(&self) -> Result<Vec<f32>> {
+        Python::attach(|py| {
+            let s = self.session.bind(py).call_method0("state").py(py)?;
+            convert::f32_vec(&s)
+        })
+    }
+}
+
+/// The `expert` policy source: ManiSkill's motion-planning solution for `seed`, as the
+/// action sequence to step. `None` when the planner itself fails for this seed.
+pub fn plan_expert(env: EnvId, seed: u64) -> Result<Option<Vec<Action>>> {
+    python::init()?;
+    Python::attach(|py| {
+        let module = py.import("slotscope_sim").py(py)?;
+        let res = module.call_method1("plan_expert", (env.as_str(), seed)).py(py)?;
+        let (actions, ok): (Bound<'_, PyAny>, bool) = res.extract()?;
+        if !ok {
+            return Ok(None);
+        }
+        Ok(Some(convert::actions(&actions)?))
+    })
+}

@@ -1,0 +1,91 @@
+//! What the simulator hands back each control step, as plain data.
+//!
+//! The app fills these from ManiSkill; everything downstream (logging, tokens, the failure
+//! taxonomy) reads them without knowing where they came from.
+
+use crate::geometry::{distance, Camera, Rigid};
+use crate::segmentation::SegmentationMap;
+use serde::{Deserialize, Serialize};
+
+/// One `pd_joint_pos` command: 7 absolute arm joint targets (rad), then the gripper in
+/// [-1, 1] (+1 = open).
+pub type Action = [f32; 8];
+
+/// One camera's image at one step.
+#[derive(Clone, Debug)]
+pub struct CameraFrame {
+    pub name: String,
+    pub camera: Camera,
+    /// Row-major `height × width × 3` RGB.
+    pub rgb: Vec<u8>,
+    /// Row-major `height × width` simulator ids (see [`SegmentationMap`]); 0 = background.
+    pub segmentation: Vec<u16>,
+}
+
+impl CameraFrame {
+    pub fn width(&self) -> u32 {
+        self.camera.width
+    }
+    pub fn height(&self) -> u32 {
+        self.camera.height
+    }
+}
+
+/// A pose as SAPIEN reports it: position and a `[w, x, y, z]` quaternion.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub p: [f32; 3],
+    pub q: [f32; 4],
+}
+
+impl Pose {
+    pub fn from_raw(raw: [f32; 7]) -> Pose {
+        Pose { p: [raw[0], raw[1], raw[2]], q: [raw[3], raw[4], raw[5], raw[6]] }
+    }
+    pub fn to_rigid(&self) -> Rigid {
+        Rigid::from_pose(self.p.map(f64::from), self.q.map(f64::from))
+    }
+}
+
+/// The observation after `reset` or `step`.
+#[derive(Clone, Debug)]
+pub struct Observation {
+    /// In the env's camera order: `base_camera`, then `side_camera`.
+    pub cameras: Vec<CameraFrame>,
+    /// The 7 arm joint positions (rad).
+    pub qpos: [f32; 7],
+    /// The two finger joint positions (m, 0 closed … 0.04 open).
+    pub fingers: [f32; 2],
+    pub tcp: Pose,
+    /// World goal position. PickCube: the goal sphere; StackCube: cubeB + 0.04 m in z.
+    pub goal: [f32; 3],
+    /// PickCube `is_grasped`; StackCube `is_cubeA_grasped`.
+    pub is_grasped: bool,
+    pub success: bool,
+    pub elapsed_steps: u32,
+}
+
+impl Observation {
+    pub fn camera(&self, name: &str) -> Option<&CameraFrame> {
+        self.cameras.iter().find(|c| c.name == name)
+    }
+
+    /// TCP-to-goal distance in metres.
+    pub fn tcp_to_goal(&self) -> f64 {
+        distance(self.tcp.p.map(f64::from), self.goal.map(f64::from))
+    }
+
+    /// Finger opening (sum of both finger joints, metres).
+    pub fn gripper_width(&self) -> f32 {
+        self.fingers[0] + self.fingers[1]
+    }
+}
+
+/// What an episode's observations are about: the env, its cameras and its objects.
+#[derive(Clone, Debug)]
+pub struct EpisodeInfo {
+    pub env_id: String,
+    pub seed: u64,
+    pub policy: String,
+    pub segmentation: SegmentationMap,
+}

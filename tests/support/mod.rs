@@ -1,0 +1,68 @@
+//! Helpers for the end-to-end tests: running the built binary and reading `.rrd` files back.
+
+#![allow(dead_code)]
+
+use rerun::external::re_log_types::StoreKind;
+use rerun::{ChunkStore, ChunkStoreConfig, Component, ComponentIdentifier};
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_slotscope"))
+}
+
+pub fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("running slotscope")
+}
+
+/// A fresh folder per test.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("slotscope-e2e-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+pub fn text(o: &Output) -> String {
+    format!("stdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// The recordings (not blueprints) in an `.rrd` file, in recording-id order.
+pub fn recordings(path: &Path) -> Vec<ChunkStore> {
+    let mut f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let stores = ChunkStore::from_rrd_reader(&ChunkStoreConfig::ALL_DISABLED, &mut f).expect("decoding the .rrd");
+    stores.into_iter().filter(|(id, _)| id.kind() == StoreKind::Recording).map(|(_, s)| s).collect()
+}
+
+pub fn entities(store: &ChunkStore) -> BTreeSet<String> {
+    store.all_entities_sorted().into_iter().map(|e| e.to_string().trim_start_matches('/').to_owned()).collect()
+}
+
+/// Every (step, value batch) of one component on one entity, in step order.
+/// Static rows come back with step `-1`.
+pub fn rows<C: Component>(store: &ChunkStore, entity: &str, component: ComponentIdentifier) -> Vec<(i64, Vec<C>)> {
+    let want = format!("/{entity}");
+    let mut out = Vec::new();
+    for chunk in store.iter_physical_chunks() {
+        if chunk.entity_path().to_string() != want {
+            continue;
+        }
+        let times = chunk.iter_component_indices("step".into(), component);
+        let values = chunk.iter_component::<C>(component);
+        for ((t, _row), v) in times.zip(values) {
+            let step = if chunk.is_static() { -1 } else { t.as_i64() };
+            out.push((step, v.to_vec()));
+        }
+    }
+    out.sort_by_key(|(t, _)| *t);
+    out
+}
+
+/// The `rerun` CLI from the venv (rerun-sdk 0.36.3).
+pub fn rerun_cli() -> PathBuf {
+    let venv = std::env::var_os("SLOTSCOPE_VENV").map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(std::env::var_os("HOME").unwrap_or_else(|| "/root".into())).join(".cache/slotscope/venv")
+    });
+    venv.join("bin/rerun")
+}
