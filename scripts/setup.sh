@@ -41,14 +41,14 @@ if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
   "$SLOTSCOPE_VENV/bin/pip" install -q --upgrade pip
   "$SLOTSCOPE_VENV/bin/pip" install -q -r "$ROOT/sim_py/constraints.txt"
   "$SLOTSCOPE_VENV/bin/pip" install -q --no-deps "rerun-sdk==0.36.3"
-  "$SLOTSCOPE_VENV/bin/pip" install -q --no-deps --no-build-isolation -e "$ROOT/sim_py"
+  "$SLOTSCOPE_VENV/bin/pip" install -q --no-deps -e "$ROOT/sim_py"
   "$SLOTSCOPE_VENV/bin/rerun" analytics disable >/dev/null 2>&1 || true
   echo "$want" > "$stamp"
 fi
 # The editable install points at this checkout; re-point it if the clone moved.
 if ! "$SLOTSCOPE_VENV/bin/python" -c "import slotscope_sim, sys; sys.exit(not slotscope_sim.__file__.startswith('$ROOT/'))" 2>/dev/null; then
   say "pointing the venv's slotscope_sim at $ROOT/sim_py"
-  "$SLOTSCOPE_VENV/bin/pip" install -q --no-deps --no-build-isolation -e "$ROOT/sim_py"
+  "$SLOTSCOPE_VENV/bin/pip" install -q --no-deps -e "$ROOT/sim_py"
 fi
 
 # --- Rust workspace -------------------------------------------------------------------------
