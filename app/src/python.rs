@@ -72,6 +72,12 @@ fn init_once() -> Result<()> {
         let sys = py.import("sys").map_err(|e| py_error(py, e))?;
         let path = sys.getattr("path")?.cast_into::<PyList>().map_err(|e| anyhow!("{e}"))?;
         path.insert(0, site.to_string_lossy().as_ref())?;
+        // The binary drives the sim_py of the checkout it was built from, whichever checkout
+        // the venv's editable install points at.
+        let own = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim_py");
+        if own.join("slotscope_sim/__init__.py").is_file() {
+            path.insert(0, own.to_string_lossy().as_ref())?;
+        }
         sys.setattr("executable", venv.join("bin/python").to_string_lossy().as_ref())?;
         for (module, what) in [("mani_skill", "ManiSkill"), ("slotscope_sim", "the slotscope_sim package")] {
             if let Err(e) = py.import(module) {
