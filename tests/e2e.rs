@@ -141,6 +141,19 @@ fn missing_venv_names_the_setup_command() {
 }
 
 #[test]
+fn no_vulkan_device_names_the_mesa_package() {
+    let dir = scratch("novulkan");
+    let o = bin()
+        .args(["record", "--episodes", "1", "--out", dir.join("x.rrd").to_str().unwrap()])
+        .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("mesa-vulkan-drivers") && err.contains("bookworm-backports"), "{err}");
+}
+
+#[test]
 fn python_exceptions_carry_their_traceback() {
     let dir = scratch("traceback");
     let o = run(&["record", "--resolution", "100", "--episodes", "1", "--out", dir.join("x.rrd").to_str().unwrap()]);
