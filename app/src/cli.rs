@@ -16,6 +16,8 @@ pub struct Cli {
 pub enum Command {
     /// Step episodes in the simulator and log them to a Rerun .rrd file.
     Record(RecordArgs),
+    /// Encode image files with one encoder and write the outputs to safetensors.
+    Encode(EncodeArgs),
     /// Measure throughput.
     Bench {
         #[command(subcommand)]
@@ -67,6 +69,54 @@ pub struct RecordArgs {
     pub out: PathBuf,
 }
 
+/// The visual encoders (ids as in the paper's tables).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EncoderArg {
+    #[value(name = "spot")]
+    Spot,
+    #[value(name = "dino-cls")]
+    DinoCls,
+    #[value(name = "dino-4x4")]
+    Dino4x4,
+    #[value(name = "dino-dense")]
+    DinoDense,
+}
+
+impl From<EncoderArg> for slotscope_core::encoders::EncoderKind {
+    fn from(e: EncoderArg) -> Self {
+        use slotscope_core::encoders::EncoderKind as K;
+        match e {
+            EncoderArg::Spot => K::Spot,
+            EncoderArg::DinoCls => K::DinoCls,
+            EncoderArg::Dino4x4 => K::Dino4x4,
+            EncoderArg::DinoDense => K::DinoDense,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DeviceArg {
+    Cpu,
+    /// candle's CUDA device (a binary built with `--features cuda`).
+    Cuda,
+}
+
+#[derive(Args, Debug)]
+pub struct EncodeArgs {
+    #[arg(long, value_enum)]
+    pub encoder: EncoderArg,
+    /// SPOT `checkpoint.pt.tar`, DINO `.pth`, timm `.safetensors`/`.pth`, or HF `model.safetensors`.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// An image (PNG/JPEG); repeat for a batch. Non-224² images: short side → 224, centre crop.
+    #[arg(long, required = true)]
+    pub image: Vec<PathBuf>,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+}
+
 #[derive(Args, Debug)]
 pub struct BenchSimArgs {
     #[arg(long, value_enum, default_value = "PickCube-v1")]
@@ -86,6 +136,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Record(args) => crate::record::run(&args),
+        Command::Encode(args) => crate::encode::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim(&args).map(|()| ExitCode::SUCCESS),
     };
     match result {

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod encode;
 pub mod python;
 pub mod record;
 pub mod recording;

@@ -1,9 +1,10 @@
 //! slotscope-core: the pure computation behind slotscope.
 //!
-//! No Python, no Rerun, no GUI: geometry (camera projection for the 2D goal token),
-//! observation types, and segmentation statistics. Encoders, the policy and the failure
-//! taxonomy join here as they land.
+//! No Python, no Rerun, no GUI: the frozen visual encoders (SPOT and the DINO baselines,
+//! in candle), geometry (camera projection for the 2D goal token), observation types and
+//! segmentation statistics. The policy and the failure taxonomy join here as they land.
 
+pub mod encoders;
 pub mod geometry;
 pub mod observation;
 pub mod segmentation;

@@ -16,9 +16,9 @@ pub fn run(args: &[&str]) -> Output {
     bin().args(args).output().expect("running slotscope")
 }
 
-/// A fresh folder per test.
+/// A fresh folder per test (replacing the previous run's, so /tmp does not fill up).
 pub fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("slotscope-e2e-{}-{name}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("slotscope-test-{name}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir

@@ -1,0 +1,77 @@
+//! `slotscope encode`: run one encoder on image files and write its outputs to safetensors,
+//! the public way to compare with PyTorch.
+
+use crate::cli::{DeviceArg, EncodeArgs};
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use image::imageops::FilterType;
+use slotscope_core::encoders::{plain_error, preprocess, Encoder, IMAGE_SIZE};
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Instant;
+
+pub fn device(arg: DeviceArg) -> Result<Device> {
+    match arg {
+        DeviceArg::Cpu => Ok(Device::Cpu),
+        DeviceArg::Cuda => {
+            if !candle_core::utils::cuda_is_available() {
+                bail!("--device cuda: this binary was built without CUDA; rebuild with `cargo build --features cuda`");
+            }
+            Ok(Device::new_cuda(0)?)
+        }
+    }
+}
+
+/// Loads an image as 224×224 RGB. Other sizes follow SPOT's evaluation transform: the
+/// shorter side is resized to 224 with a triangle (bilinear, antialiased) filter, then the
+/// centre 224×224 is cropped.
+pub fn load_image(path: &Path) -> Result<Vec<u8>> {
+    let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?.to_rgb8();
+    let (w, h) = img.dimensions();
+    let s = IMAGE_SIZE as u32;
+    if (w, h) == (s, s) {
+        return Ok(img.into_raw());
+    }
+    let (nw, nh) = if w <= h { (s, (h as u64 * s as u64 / w as u64) as u32) } else { ((w as u64 * s as u64 / h as u64) as u32, s) };
+    let resized = image::imageops::resize(&img, nw, nh, FilterType::Triangle);
+    let (x0, y0) = ((nw - s) / 2, (nh - s) / 2);
+    Ok(image::imageops::crop_imm(&resized, x0, y0, s, s).to_image().into_raw())
+}
+
+pub fn run(args: &EncodeArgs) -> Result<()> {
+    if args.image.is_empty() {
+        bail!("give at least one --image");
+    }
+    // Fail on the output before the (slow) weight loading.
+    std::fs::File::create(&args.out).with_context(|| format!("cannot write --out {}", args.out.display()))?;
+    let device = device(args.device)?;
+    let images: Vec<Vec<u8>> = args.image.iter().map(|p| load_image(p)).collect::<Result<_>>()?;
+    let t0 = Instant::now();
+    let encoder = Encoder::load(args.encoder.into(), &args.weights, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let refs: Vec<&[u8]> = images.iter().map(|v| v.as_slice()).collect();
+    let x = preprocess(&refs, &device)?;
+    let t1 = Instant::now();
+    let out = encoder.encode(&x)?;
+    let enc_s = t1.elapsed().as_secs_f64();
+    let mut tensors: HashMap<String, Tensor> = HashMap::new();
+    tensors.insert("tokens".into(), out.tokens.to_device(&Device::Cpu)?);
+    for (name, t) in [("masks", &out.masks), ("patch_counts", &out.patch_counts), ("attention", &out.attention)] {
+        if let Some(t) = t {
+            tensors.insert(name.into(), t.to_device(&Device::Cpu)?);
+        }
+    }
+    candle_core::safetensors::save(&tensors, &args.out)?;
+    eprintln!("weights: {}", encoder.description());
+    let mut names: Vec<_> = tensors.iter().map(|(k, v)| format!("{k} {:?}", v.dims())).collect();
+    names.sort();
+    println!(
+        "{}: {} image(s) → {} ({}); load {load_s:.2} s, encode {:.1} ms",
+        encoder.kind(),
+        images.len(),
+        args.out.display(),
+        names.join(", "),
+        enc_s * 1e3
+    );
+    Ok(())
+}

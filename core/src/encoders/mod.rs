@@ -1,0 +1,199 @@
+//! The paper's four visual representations behind one interface.
+//!
+//! | id | tokens per camera |
+//! | --- | --- |
+//! | `spot` | 7 slots × 256 (SPOT: ViT features before the final norm → slot attention) |
+//! | `dino-cls` | 1 × 768 (final-normed CLS) |
+//! | `dino-4x4` | 16 × 768 (final-normed 14×14 patches, adaptive average pool to 4×4) |
+//! | `dino-dense` | 196 × 768 (all final-normed patches) |
+//!
+//! The policy and the debugger only see [`EncoderOutput`], never the kind.
+
+pub mod checkpoint;
+pub mod slot_attention;
+pub mod vit;
+
+use candle_core::{bail, DType, Device, Result, Tensor};
+use checkpoint::{Checked, SpotVit};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// ImageNet statistics (DINO and SPOT; not HF's 0.5/0.5).
+pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
+/// The encoders' input size.
+pub const IMAGE_SIZE: usize = 224;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum EncoderKind {
+    #[serde(rename = "spot")]
+    Spot,
+    #[serde(rename = "dino-cls")]
+    DinoCls,
+    #[serde(rename = "dino-4x4")]
+    Dino4x4,
+    #[serde(rename = "dino-dense")]
+    DinoDense,
+}
+
+impl EncoderKind {
+    pub const ALL: [EncoderKind; 4] = [EncoderKind::Spot, EncoderKind::DinoCls, EncoderKind::Dino4x4, EncoderKind::DinoDense];
+
+    pub fn id(self) -> &'static str {
+        match self {
+            EncoderKind::Spot => "spot",
+            EncoderKind::DinoCls => "dino-cls",
+            EncoderKind::Dino4x4 => "dino-4x4",
+            EncoderKind::DinoDense => "dino-dense",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<EncoderKind> {
+        EncoderKind::ALL.into_iter().find(|k| k.id() == s)
+    }
+
+    /// Tokens per camera image.
+    pub fn tokens_per_image(self) -> usize {
+        match self {
+            EncoderKind::Spot => slot_attention::Config::spot_coco().num_slots,
+            EncoderKind::DinoCls => 1,
+            EncoderKind::Dino4x4 => 16,
+            EncoderKind::DinoDense => vit::Config::vit_base_16().num_patches(),
+        }
+    }
+
+    pub fn token_dim(self) -> usize {
+        match self {
+            EncoderKind::Spot => slot_attention::Config::spot_coco().slot_size,
+            _ => vit::Config::vit_base_16().hidden_size,
+        }
+    }
+}
+
+impl std::fmt::Display for EncoderKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.id())
+    }
+}
+
+/// What every encoder returns for a batch of B images.
+#[derive(Debug)]
+pub struct EncoderOutput {
+    /// `[B, tokens_per_image, token_dim]`.
+    pub tokens: Tensor,
+    /// SPOT: slot-attention masks `[B, 196, 7]` (softmax over slots; rows sum to 1).
+    pub masks: Option<Tensor>,
+    /// SPOT: patches won by each slot `[B, 7]` (u32, sums to 196).
+    pub patch_counts: Option<Tensor>,
+    /// DINO: the last block's CLS→patch attention `[B, heads, 196]`.
+    pub attention: Option<Tensor>,
+}
+
+/// A frozen visual encoder.
+pub struct Encoder {
+    kind: EncoderKind,
+    vit: vit::Vit,
+    slots: Option<slot_attention::SlotAttentionEncoder>,
+    device: Device,
+    description: String,
+}
+
+impl Encoder {
+    /// Loads `kind` from a checkpoint file (see [`checkpoint`] for the formats). A SPOT
+    /// checkpoint also serves the DINO baselines through its `second_encoder.*` (stock DINO).
+    pub fn load(kind: EncoderKind, path: &Path, device: &Device) -> Result<Encoder> {
+        let raw = checkpoint::read(path)?;
+        if kind == EncoderKind::Spot && raw.naming() != Some(checkpoint::Naming::Spot) {
+            bail!(
+                "{}: the spot encoder needs a SPOT checkpoint (keys encoder.* and slot_attn.*); stock DINO weights \
+                 lack the fine-tuned blocks 8–11 and the slot attention",
+                path.display()
+            );
+        }
+        if raw.tensors.contains_key("slot_attn.slot_mu") && kind == EncoderKind::Spot {
+            bail!(
+                "{}: a stage-1 SPOT checkpoint (shared_gaussian slot init: random slots at inference); use the released \
+                 stage-2 model (slot_attn.slots_init.weight)",
+                path.display()
+            );
+        }
+        let spot_vit = if kind == EncoderKind::Spot { SpotVit::FineTuned } else { SpotVit::Original };
+        let checked = Checked::new(checkpoint::Source::new(raw, path, spot_vit)?);
+        let vb = checked.var_builder(device);
+        let vit = vit::Vit::new(&vit::Config::vit_base_16(), vb.pp("vit"))?;
+        let slots = match kind {
+            EncoderKind::Spot => {
+                Some(slot_attention::SlotAttentionEncoder::new(&slot_attention::Config::spot_coco(), vb.pp("slot_attn"))?)
+            }
+            _ => None,
+        };
+        checked.finish()?;
+        Ok(Encoder { kind, vit, slots, device: device.clone(), description: checked.description().to_owned() })
+    }
+
+    pub fn kind(&self) -> EncoderKind {
+        self.kind
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Which file and format the weights came from.
+    pub fn description(&self) -> &str {
+        &self.description
+    }
+
+    /// `pixels`: normalised images `[B, 3, 224, 224]` (see [`preprocess`]).
+    pub fn encode(&self, pixels: &Tensor) -> Result<EncoderOutput> {
+        let keep_attention = self.slots.is_none();
+        let out = self.vit.forward(pixels, keep_attention)?;
+        match &self.slots {
+            Some(sa) => {
+                let s = sa.forward(&vit::patch_tokens(&out.tokens)?)?;
+                let counts = slot_attention::patch_counts(&s.masks)?;
+                Ok(EncoderOutput { tokens: s.slots, masks: Some(s.masks), patch_counts: Some(counts), attention: None })
+            }
+            None => {
+                let normed = self.vit.final_norm(&out.tokens)?;
+                let tokens = match self.kind {
+                    EncoderKind::DinoCls => vit::cls_token(&normed)?,
+                    EncoderKind::DinoDense => vit::patch_tokens(&normed)?,
+                    EncoderKind::Dino4x4 => {
+                        vit::adaptive_avg_pool_grid(&vit::patch_tokens(&normed)?, self.vit.config().grid(), 4)?
+                    }
+                    EncoderKind::Spot => unreachable!(),
+                };
+                Ok(EncoderOutput { tokens: tokens.contiguous()?, masks: None, patch_counts: None, attention: out.cls_attention })
+            }
+        }
+    }
+}
+
+/// The error without the backtrace candle attaches under `RUST_BACKTRACE`: one line for users.
+pub fn plain_error(e: candle_core::Error) -> candle_core::Error {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } => plain_error(*inner),
+        candle_core::Error::Context { inner, context } => candle_core::Error::Context { inner: Box::new(plain_error(*inner)), context },
+        e => e,
+    }
+}
+
+/// 224×224 RGB (row-major, u8) images → the normalised `[B, 3, 224, 224]` f32 batch:
+/// `(x/255 − mean) / std` per channel, as torchvision's `ToTensor` + `Normalize`.
+pub fn preprocess(images: &[&[u8]], device: &Device) -> Result<Tensor> {
+    let n = IMAGE_SIZE * IMAGE_SIZE;
+    let mut data = vec![0f32; images.len() * 3 * n];
+    for (b, img) in images.iter().enumerate() {
+        if img.len() != n * 3 {
+            bail!("image {b}: expected {IMAGE_SIZE}×{IMAGE_SIZE}×3 bytes, got {}", img.len());
+        }
+        let out = &mut data[b * 3 * n..(b + 1) * 3 * n];
+        for (p, px) in img.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                out[c * n + p] = (px[c] as f32 / 255.0 - MEAN[c]) / STD[c];
+            }
+        }
+    }
+    Tensor::from_vec(data, (images.len(), 3, IMAGE_SIZE, IMAGE_SIZE), device)?.to_dtype(DType::F32)
+}

@@ -1,0 +1,189 @@
+//! Encoder parity: `slotscope encode` against PyTorch references on the same images.
+//!
+//! `tests/reference/encoders.py` builds timm's `vit_base_patch16_224.dino` (random weights
+//! from a fixed seed, the release's key names) in the official DINO `.pth`, timm
+//! safetensors and Hugging Face layouts, and a SPOT checkpoint in the official format, then
+//! computes every encoder's outputs in PyTorch fp32. Tolerances: tokens max |Δ| ≤ 1e-4,
+//! masks ≤ 1e-5, per-patch argmax identical except where PyTorch's top two are within 1e-6.
+
+mod support;
+
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use support::*;
+
+const TOKENS_TOL: f32 = 1e-4;
+const MASKS_TOL: f32 = 1e-5;
+const TIE: f32 = 1e-6;
+
+/// The fixtures, generated once per test run.
+fn fixtures() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch("encoders");
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference/encoders.py");
+        let py = rerun_cli().parent().unwrap().join("python");
+        let o = std::process::Command::new(py).arg(script).arg("--out").arg(&dir).output().unwrap();
+        assert!(o.status.success(), "reference generation failed: {}", text(&o));
+        dir
+    })
+}
+
+fn load(path: &Path) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn encode(encoder: &str, weights: &str, name: &str) -> HashMap<String, Tensor> {
+    let dir = fixtures();
+    let out = dir.join(format!("{name}.safetensors"));
+    let o = run(&[
+        "encode",
+        "--encoder",
+        encoder,
+        "--weights",
+        dir.join(weights).to_str().unwrap(),
+        "--image",
+        dir.join("a.png").to_str().unwrap(),
+        "--image",
+        dir.join("b.png").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    load(&out)
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    let a = a.to_dtype(DType::F32).unwrap();
+    let b = b.to_dtype(DType::F32).unwrap();
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+fn reference() -> HashMap<String, Tensor> {
+    load(&fixtures().join("reference.safetensors"))
+}
+
+fn check_dino(encoder: &str, weights: &str) {
+    let got = encode(encoder, weights, &format!("{encoder}-{}", weights.replace('/', "_")));
+    let refs = reference();
+    let d = max_abs_diff(&got["tokens"], &refs[&format!("{encoder}.tokens")]);
+    assert!(d <= TOKENS_TOL, "{encoder} from {weights}: tokens max |Δ| = {d:e}");
+    let d = max_abs_diff(&got["attention"], &refs[&format!("{encoder}.attention")]);
+    assert!(d <= MASKS_TOL, "{encoder} from {weights}: CLS attention max |Δ| = {d:e}");
+    assert!(!got.contains_key("masks"));
+}
+
+#[test]
+fn dino_cls_from_the_official_pth() {
+    check_dino("dino-cls", "dino_official.pth");
+}
+
+#[test]
+fn dino_cls_from_timm_safetensors() {
+    check_dino("dino-cls", "timm.safetensors");
+}
+
+#[test]
+fn dino_4x4_from_hugging_face_naming() {
+    check_dino("dino-4x4", "hf/model.safetensors");
+}
+
+#[test]
+fn dino_dense_from_the_official_pth() {
+    check_dino("dino-dense", "dino_official.pth");
+}
+
+#[test]
+fn dino_baseline_from_a_spot_checkpoints_second_encoder() {
+    // second_encoder.* is the stock DINO the fixtures' SPOT was fine-tuned from.
+    check_dino("dino-cls", "checkpoint.pt.tar");
+}
+
+#[test]
+fn spot_matches_the_pytorch_reference() {
+    let got = encode("spot", "checkpoint.pt.tar", "spot");
+    let refs = reference();
+    let d = max_abs_diff(&got["tokens"], &refs["spot.tokens"]);
+    assert!(d <= TOKENS_TOL, "slots max |Δ| = {d:e}");
+    let d = max_abs_diff(&got["masks"], &refs["spot.masks"]);
+    assert!(d <= MASKS_TOL, "masks max |Δ| = {d:e}");
+    assert_eq!(got["tokens"].dims(), &[2, 7, 256]);
+    // Rows of the masks are softmaxes over the slots.
+    let sums = got["masks"].sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
+    // Per-patch argmax identical except exact ties.
+    let ours = got["masks"].argmax(2).unwrap().flatten_all().unwrap().to_vec1::<u32>().unwrap();
+    let theirs = refs["spot.masks"].argmax(2).unwrap().flatten_all().unwrap().to_vec1::<u32>().unwrap();
+    let margin = refs["spot.argmax_margin"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let disagreements = (0..ours.len()).filter(|&i| ours[i] != theirs[i] && margin[i] > TIE).count();
+    assert_eq!(disagreements, 0, "argmax differs on {disagreements} non-tied patches");
+    let counts = got["patch_counts"].to_dtype(DType::U32).unwrap().to_vec2::<u32>().unwrap();
+    for row in &counts {
+        assert_eq!(row.iter().sum::<u32>(), 196);
+    }
+    let ref_counts = refs["spot.patch_counts"].to_dtype(DType::U32).unwrap().to_vec2::<u32>().unwrap();
+    if margin.iter().all(|m| *m > TIE) {
+        assert_eq!(counts, ref_counts);
+    }
+}
+
+#[test]
+fn a_wrong_file_names_missing_and_mismatched_keys_and_the_format() {
+    let dir = fixtures();
+    let o = run(&[
+        "encode",
+        "--encoder",
+        "dino-dense",
+        "--weights",
+        dir.join("dino_broken.safetensors").to_str().unwrap(),
+        "--image",
+        dir.join("a.png").to_str().unwrap(),
+        "--out",
+        dir.join("broken.safetensors").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    let line = err.lines().find(|l| l.starts_with("error:")).unwrap_or_default().to_owned();
+    for want in ["1 missing", "blocks.3.mlp.fc1.bias", "1 shape mismatch", "pos_embed", "[1, 50, 768]", "safetensors", "DINO/timm naming"] {
+        assert!(line.contains(want), "{want:?} not in {line:?}");
+    }
+    assert!(!err.contains("backtrace") && !err.contains("   0: "), "the error must be one line: {err}");
+}
+
+#[test]
+fn spot_refuses_stock_dino_weights() {
+    let dir = fixtures();
+    let o = run(&[
+        "encode",
+        "--encoder",
+        "spot",
+        "--weights",
+        dir.join("timm.safetensors").to_str().unwrap(),
+        "--image",
+        dir.join("a.png").to_str().unwrap(),
+        "--out",
+        dir.join("x.safetensors").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("needs a SPOT checkpoint"), "{err}");
+}
+
+#[test]
+fn other_image_sizes_are_resized_and_cropped() {
+    let dir = fixtures();
+    // 448×300 → short side 224 (336×224) → centre crop 224² starting at x = 56.
+    // Red left of x = 84 (x = 63 once resized): the crop keeps 7 red columns, then blue.
+    let img = image::RgbImage::from_fn(448, 300, |x, _| if x < 84 { image::Rgb([255, 0, 0]) } else { image::Rgb([0, 0, 255]) });
+    let path = dir.join("wide.png");
+    img.save(&path).unwrap();
+    let pixels = slotscope::encode::load_image(&path).unwrap();
+    assert_eq!(pixels.len(), 224 * 224 * 3);
+    let px = |x: usize, y: usize| &pixels[(y * 224 + x) * 3..(y * 224 + x) * 3 + 3];
+    assert!(px(2, 100)[0] > 200 && px(2, 100)[2] < 50, "column 2 should be red: {:?}", px(2, 100));
+    assert!(px(12, 100)[2] > 200 && px(12, 100)[0] < 50, "column 12 should be blue: {:?}", px(12, 100));
+    assert!(px(223, 0)[2] > 200);
+}
