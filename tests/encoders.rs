@@ -55,6 +55,14 @@ fn encode(encoder: &str, weights: &str, name: &str) -> HashMap<String, Tensor> {
     load(&out)
 }
 
+/// `slotscope encode` on one image, for the error cases.
+fn encode_one(encoder: &str, weights: &str) -> std::process::Output {
+    let dir = fixtures();
+    let out = dir.join(format!("one-{encoder}.safetensors"));
+    let (w, a) = (dir.join(weights), dir.join("a.png"));
+    run(&["encode", "--encoder", encoder, "--weights", w.to_str().unwrap(), "--image", a.to_str().unwrap(), "--out", out.to_str().unwrap()])
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims());
     let a = a.to_dtype(DType::F32).unwrap();
@@ -132,18 +140,7 @@ fn spot_matches_the_pytorch_reference() {
 
 #[test]
 fn a_wrong_file_names_missing_and_mismatched_keys_and_the_format() {
-    let dir = fixtures();
-    let o = run(&[
-        "encode",
-        "--encoder",
-        "dino-dense",
-        "--weights",
-        dir.join("dino_broken.safetensors").to_str().unwrap(),
-        "--image",
-        dir.join("a.png").to_str().unwrap(),
-        "--out",
-        dir.join("broken.safetensors").to_str().unwrap(),
-    ]);
+    let o = encode_one("dino-dense", "dino_broken.safetensors");
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     let line = err.lines().find(|l| l.starts_with("error:")).unwrap_or_default().to_owned();
@@ -155,18 +152,7 @@ fn a_wrong_file_names_missing_and_mismatched_keys_and_the_format() {
 
 #[test]
 fn spot_refuses_stock_dino_weights() {
-    let dir = fixtures();
-    let o = run(&[
-        "encode",
-        "--encoder",
-        "spot",
-        "--weights",
-        dir.join("timm.safetensors").to_str().unwrap(),
-        "--image",
-        dir.join("a.png").to_str().unwrap(),
-        "--out",
-        dir.join("x.safetensors").to_str().unwrap(),
-    ]);
+    let o = encode_one("spot", "timm.safetensors");
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("needs a SPOT checkpoint"), "{err}");
