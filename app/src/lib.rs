@@ -2,6 +2,7 @@
 //! Python that drives ManiSkill, and Rerun logging. The math is in `slotscope-core`.
 
 pub mod bench;
+pub mod bench_encoder;
 pub mod cli;
 pub mod encode;
 pub mod python;

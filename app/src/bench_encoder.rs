@@ -1,0 +1,117 @@
+//! `slotscope bench encoder`: each encoder on one policy step (both 224² views, batched),
+//! against the PyTorch reference on the same machine, images and weights, in one run.
+
+use crate::cli::BenchEncoderArgs;
+use crate::encode::load_image;
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
+use indicatif::{ProgressBar, ProgressStyle};
+use slotscope_core::encoders::{plain_error, preprocess, Encoder, EncoderKind};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+fn reference_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference")
+}
+
+fn python() -> PathBuf {
+    crate::python::venv_dir().join("bin/python")
+}
+
+/// The fixture folder with a checkpoint and the two benchmark images.
+fn fixtures(weights: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
+    let dir = std::env::temp_dir().join("slotscope-bench-encoder");
+    let ckpt = dir.join("checkpoint.pt.tar");
+    if !dir.join("a.png").is_file() || (weights.is_none() && !ckpt.is_file()) {
+        eprintln!("generating seeded weights and images in {} (tests/reference/encoders.py)", dir.display());
+        let o = Command::new(python())
+            .arg(reference_dir().join("encoders.py"))
+            .arg("--out")
+            .arg(&dir)
+            .output()
+            .with_context(|| format!("running {}", python().display()))?;
+        if !o.status.success() {
+            bail!("tests/reference/encoders.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+        }
+    }
+    Ok((dir.clone(), weights.map(Path::to_path_buf).unwrap_or(ckpt)))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+pub fn run(args: &BenchEncoderArgs) -> Result<()> {
+    let (dir, weights) = fixtures(args.weights.as_deref())?;
+    let images = [load_image(&dir.join("a.png"))?, load_image(&dir.join("b.png"))?];
+    let device = Device::Cpu;
+    let x = preprocess(&[&images[0], &images[1]], &device)?;
+    let bar = ProgressBar::new(EncoderKind::ALL.len() as u64 + 1)
+        .with_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap());
+    let mut rust = HashMap::new();
+    for kind in EncoderKind::ALL {
+        bar.set_message(format!("candle {kind}"));
+        let enc = Encoder::load(kind, &weights, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
+        let mut times = Vec::new();
+        for i in 0..args.warmup + args.iters {
+            let t0 = Instant::now();
+            std::hint::black_box(enc.encode(&x)?);
+            if i >= args.warmup {
+                times.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        rust.insert(kind, median(times));
+        bar.inc(1);
+    }
+    bar.set_message("PyTorch");
+    let mut cmd = Command::new(python());
+    cmd.arg(reference_dir().join("bench.py"))
+        .arg("--weights")
+        .arg(&weights)
+        .args(["--iters", &args.iters.to_string(), "--warmup", &args.warmup.to_string()])
+        .args(["--threads", &candle_core::utils::get_num_threads().to_string()]);
+    if args.bf16 {
+        cmd.arg("--bf16");
+    }
+    let o = cmd.output().context("running tests/reference/bench.py")?;
+    if !o.status.success() {
+        bail!("tests/reference/bench.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let torch: serde_json::Value = serde_json::from_slice(o.stdout.trim_ascii()).context("bench.py output")?;
+    bar.finish_and_clear();
+
+    let mut table = Table::new();
+    table.load_preset(UTF8_FULL_CONDENSED).set_header([
+        "encoder",
+        "candle fp32 (ms/step)",
+        "PyTorch fp32 (ms/step)",
+        "candle / PyTorch",
+        "PyTorch bf16 autocast (ms/step)",
+    ]);
+    for kind in EncoderKind::ALL {
+        let ours = rust[&kind];
+        let theirs = torch[kind.id()].as_f64().unwrap_or(f64::NAN);
+        let bf16 = torch.get(format!("{}/bf16", kind.id())).and_then(|v| v.as_f64());
+        table.add_row([
+            kind.id().to_owned(),
+            format!("{ours:.1}"),
+            format!("{theirs:.1}"),
+            format!("{:.2}", ours / theirs),
+            bf16.map_or("—".into(), |v| format!("{v:.1}")),
+        ]);
+    }
+    println!("{table}");
+    println!(
+        "one step = 2 views of 224², batched; median of {} after {} warm-up; {} threads (candle and torch {}); weights {}",
+        args.iters,
+        args.warmup,
+        candle_core::utils::get_num_threads(),
+        torch["_torch"].as_str().unwrap_or("?"),
+        weights.display()
+    );
+    Ok(())
+}
