@@ -10,6 +10,7 @@
 //! The policy and the debugger only see [`EncoderOutput`], never the kind.
 
 pub mod checkpoint;
+pub mod linear;
 pub mod slot_attention;
 pub mod vit;
 

@@ -6,7 +6,8 @@
 //! residual MLP. `../shared/docs/spot.md` §5 is the specification followed line by line.
 
 use candle_core::{bail, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, linear_no_bias, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use super::linear::{linear, linear_no_bias, Linear};
+use candle_nn::{layer_norm, LayerNorm, LayerNormConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

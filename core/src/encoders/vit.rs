@@ -5,7 +5,8 @@
 //! approximation and would break parity.
 
 use candle_core::{bail, IndexOp, Module, Result, Tensor};
-use candle_nn::{layer_norm, linear, Conv2d, Conv2dConfig, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use super::linear::{linear, Linear};
+use candle_nn::{layer_norm, Conv2d, Conv2dConfig, LayerNorm, LayerNormConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
