@@ -48,50 +48,76 @@ impl Module for Linear {
 }
 
 /// `x [m, k] · wᵀ` for `w [n, k]`.
-#[cfg(feature = "openblas")]
 fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    Ok(batched_matmul(&x.unsqueeze(0)?, &w.unsqueeze(0)?, true)?.squeeze(0)?)
+}
+
+/// `a [B, m, k] · b [B, k, n]`, or `· b[i]ᵀ` for `b [B, n, k]` when `transpose_b`:
+/// the attention products, one `sgemm` per batch entry through OpenBLAS on the CPU.
+#[cfg(feature = "openblas")]
+pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
     use candle_core::{DType, Storage};
-    if !x.device().is_cpu() || x.dtype() != DType::F32 || w.dtype() != DType::F32 {
-        return x.matmul(&w.t()?);
+    if !a.device().is_cpu() || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
+        return fallback(a, b, transpose_b);
     }
-    let x = x.contiguous()?;
-    let w = w.contiguous()?;
-    let (m, k) = x.dims2()?;
-    let n = w.dim(0)?;
-    let mut out = vec![0f32; m * n];
+    let a = a.contiguous()?;
+    let b = b.contiguous()?;
+    let (batch, m, k) = a.dims3()?;
+    let (bb, b1, b2) = b.dims3()?;
+    let n = if transpose_b { b1 } else { b2 };
+    let kb = if transpose_b { b2 } else { b1 };
+    if bb != batch || kb != k {
+        candle_core::bail!("batched_matmul: {:?} · {:?} (transpose_b = {transpose_b})", a.dims(), b.dims());
+    }
+    let mut out = vec![0f32; batch * m * n];
     {
-        let (xs, xl) = x.storage_and_layout();
-        let (ws, wl) = w.storage_and_layout();
-        let (Storage::Cpu(xs), Storage::Cpu(ws)) = (&*xs, &*ws) else { unreachable!("checked: CPU tensors") };
-        let xv = &xs.as_slice::<f32>()?[xl.start_offset()..];
-        let wv = &ws.as_slice::<f32>()?[wl.start_offset()..];
-        // SAFETY: row-major x [m,k] and w [n,k], both contiguous and at least that long;
-        // out holds m·n floats; OpenBLAS reads x and w and writes only out.
-        unsafe {
-            cblas_sys::cblas_sgemm(
-                cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
-                cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans,
-                cblas_sys::CBLAS_TRANSPOSE::CblasTrans,
-                m as i32,
-                n as i32,
-                k as i32,
-                1.0,
-                xv.as_ptr(),
-                k as i32,
-                wv.as_ptr(),
-                k as i32,
-                0.0,
-                out.as_mut_ptr(),
-                n as i32,
-            );
+        let (as_, al) = a.storage_and_layout();
+        let (bs, bl) = b.storage_and_layout();
+        let (Storage::Cpu(as_), Storage::Cpu(bs)) = (&*as_, &*bs) else { unreachable!("checked: CPU tensors") };
+        let av = &as_.as_slice::<f32>()?[al.start_offset()..];
+        let bv = &bs.as_slice::<f32>()?[bl.start_offset()..];
+        let (tb, ldb) = if transpose_b {
+            (cblas_sys::CBLAS_TRANSPOSE::CblasTrans, k)
+        } else {
+            (cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans, n)
+        };
+        for i in 0..batch {
+            // SAFETY: contiguous row-major operands of the checked shapes; each call reads
+            // its own a/b slices and writes its own m·n block of out.
+            unsafe {
+                cblas_sys::cblas_sgemm(
+                    cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
+                    cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans,
+                    tb,
+                    m as i32,
+                    n as i32,
+                    k as i32,
+                    1.0,
+                    av[i * m * k..].as_ptr(),
+                    k as i32,
+                    bv[i * k * n..].as_ptr(),
+                    ldb as i32,
+                    0.0,
+                    out[i * m * n..].as_mut_ptr(),
+                    n as i32,
+                );
+            }
         }
     }
-    Tensor::from_vec(out, (m, n), x.device())
+    Tensor::from_vec(out, (batch, m, n), a.device())
 }
 
 #[cfg(not(feature = "openblas"))]
-fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    x.matmul(&w.t()?)
+pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
+    fallback(a, b, transpose_b)
+}
+
+fn fallback(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
+    if transpose_b {
+        a.matmul(&b.t()?)
+    } else {
+        a.matmul(b)
+    }
 }
 
 #[cfg(test)]
@@ -110,5 +136,20 @@ mod tests {
         assert_eq!(ours.dims(), &[2, 5, 3]);
         let d = (ours - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
         assert!(d < 1e-5, "{d}");
+    }
+
+    #[test]
+    fn batched_matmul_matches_candle_both_ways() {
+        let d = Device::Cpu;
+        let a = Tensor::randn(0f32, 1.0, (3, 4, 6), &d).unwrap();
+        let b = Tensor::randn(0f32, 1.0, (3, 6, 5), &d).unwrap();
+        let bt = b.transpose(1, 2).unwrap().contiguous().unwrap();
+        for (ours, want) in [
+            (batched_matmul(&a, &b, false).unwrap(), a.matmul(&b).unwrap()),
+            (batched_matmul(&a, &bt, true).unwrap(), a.matmul(&b).unwrap()),
+        ] {
+            let d = (ours - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-5, "{d}");
+        }
     }
 }

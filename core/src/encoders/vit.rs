@@ -5,7 +5,7 @@
 //! approximation and would break parity.
 
 use candle_core::{bail, IndexOp, Module, Result, Tensor};
-use super::linear::{linear, Linear};
+use super::linear::{batched_matmul, linear, Linear};
 use candle_nn::{layer_norm, Conv2d, Conv2dConfig, LayerNorm, LayerNormConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -86,11 +86,14 @@ impl Attention {
         let hd = c / self.num_heads;
         // [B, N, 3, heads, hd] → [3, B, heads, N, hd]; feature index s*C + h*hd + d as in PyTorch.
         let qkv = self.qkv.forward(x)?.reshape((b, n, 3, self.num_heads, hd))?.permute((2, 0, 3, 1, 4))?;
-        let q = (qkv.i(0)?.contiguous()? * self.scale)?;
-        let k = qkv.i(1)?.contiguous()?;
-        let v = qkv.i(2)?.contiguous()?;
-        let attn = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
-        let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
+        let bh = b * self.num_heads;
+        let q = (qkv.i(0)?.reshape((bh, n, hd))? * self.scale)?;
+        let k = qkv.i(1)?.reshape((bh, n, hd))?;
+        let v = qkv.i(2)?.reshape((bh, n, hd))?;
+        let attn = candle_nn::ops::softmax_last_dim(&batched_matmul(&q, &k, true)?)?;
+        let out = batched_matmul(&attn, &v, false)?.reshape((b, self.num_heads, n, hd))?;
+        let out = out.transpose(1, 2)?.reshape((b, n, c))?;
+        let attn = attn.reshape((b, self.num_heads, n, n))?;
         Ok((self.proj.forward(&out)?, keep_attention.then_some(attn)))
     }
 }
