@@ -250,3 +250,84 @@ fn bridge_observation_matches_the_simulator_conventions() {
     bad[2] = f32::NAN;
     assert!(sim.step(&bad).unwrap_err().to_string().contains("finite"));
 }
+
+/// Steps `actions` from `seed` through the bridge, letting `edit` change each action given
+/// the observation before it, and returns the trace.
+fn rollout(
+    sim: &mut Sim,
+    seed: u64,
+    actions: &[[f32; 8]],
+    mut edit: impl FnMut(usize, &slotscope_core::Observation, &mut [f32; 8]),
+) -> slotscope_core::taxonomy::EpisodeTrace {
+    let mut trace = slotscope_core::taxonomy::EpisodeTrace::new(seed);
+    let mut obs = sim.reset(seed).unwrap();
+    for (t, a) in actions.iter().enumerate() {
+        let mut a = *a;
+        edit(t, &obs, &mut a);
+        obs = sim.step(&a).unwrap();
+        trace.push(&a, &obs);
+    }
+    trace
+}
+
+#[test]
+fn taxonomy_on_real_episodes_through_the_bridge() {
+    use slotscope_core::taxonomy::{classify, Label, Thresholds};
+    let th = slotscope::taxonomy::load_thresholds(&slotscope::taxonomy::default_config()).unwrap();
+    assert_eq!(th, Thresholds::default(), "the committed config and the defaults agree");
+    let seed = 10004;
+    let actions = plan_expert(EnvId::PickCube, seed).unwrap().expect("a plan");
+    let mut config = SimConfig::new(EnvId::PickCube);
+    config.resolution = 128;
+    let mut sim = Sim::new(config).unwrap();
+
+    let expert = classify(&rollout(&mut sim, seed, &actions, |_, _, _| {}), &th).unwrap();
+    assert_eq!(expert.label, Label::Success, "{expert:?}");
+
+    let never_closed = rollout(&mut sim, seed, &actions, |_, _, a| a[7] = 1.0);
+    let c = classify(&never_closed, &th).unwrap();
+    assert_eq!(c.label, Label::NoGrasp, "{c:?}");
+
+    // Open the gripper 3 steps after the first grasp and keep it open.
+    let mut grasped_at = None;
+    let dropped = rollout(&mut sim, seed, &actions, |t, obs, a| {
+        if obs.is_grasped && grasped_at.is_none() {
+            grasped_at = Some(t);
+        }
+        if grasped_at.is_some_and(|g| t >= g + 3) {
+            a[7] = 1.0;
+        }
+    });
+    let c = classify(&dropped, &th).unwrap();
+    assert_eq!(c.label, Label::Drop, "{c:?}");
+    assert!(c.deciding_step.unwrap() > grasped_at.unwrap(), "{c:?}");
+}
+
+#[test]
+fn record_writes_traces_that_taxonomy_classifies() {
+    let dir = scratch("traces");
+    let (out, traces) = (dir.join("t.rrd"), dir.join("t.jsonl"));
+    let o = run(&[
+        "record", "--episodes", "1", "--seed", "10005", "--resolution", "128", "--max-steps", "20",
+        "--out", out.to_str().unwrap(), "--traces", traces.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    // Cut at 20 steps the expert has not placed the cube: a failure with a label.
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("failure after 20 steps") && stderr.contains("--max-steps 20"), "{stderr}");
+    let o = run(&["taxonomy", traces.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    for want in ["10005", "Success", "Idle", "No-Grasp", "Drop", "Near-Miss", "Unknown", "share of failures"] {
+        assert!(table.contains(want), "{want:?} missing:\n{table}");
+    }
+    // The label is in the recording too.
+    let recs = recordings(&out);
+    let tax = rows::<rerun::components::Text>(&recs[0], "episode/taxonomy", rerun::TextLog::descriptor_text().component);
+    assert_eq!(tax.len(), 1, "{tax:?}");
+    let bad = dir.join("bad.jsonl");
+    std::fs::write(&bad, "{\"seed\": 1}\n").unwrap();
+    let o = run(&["taxonomy", bad.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bad.jsonl:1"), "{}", text(&o));
+}

@@ -10,3 +10,4 @@ pub mod record;
 pub mod recording;
 pub mod sim;
 pub mod summary;
+pub mod taxonomy;

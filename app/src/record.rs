@@ -6,15 +6,26 @@ use crate::sim::{self, Sim, SimConfig};
 use crate::summary::{episodes_table, EpisodeRow};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use slotscope_core::taxonomy::{classify, EpisodeTrace, Label, Thresholds};
 use slotscope_core::{Action, EpisodeInfo};
+use std::io::Write;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
 pub fn run(args: &RecordArgs) -> Result<ExitCode> {
-    // Fail on the output path before paying for the simulator.
+    // Fail on the output paths and the config before paying for the simulator.
     let file = RrdFile::create(&args.out)?;
+    let thresholds = crate::taxonomy::load_thresholds(
+        args.taxonomy_config.as_deref().unwrap_or(&crate::taxonomy::default_config()),
+    )?;
+    let mut traces = match &args.traces {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("cannot write --traces {}", p.display()))?,
+        )),
+        None => None,
+    };
     let interrupted = Arc::new(AtomicBool::new(false));
     {
         let flag = interrupted.clone();
@@ -38,7 +49,12 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     for i in 0..args.episodes {
         let seed = args.seed + i as u64;
         bar.set_message(format!("seed {seed}: planning"));
-        let row = record_episode(&mut sim, &file, args, seed, i as u64, &run_id, &bar, &interrupted)?;
+        let (row, trace) = record_episode(&mut sim, &file, args, seed, i as u64, &run_id, &bar, &interrupted, &thresholds)?;
+        if let Some(w) = traces.as_mut() {
+            serde_json::to_writer(&mut *w, &trace)?;
+            w.write_all(b"\n")?;
+            w.flush()?;
+        }
         bar.inc(1);
         // Printed even when stderr is not a terminal (where the bar itself is hidden).
         bar.suspend(|| eprintln!("seed {seed}: {}", row.note));
@@ -71,7 +87,9 @@ fn record_episode(
     run_id: &str,
     bar: &ProgressBar,
     interrupted: &AtomicBool,
-) -> Result<EpisodeRow> {
+    thresholds: &Thresholds,
+) -> Result<(EpisodeRow, EpisodeTrace)> {
+    let mut trace = EpisodeTrace::new(seed);
     let actions: Option<Vec<Action>> = match args.policy {
         PolicySource::Expert => sim::plan_expert(args.sim.env, seed)?,
     };
@@ -86,8 +104,8 @@ fn record_episode(
     let Some(actions) = actions else {
         log.log_step(0, &obs, None)?;
         let outcome = Outcome::Failure { steps: 0, reason: "the motion planner found no solution".into() };
-        log.end(0, &outcome)?;
-        return Ok(EpisodeRow { seed, steps: 0, success: false, note: outcome.text() });
+        log.end(0, &outcome, None)?;
+        return Ok((EpisodeRow { seed, steps: 0, success: false, note: outcome.text() }, trace));
     };
     let limit = (actions.len() as u32).min(args.max_steps);
     let mut step = 0u32;
@@ -95,24 +113,27 @@ fn record_episode(
         if interrupted.load(Ordering::SeqCst) {
             let outcome = Outcome::Interrupted { steps: step };
             log.log_step(step, &obs, None)?;
-            log.end(step, &outcome)?;
-            return Ok(EpisodeRow { seed, steps: step, success: false, note: outcome.text() });
+            log.end(step, &outcome, None)?;
+            return Ok((EpisodeRow { seed, steps: step, success: false, note: outcome.text() }, trace));
         }
         let action = &actions[step as usize];
         log.log_step(step, &obs, Some(action))?;
         obs = sim.step(action)?;
+        trace.push(action, &obs);
         step += 1;
         bar.set_message(format!("seed {seed}: step {step}/{limit}"));
     }
     log.log_step(step, &obs, None)?;
-    let outcome = if obs.success {
-        Outcome::Success { steps: step }
-    } else if step < actions.len() as u32 {
-        Outcome::Failure { steps: step, reason: format!("stopped at --max-steps {}", args.max_steps) }
-    } else {
-        Outcome::Failure { steps: step, reason: "not successful at the last step".into() }
+    let verdict = if step > 0 { Some(classify(&trace, thresholds)?) } else { None };
+    let outcome = match &verdict {
+        Some(c) if c.label == Label::Success => Outcome::Success { steps: step },
+        Some(c) => {
+            let cut = if step < actions.len() as u32 { format!(", stopped at --max-steps {}", args.max_steps) } else { String::new() };
+            Outcome::Failure { steps: step, reason: format!("{}{cut}", crate::taxonomy::describe(c)) }
+        }
+        None => Outcome::Failure { steps: 0, reason: "no steps".into() },
     };
-    log.end(step, &outcome)?;
+    log.end(step, &outcome, verdict.as_ref().filter(|c| c.label != Label::Success))?;
     file.flush()?;
-    Ok(EpisodeRow { seed, steps: step, success: obs.success, note: outcome.text() })
+    Ok((EpisodeRow { seed, steps: step, success: obs.success, note: outcome.text() }, trace))
 }

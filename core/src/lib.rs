@@ -8,6 +8,7 @@ pub mod encoders;
 pub mod geometry;
 pub mod observation;
 pub mod segmentation;
+pub mod taxonomy;
 
 pub use geometry::{Camera, Projection, Rigid};
 pub use observation::{Action, CameraFrame, EpisodeInfo, Observation, Pose};

@@ -8,6 +8,7 @@ use rerun::{
     Quaternion, RecordingStream, RecordingStreamBuilder, Rgba32, Scalars, SegmentationImage, SeriesLines,
     TextLog, TextLogLevel, Transform3D, ViewCoordinates,
 };
+use slotscope_core::taxonomy::Classification;
 use slotscope_core::{Action, CameraFrame, EpisodeInfo, ObjectClass, Observation};
 
 /// JPEG quality for camera frames: small files, artefacts well below a patch (16 px).
@@ -152,8 +153,16 @@ impl EpisodeLog {
         Ok(())
     }
 
-    /// Logs the outcome and closes the recording (its data is then in the file's queue).
-    pub fn end(self, step: u32, outcome: &Outcome) -> Result<()> {
+    /// Logs the outcome (and, for a failure, its taxonomy label at the deciding step) and
+    /// closes the recording (its data is then in the file's queue).
+    pub fn end(self, step: u32, outcome: &Outcome, taxonomy: Option<&Classification>) -> Result<()> {
+        if let Some(c) = taxonomy {
+            self.rec.set_time_sequence("step", c.deciding_step.unwrap_or(0) as i64);
+            self.rec.log(
+                "episode/taxonomy",
+                &TextLog::new(format!("{}: {}", c.label, crate::taxonomy::describe(c))).with_level(TextLogLevel::WARN),
+            )?;
+        }
         self.rec.set_time_sequence("step", step as i64);
         let level = match outcome {
             Outcome::Success { .. } => TextLogLevel::INFO,
