@@ -21,14 +21,7 @@ const TIE: f32 = 1e-6;
 /// The fixtures, generated once per test run.
 fn fixtures() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = scratch("encoders");
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference/encoders.py");
-        let py = rerun_cli().parent().unwrap().join("python");
-        let o = std::process::Command::new(py).arg(script).arg("--out").arg(&dir).output().unwrap();
-        assert!(o.status.success(), "reference generation failed: {}", text(&o));
-        dir
-    })
+    DIR.get_or_init(|| generate_reference("encoders.py", "encoders"))
 }
 
 fn load(path: &Path) -> HashMap<String, Tensor> {

@@ -7,6 +7,7 @@
 pub mod encoders;
 pub mod geometry;
 pub mod observation;
+pub mod policy;
 pub mod segmentation;
 pub mod taxonomy;
 

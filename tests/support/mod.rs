@@ -66,3 +66,13 @@ pub fn rerun_cli() -> PathBuf {
     });
     venv.join("bin/rerun")
 }
+
+/// Runs `tests/reference/{script}` (the venv's Python) into a fresh scratch folder.
+pub fn generate_reference(script: &str, name: &str) -> PathBuf {
+    let dir = scratch(name);
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference").join(script);
+    let py = rerun_cli().parent().unwrap().join("python");
+    let o = Command::new(py).arg(path).arg("--out").arg(&dir).output().unwrap();
+    assert!(o.status.success(), "{script} failed: {}", text(&o));
+    dir
+}

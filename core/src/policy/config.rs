@@ -1,0 +1,94 @@
+//! Policy configuration, apart from the modelling code (saved as JSON beside the weights).
+
+use serde::{Deserialize, Serialize};
+
+/// How the goal enters the policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum GoalMode {
+    /// No goal token: 16 tokens per frame for SPOT.
+    #[serde(rename = "none")]
+    None,
+    /// The 3D goal projected on both cameras with hand-calibration-like perturbed cameras.
+    #[serde(rename = "2d-approx")]
+    TwoDApprox,
+    /// The 3D goal projected on both cameras with the simulator's cameras: [u_b, v_b, u_s, v_s] ∈ [0,1].
+    #[serde(rename = "2d-exact")]
+    TwoDExact,
+    /// World coordinates of the goal. Privileged: not deployable.
+    #[serde(rename = "3d-oracle")]
+    ThreeDOracle,
+}
+
+impl GoalMode {
+    /// Width of the goal input (0 without a goal token).
+    pub fn input_dim(self) -> usize {
+        match self {
+            GoalMode::None => 0,
+            GoalMode::TwoDApprox | GoalMode::TwoDExact => 4,
+            GoalMode::ThreeDOracle => 3,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    /// Visual tokens per frame (both cameras): 14 for SPOT, 2 / 32 / 392 for the DINO baselines.
+    pub visual_tokens: usize,
+    /// Width of each visual token (256 for SPOT slots, 768 for DINO).
+    pub visual_dim: usize,
+    /// Arm joints in the proprioception token.
+    pub proprio_dim: usize,
+    pub goal: GoalMode,
+    /// Frames in the window (T).
+    pub frames: usize,
+    /// Steps per predicted action chunk (H).
+    pub chunk: usize,
+    pub action_dim: usize,
+    /// Width every token is projected to before the GPT (its `wte` input).
+    pub token_dim: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    pub hidden: usize,
+    /// LeRobot's `gpt_output_dim` (`lm_head`, no bias).
+    pub gpt_output_dim: usize,
+    /// Hidden width of the proprio, goal and action-head MLPs.
+    pub mlp_hidden: usize,
+    pub dropout: f64,
+}
+
+impl PolicyConfig {
+    /// The paper's policy for SPOT: 8 layers, 8 heads, 256 wide, 5 frames × 17 tokens, 10-step chunks.
+    pub fn paper(goal: GoalMode) -> PolicyConfig {
+        PolicyConfig {
+            visual_tokens: 14,
+            visual_dim: 256,
+            proprio_dim: 7,
+            goal,
+            frames: 5,
+            chunk: 10,
+            action_dim: 8,
+            token_dim: 256,
+            n_layer: 8,
+            n_head: 8,
+            hidden: 256,
+            gpt_output_dim: 256,
+            mlp_hidden: 256,
+            dropout: 0.1,
+        }
+    }
+
+    /// Small enough to train on two cores.
+    pub fn tiny(goal: GoalMode) -> PolicyConfig {
+        PolicyConfig { token_dim: 64, n_layer: 2, n_head: 4, hidden: 64, gpt_output_dim: 64, mlp_hidden: 64, ..Self::paper(goal) }
+    }
+
+    /// Tokens per frame: the visual tokens, proprio, the goal token if any, the action token.
+    pub fn tokens_per_frame(&self) -> usize {
+        self.visual_tokens + 1 + usize::from(self.goal != GoalMode::None) + 1
+    }
+
+    /// Sequence length (and the GPT's block size).
+    pub fn block_size(&self) -> usize {
+        self.frames * self.tokens_per_frame()
+    }
+}

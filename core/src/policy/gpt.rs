@@ -1,0 +1,140 @@
+//! LeRobot's VQ-BeT GPT (nanoGPT with renamed fields), state-dict names unchanged so its
+//! weights load directly: `transformer.wte` (a Linear), `transformer.wpe`,
+//! `transformer.h.{i}.{ln_1, attn.c_attn, attn.c_proj, ln_2, mlp.0, mlp.2}`,
+//! `transformer.ln_f`, `lm_head` (no bias). The `attn.bias` mask buffer is not a parameter.
+//!
+//! Only differentiable candle ops (no fused LayerNorm or softmax, which cut gradients), so
+//! the same module trains.
+
+use super::config::PolicyConfig;
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{embedding, linear, linear_no_bias, Embedding, Linear, VarBuilder};
+
+/// LayerNorm from tensor ops (PyTorch default eps 1e-5).
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    pub fn new(size: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { weight: vb.get(size, "weight")?, bias: vb.get(size, "bias")? })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+    }
+}
+
+struct CausalSelfAttention {
+    c_attn: Linear,
+    c_proj: Linear,
+    n_head: usize,
+}
+
+impl CausalSelfAttention {
+    fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            c_attn: linear(cfg.hidden, 3 * cfg.hidden, vb.pp("c_attn"))?,
+            c_proj: linear(cfg.hidden, cfg.hidden, vb.pp("c_proj"))?,
+            n_head: cfg.n_head,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
+        let (b, t, c) = x.dims3()?;
+        let hs = c / self.n_head;
+        let qkv = self.c_attn.forward(x)?;
+        let heads = |i: usize| qkv.narrow(2, i * c, c)?.reshape((b, t, self.n_head, hs))?.transpose(1, 2)?.contiguous();
+        let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
+        let att = (q.matmul(&k.t()?)? / (hs as f64).sqrt())?.broadcast_add(mask)?;
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let att = if train { candle_nn::ops::dropout(&att, dropout)? } else { att };
+        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, c))?;
+        let y = self.c_proj.forward(&y)?;
+        if train {
+            candle_nn::ops::dropout(&y, dropout)
+        } else {
+            Ok(y)
+        }
+    }
+}
+
+struct Block {
+    ln_1: LayerNorm,
+    attn: CausalSelfAttention,
+    ln_2: LayerNorm,
+    fc: Linear,
+    proj: Linear,
+}
+
+impl Block {
+    fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            ln_1: LayerNorm::new(cfg.hidden, vb.pp("ln_1"))?,
+            attn: CausalSelfAttention::new(cfg, vb.pp("attn"))?,
+            ln_2: LayerNorm::new(cfg.hidden, vb.pp("ln_2"))?,
+            fc: linear(cfg.hidden, 4 * cfg.hidden, vb.pp("mlp.0"))?,
+            proj: linear(4 * cfg.hidden, cfg.hidden, vb.pp("mlp.2"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, mask, train, dropout)?)?;
+        let h = self.proj.forward(&self.fc.forward(&self.ln_2.forward(&x)?)?.gelu_erf()?)?;
+        let h = if train { candle_nn::ops::dropout(&h, dropout)? } else { h };
+        x + h
+    }
+}
+
+pub struct Gpt {
+    wte: Linear,
+    wpe: Embedding,
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+    lm_head: Linear,
+    block_size: usize,
+    dropout: f32,
+}
+
+impl Gpt {
+    pub fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        let t = vb.pp("transformer");
+        let blocks = (0..cfg.n_layer).map(|i| Block::new(cfg, t.pp(format!("h.{i}")))).collect::<Result<_>>()?;
+        Ok(Self {
+            wte: linear(cfg.token_dim, cfg.hidden, t.pp("wte"))?,
+            wpe: embedding(cfg.block_size(), cfg.hidden, t.pp("wpe"))?,
+            blocks,
+            ln_f: LayerNorm::new(cfg.hidden, t.pp("ln_f"))?,
+            lm_head: linear_no_bias(cfg.hidden, cfg.gpt_output_dim, vb.pp("lm_head"))?,
+            block_size: cfg.block_size(),
+            dropout: cfg.dropout as f32,
+        })
+    }
+
+    /// `x [B, T, token_dim]` → `[B, T, gpt_output_dim]` for every position.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (_b, t, _) = x.dims3()?;
+        if t > self.block_size {
+            candle_core::bail!("GPT block size is {}, got {t} tokens", self.block_size);
+        }
+        let pos = Tensor::arange(0u32, t as u32, x.device())?;
+        let mut h = self.wte.forward(x)?.broadcast_add(&self.wpe.forward(&pos)?)?;
+        if train {
+            h = candle_nn::ops::dropout(&h, self.dropout)?;
+        }
+        let mask = causal_mask(t, x.device(), x.dtype())?;
+        for block in &self.blocks {
+            h = block.forward(&h, &mask, train, self.dropout)?;
+        }
+        self.lm_head.forward(&self.ln_f.forward(&h)?)
+    }
+}
+
+/// Additive token-level lower-triangular mask `[t, t]`: 0 where visible, −∞ above the diagonal.
+pub fn causal_mask(t: usize, device: &candle_core::Device, dtype: candle_core::DType) -> Result<Tensor> {
+    let v: Vec<f32> = (0..t).flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY })).collect();
+    Tensor::from_vec(v, (t, t), device)?.to_dtype(dtype)
+}

@@ -1,0 +1,8 @@
+//! The causal GPT policy of the paper, configuration apart from modelling.
+
+pub mod config;
+pub mod gpt;
+pub mod model;
+
+pub use config::{GoalMode, PolicyConfig};
+pub use model::{Policy, PolicyInputs};
