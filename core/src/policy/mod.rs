@@ -1,8 +1,10 @@
 //! The causal GPT policy of the paper, configuration apart from modelling.
 
 pub mod config;
+pub mod goal;
 pub mod gpt;
 pub mod model;
+pub mod normalize;
 
 pub use config::{GoalMode, PolicyConfig};
 pub use model::{Policy, PolicyInputs};
