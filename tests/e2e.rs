@@ -331,3 +331,45 @@ fn record_writes_traces_that_taxonomy_classifies() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.jsonl:1"), "{}", text(&o));
 }
+
+#[test]
+fn demos_are_maniskill_trajectories_and_resume() {
+    let dir = scratch("demos");
+    let out = dir.join("PickCube-v1");
+    let o = run(&["demos", "--count", "2", "--seeds", "0..9999", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = run(&["demos", "--count", "3", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("3/3"), "{}", text(&o));
+    // Every kept seed exactly once across the part files, in ManiSkill's JSON layout.
+    let mut seeds = Vec::new();
+    let mut parts = Vec::new();
+    for e in std::fs::read_dir(&out).unwrap().flatten() {
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "json") && p.file_name().unwrap().to_string_lossy().starts_with("part-") {
+            let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            assert_eq!(j["env_info"]["env_id"], "PickCube-v1");
+            assert_eq!(j["env_info"]["env_kwargs"]["control_mode"], "pd_joint_pos");
+            for ep in j["episodes"].as_array().unwrap() {
+                assert_eq!(ep["success"], true);
+                seeds.push(ep["episode_seed"].as_u64().unwrap());
+            }
+            parts.push(p.with_extension("h5"));
+        }
+    }
+    seeds.sort();
+    assert_eq!(seeds, vec![0, 1, 2]);
+    // ManiSkill's own tool replays them.
+    let py = rerun_cli().parent().unwrap().join("python");
+    let o = std::process::Command::new(py)
+        .args(["-m", "mani_skill.trajectory.replay_trajectory", "-b", "physx_cpu", "--traj-path"])
+        .arg(&parts[0])
+        .output()
+        .unwrap();
+    let all = text(&o);
+    assert!(o.status.success() && all.contains("100.00% demos saved"), "{all}");
+    // Held-out seeds are refused.
+    let o = run(&["demos", "--count", "1", "--seeds", "9990..10010", "--out", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("held-out evaluation seeds"), "{}", text(&o));
+}

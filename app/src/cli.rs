@@ -16,6 +16,8 @@ pub struct Cli {
 pub enum Command {
     /// Step episodes in the simulator and log them to a Rerun .rrd file.
     Record(RecordArgs),
+    /// Record motion-planner demonstrations (successful ones) in ManiSkill's trajectory format.
+    Demos(DemosArgs),
     /// Classify recorded episode traces (JSON lines) with the failure taxonomy.
     Taxonomy(TaxonomyArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
@@ -140,6 +142,24 @@ pub struct BenchSimArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct DemosArgs {
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    /// Successful demonstrations to keep.
+    #[arg(long, default_value_t = 1000)]
+    pub count: u32,
+    /// Seeds to draw from, FIRST..LAST inclusive (training seeds: 0..9999).
+    #[arg(long, default_value = "0..9999")]
+    pub seeds: String,
+    /// Output folder; re-running continues where an earlier run stopped.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Allow seeds ≥ 10000 (the held-out evaluation seeds).
+    #[arg(long)]
+    pub allow_eval_seeds: bool,
+}
+
+#[derive(Args, Debug)]
 pub struct TaxonomyArgs {
     /// Episode traces, one JSON object per line (`record --traces` writes them).
     pub traces: PathBuf,
@@ -172,6 +192,7 @@ pub fn main() -> ExitCode {
         Command::Record(args) => crate::record::run(&args),
         Command::Encode(args) => crate::encode::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Taxonomy(args) => crate::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Demos(args) => crate::demos::run(&args),
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Encoder(args) } => {
             crate::bench_encoder::run(&args).map(|()| ExitCode::SUCCESS)

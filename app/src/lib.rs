@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod bench_encoder;
 pub mod cli;
+pub mod demos;
 pub mod encode;
 pub mod python;
 pub mod record;
