@@ -373,3 +373,34 @@ fn demos_are_maniskill_trajectories_and_resume() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("held-out evaluation seeds"), "{}", text(&o));
 }
+
+#[test]
+fn record_with_spot_logs_slot_masks_and_patch_counts() {
+    let fixtures = generate_reference("encoders.py", "e2e-encoder-weights");
+    let dir = scratch("slots");
+    let out = dir.join("slots.rrd");
+    let weights = fixtures.join("checkpoint.pt.tar");
+    let o = run(&[
+        "record", "--episodes", "1", "--max-steps", "2", "--encoder", "spot", "--weights", weights.to_str().unwrap(),
+        "--out", out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let recs = recordings(&out);
+    let store = &recs[0];
+    for cam in ["base", "side"] {
+        let masks = rows::<ImageBuffer>(store, &format!("world/cameras/{cam}/slots"), rerun::SegmentationImage::descriptor_buffer().component);
+        let fmts = rows::<ImageFormat>(store, &format!("world/cameras/{cam}/slots"), rerun::SegmentationImage::descriptor_format().component);
+        assert_eq!(masks.len(), 3, "{cam}: one mask per frame (steps 0..=2)");
+        // Upsampled to exactly the image grid, one slot class (1..=7) per pixel.
+        assert_eq!((fmts[0].1[0].width, fmts[0].1[0].height), (224, 224));
+        let px = &masks[0].1[0].0.0;
+        assert_eq!(px.len(), 224 * 224);
+        assert!(px.iter().all(|&v| (1..=7).contains(&v)));
+        let counts = rows::<rerun::components::TensorData>(store, &format!("slots/{cam}/patch_counts"), rerun::BarChart::descriptor_values().component);
+        assert_eq!(counts.len(), 3);
+        for (_, c) in &counts {
+            let rerun::datatypes::TensorBuffer::U32(v) = &c[0].0.buffer else { panic!("u32 counts") };
+            assert_eq!(v.iter().sum::<u32>(), 196, "{cam}: patch counts must sum to 196");
+        }
+    }
+}

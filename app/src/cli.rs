@@ -73,6 +73,12 @@ pub struct RecordArgs {
     pub max_steps: u32,
     #[arg(long, default_value = "recordings/demo.rrd")]
     pub out: PathBuf,
+    /// Also run this encoder on every frame and log its slots (SPOT) or CLS attention (DINO).
+    #[arg(long, value_enum, requires = "weights")]
+    pub encoder: Option<EncoderArg>,
+    /// The encoder's checkpoint (see `slotscope encode --help`).
+    #[arg(long, requires = "encoder")]
+    pub weights: Option<PathBuf>,
     /// Also write each episode's trace (JSON lines, the `taxonomy` command's input).
     #[arg(long)]
     pub traces: Option<PathBuf>,

@@ -38,6 +38,52 @@ pub fn load_image(path: &Path) -> Result<Vec<u8>> {
     Ok(image::imageops::crop_imm(&resized, x0, y0, s, s).to_image().into_raw())
 }
 
+/// Encodes every camera of one observation as one batch and turns the outputs into what the
+/// recording shows. Renders that are not 224² are resized (triangle filter) for the encoder.
+pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) -> Result<Vec<crate::recording::CameraEncoding>> {
+    let s = IMAGE_SIZE as u32;
+    let images: Vec<Vec<u8>> = obs
+        .cameras
+        .iter()
+        .map(|c| {
+            if (c.width(), c.height()) == (s, s) {
+                c.rgb.clone()
+            } else {
+                let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone()).expect("rgb matches its size");
+                image::imageops::resize(&img, s, s, FilterType::Triangle).into_raw()
+            }
+        })
+        .collect();
+    let refs: Vec<&[u8]> = images.iter().map(|v| v.as_slice()).collect();
+    let out = encoder.encode(&preprocess(&refs, encoder.device())?)?;
+    let grid = IMAGE_SIZE / 16;
+    let winners = match &out.masks {
+        Some(m) => Some(m.argmax(candle_core::D::Minus1)?.to_device(&Device::Cpu)?.to_vec2::<u32>()?),
+        None => None,
+    };
+    let counts = match &out.patch_counts {
+        Some(c) => Some(c.to_device(&Device::Cpu)?.to_vec2::<u32>()?),
+        None => None,
+    };
+    let attention = match &out.attention {
+        Some(a) => Some(a.mean(1)?.to_device(&Device::Cpu)?.to_vec2::<f32>()?),
+        None => None,
+    };
+    Ok((0..obs.cameras.len())
+        .map(|i| crate::recording::CameraEncoding {
+            grid,
+            winners: winners.as_ref().map(|w| w[i].clone()),
+            patch_counts: counts.as_ref().map(|c| c[i].clone()),
+            cls_attention: attention.as_ref().map(|a| a[i].clone()),
+        })
+        .collect())
+}
+
+/// Loads an encoder with a one-line error.
+pub fn load_encoder(kind: slotscope_core::encoders::EncoderKind, weights: &Path, device: &Device) -> Result<Encoder> {
+    Encoder::load(kind, weights, device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))
+}
+
 pub fn run(args: &EncodeArgs) -> Result<()> {
     if args.image.is_empty() {
         bail!("give at least one --image");
@@ -47,7 +93,7 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
     let device = device(args.device)?;
     let images: Vec<Vec<u8>> = args.image.iter().map(|p| load_image(p)).collect::<Result<_>>()?;
     let t0 = Instant::now();
-    let encoder = Encoder::load(args.encoder.into(), &args.weights, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
+    let encoder = load_encoder(args.encoder.into(), &args.weights, &device)?;
     let load_s = t0.elapsed().as_secs_f64();
     let refs: Vec<&[u8]> = images.iter().map(|v| v.as_slice()).collect();
     let x = preprocess(&refs, &device)?;

@@ -20,6 +20,10 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     let thresholds = crate::taxonomy::load_thresholds(
         args.taxonomy_config.as_deref().unwrap_or(&crate::taxonomy::default_config()),
     )?;
+    let encoder = match (&args.encoder, &args.weights) {
+        (Some(kind), Some(w)) => Some(crate::encode::load_encoder((*kind).into(), w, &candle_core::Device::Cpu)?),
+        _ => None,
+    };
     let mut traces = match &args.traces {
         Some(p) => Some(std::io::BufWriter::new(
             std::fs::File::create(p).with_context(|| format!("cannot write --traces {}", p.display()))?,
@@ -49,7 +53,8 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     for i in 0..args.episodes {
         let seed = args.seed + i as u64;
         bar.set_message(format!("seed {seed}: planning"));
-        let (row, trace) = record_episode(&mut sim, &file, args, seed, i as u64, &run_id, &bar, &interrupted, &thresholds)?;
+        let ctx = EpisodeContext { file: &file, args, run_id: &run_id, bar: &bar, interrupted: &interrupted, thresholds: &thresholds, encoder: encoder.as_ref() };
+        let (row, trace) = record_episode(&mut sim, &ctx, seed, i as u64)?;
         if let Some(w) = traces.as_mut() {
             serde_json::to_writer(&mut *w, &trace)?;
             w.write_all(b"\n")?;
@@ -77,18 +82,28 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn record_episode(
-    sim: &mut Sim,
-    file: &RrdFile,
-    args: &RecordArgs,
-    seed: u64,
-    index: u64,
-    run_id: &str,
-    bar: &ProgressBar,
-    interrupted: &AtomicBool,
-    thresholds: &Thresholds,
-) -> Result<(EpisodeRow, EpisodeTrace)> {
+/// What every episode of a run shares.
+struct EpisodeContext<'a> {
+    file: &'a RrdFile,
+    args: &'a RecordArgs,
+    run_id: &'a str,
+    bar: &'a ProgressBar,
+    interrupted: &'a AtomicBool,
+    thresholds: &'a Thresholds,
+    encoder: Option<&'a slotscope_core::encoders::Encoder>,
+}
+
+fn record_episode(sim: &mut Sim, ctx: &EpisodeContext, seed: u64, index: u64) -> Result<(EpisodeRow, EpisodeTrace)> {
+    let EpisodeContext { file, args, run_id, bar, interrupted, thresholds, encoder } = *ctx;
+    let log_frame = |log: &mut EpisodeLog, step: u32, obs: &slotscope_core::Observation, action: Option<&Action>| -> Result<()> {
+        log.log_step(step, obs, action)?;
+        if let Some(enc) = encoder {
+            for (cam, e) in obs.cameras.iter().zip(crate::encode::encode_observation(enc, obs)?) {
+                log.log_encoding(step, cam, &e)?;
+            }
+        }
+        Ok(())
+    };
     let mut trace = EpisodeTrace::new(seed);
     let actions: Option<Vec<Action>> = match args.policy {
         PolicySource::Expert => sim::plan_expert(args.sim.env, seed)?,
@@ -98,11 +113,13 @@ fn record_episode(
         seed,
         policy: "expert".into(),
         segmentation: sim.segmentation().clone(),
+        cameras: sim.camera_names().to_vec(),
+        with_slots: encoder.is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
     };
     let mut log = EpisodeLog::begin(file, &info, index, run_id)?;
     let mut obs = sim.reset(seed)?;
     let Some(actions) = actions else {
-        log.log_step(0, &obs, None)?;
+        log_frame(&mut log, 0, &obs, None)?;
         let outcome = Outcome::Failure { steps: 0, reason: "the motion planner found no solution".into() };
         log.end(0, &outcome, None)?;
         return Ok((EpisodeRow { seed, steps: 0, success: false, note: outcome.text() }, trace));
@@ -112,18 +129,18 @@ fn record_episode(
     while step < limit {
         if interrupted.load(Ordering::SeqCst) {
             let outcome = Outcome::Interrupted { steps: step };
-            log.log_step(step, &obs, None)?;
+            log_frame(&mut log, step, &obs, None)?;
             log.end(step, &outcome, None)?;
             return Ok((EpisodeRow { seed, steps: step, success: false, note: outcome.text() }, trace));
         }
         let action = &actions[step as usize];
-        log.log_step(step, &obs, Some(action))?;
+        log_frame(&mut log, step, &obs, Some(action))?;
         obs = sim.step(action)?;
         trace.push(action, &obs);
         step += 1;
         bar.set_message(format!("seed {seed}: step {step}/{limit}"));
     }
-    log.log_step(step, &obs, None)?;
+    log_frame(&mut log, step, &obs, None)?;
     let verdict = if step > 0 { Some(classify(&trace, thresholds)?) } else { None };
     let outcome = match &verdict {
         Some(c) if c.label == Label::Success => Outcome::Success { steps: step },

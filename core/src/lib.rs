@@ -9,6 +9,7 @@ pub mod geometry;
 pub mod observation;
 pub mod policy;
 pub mod segmentation;
+pub mod slots;
 pub mod taxonomy;
 
 pub use geometry::{Camera, Projection, Rigid};

@@ -88,4 +88,8 @@ pub struct EpisodeInfo {
     pub seed: u64,
     pub policy: String,
     pub segmentation: SegmentationMap,
+    /// Camera names in observation order.
+    pub cameras: Vec<String>,
+    /// Whether an encoder's slots are logged with the episode.
+    pub with_slots: bool,
 }

@@ -2,18 +2,18 @@
 //! robot, action and episode plots below, on the `step` timeline.
 
 use rerun::blueprint::{
-    Blueprint, BlueprintActivation, Horizontal, Spatial2DView, Spatial3DView, TextDocumentView, TextLogView,
+    BarChartView, Blueprint, BlueprintActivation, Horizontal, Spatial2DView, Spatial3DView, TextDocumentView, TextLogView,
     TimePanel, TimeSeriesView, Vertical,
 };
 use rerun::RecordingStream;
 
-pub fn send(rec: &RecordingStream) -> rerun::RecordingStreamResult<()> {
+pub fn send(rec: &RecordingStream, with_slots: bool) -> rerun::RecordingStreamResult<()> {
     let top = Horizontal::new([
         Spatial2DView::new("base camera").with_origin("world/cameras/base").into(),
         Spatial2DView::new("side camera").with_origin("world/cameras/side").into(),
         Spatial3DView::new("world").with_origin("world").into(),
     ]);
-    let plots = Horizontal::new([
+    let mut plots: Vec<rerun::blueprint::ContainerLike> = vec![
         TimeSeriesView::new("joint positions").with_origin("robot/qpos").into(),
         TimeSeriesView::new("action").with_origin("policy/action").into(),
         TimeSeriesView::new("TCP→goal (m), grasp")
@@ -24,7 +24,18 @@ pub fn send(rec: &RecordingStream) -> rerun::RecordingStreamResult<()> {
             TextLogView::new("outcome").with_origin("episode").into(),
         ])
         .into(),
-    ]);
+    ];
+    if with_slots {
+        plots.insert(
+            0,
+            Vertical::new([
+                BarChartView::new("base: patches per slot").with_origin("slots/base/patch_counts").into(),
+                BarChartView::new("side: patches per slot").with_origin("slots/side/patch_counts").into(),
+            ])
+            .into(),
+        );
+    }
+    let plots = Horizontal::new(plots);
     Blueprint::new(Vertical::new([top.into(), plots.into()]).with_row_shares([3.0, 2.0]))
         .with_time_panel(TimePanel::new().with_timeline("step"))
         .send(rec, BlueprintActivation { make_active: true, make_default: true })

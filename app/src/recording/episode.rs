@@ -13,11 +13,25 @@ use slotscope_core::{Action, CameraFrame, EpisodeInfo, ObjectClass, Observation}
 
 /// JPEG quality for camera frames: small files, artefacts well below a patch (16 px).
 const JPEG_QUALITY: u8 = 90;
+/// SPOT's own palette (slot k = colour k).
+const SLOT_COLORS: [[u8; 3]; 7] =
+    [[0xe6, 0x19, 0x4b], [0x3c, 0xb4, 0x4b], [0xff, 0xe1, 0x19], [0x43, 0x63, 0xd8], [0xf5, 0x82, 0x31], [0x91, 0x1e, 0xb4], [0x46, 0xf0, 0xf0]];
 const JOINTS: [&str; 8] = ["j1", "j2", "j3", "j4", "j5", "j6", "j7", "gripper"];
 
 /// Camera entity names: ManiSkill's `base_camera` → `base`, `side_camera` → `side`.
 pub fn camera_entity(name: &str) -> &str {
     name.strip_suffix("_camera").unwrap_or(name)
+}
+
+/// What an encoder said about one camera image.
+pub struct CameraEncoding {
+    pub grid: usize,
+    /// Per-patch winning slot (row-major), SPOT only.
+    pub winners: Option<Vec<u32>>,
+    /// Patches won per slot, SPOT only.
+    pub patch_counts: Option<Vec<u32>>,
+    /// CLS→patch attention averaged over heads, DINO only.
+    pub cls_attention: Option<Vec<f32>>,
 }
 
 /// How an episode ended.
@@ -54,7 +68,7 @@ impl EpisodeLog {
             .set_sinks(vec![file.handle()])?;
         // Reproducible files: no wall-clock timeline.
         rec.set_log_time_enabled(false);
-        super::blueprint::send(&rec)?;
+        super::blueprint::send(&rec, info.with_slots)?;
         rec.log_static("world", &ViewCoordinates::RIGHT_HAND_Z_UP())?;
         let classes: Vec<(u16, String, Rgba32)> = std::iter::once((0u16, "background".to_owned(), class_color(ObjectClass::Background)))
             .chain(info.segmentation.segments.iter().map(|s| {
@@ -68,6 +82,18 @@ impl EpisodeLog {
         let context = AnnotationContext::new(classes.iter().map(|(id, label, c)| (*id, label.as_str(), *c)));
         rec.log_static("world/cameras", &context)?;
         rec.log_static("robot/qpos", &SeriesLines::new().with_names(JOINTS))?;
+        // Slot overlays: slot k is class k + 1 under world/cameras/{cam}/slots.
+        let slot_classes: Vec<(u16, String, Rgba32)> = std::iter::once((0u16, "background".to_owned(), Rgba32::TRANSPARENT))
+            .chain(SLOT_COLORS.iter().enumerate().map(|(k, c)| {
+                (slotscope_core::slots::slot_class_id(k), format!("slot {k}"), Rgba32::from_rgb(c[0], c[1], c[2]))
+            }))
+            .collect();
+        for cam in &info.cameras {
+            rec.log_static(
+                format!("world/cameras/{}/slots", camera_entity(cam)),
+                &AnnotationContext::new(slot_classes.iter().map(|(id, l, c)| (*id, l.as_str(), *c))),
+            )?;
+        }
         rec.log_static("policy/action", &SeriesLines::new().with_names(JOINTS))?;
         rec.log_static(
             "episode/info",
@@ -102,6 +128,35 @@ impl EpisodeLog {
         }
         rec.log("episode/tcp_to_goal", &Scalars::single(obs.tcp_to_goal()))?;
         rec.log("episode/is_grasped", &Scalars::single(if obs.is_grasped { 1.0 } else { 0.0 }))?;
+        Ok(())
+    }
+
+    /// The encoder's view of one camera at `step`: per-patch slot winners over the image,
+    /// the patch counts, or the DINO CLS→patch attention.
+    pub fn log_encoding(&self, step: u32, cam: &CameraFrame, enc: &CameraEncoding) -> Result<()> {
+        let rec = &self.rec;
+        rec.set_time_sequence("step", step as i64);
+        let root = format!("world/cameras/{}", camera_entity(&cam.name));
+        let name = camera_entity(&cam.name);
+        if let Some(winners) = &enc.winners {
+            let (w, h) = (cam.width(), cam.height());
+            let mask = slotscope_core::slots::upsample_patch_winners(winners, enc.grid, w, h);
+            rec.log(
+                format!("{root}/slots"),
+                &SegmentationImage::new(mask, ImageFormat::segmentation([w, h], ChannelDatatype::U8)).with_opacity(0.45),
+            )?;
+        }
+        if let Some(counts) = &enc.patch_counts {
+            rec.log(format!("slots/{name}/patch_counts"), &rerun::BarChart::new(counts.as_slice()))?;
+        }
+        if let Some(att) = &enc.cls_attention {
+            // Mean over heads on the patch grid, as a heat map.
+            let t = rerun::Tensor::new(rerun::datatypes::TensorData::new(
+                vec![enc.grid as u64, enc.grid as u64],
+                rerun::datatypes::TensorBuffer::F32(att.clone().into()),
+            ));
+            rec.log(format!("{root}/cls_attention"), &t)?;
+        }
         Ok(())
     }
 

@@ -9,7 +9,7 @@ mod blueprint;
 mod episode;
 mod sink;
 
-pub use episode::{EpisodeLog, Outcome};
+pub use episode::{CameraEncoding, EpisodeLog, Outcome};
 pub use sink::RrdFile;
 
 /// The Rerun application id of every slotscope recording.
