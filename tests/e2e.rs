@@ -376,7 +376,7 @@ fn demos_are_maniskill_trajectories_and_resume() {
 
 #[test]
 fn record_with_spot_logs_slot_masks_and_patch_counts() {
-    let fixtures = generate_reference("encoders.py", "e2e-encoder-weights");
+    let fixtures = encoder_weights();
     let dir = scratch("slots");
     let out = dir.join("slots.rrd");
     let weights = fixtures.join("checkpoint.pt.tar");
@@ -403,4 +403,44 @@ fn record_with_spot_logs_slot_masks_and_patch_counts() {
             assert_eq!(v.iter().sum::<u32>(), 196, "{cam}: patch counts must sum to 196");
         }
     }
+}
+
+/// Seeded encoder weights in the official formats, made once for this test binary.
+fn encoder_weights() -> &'static std::path::Path {
+    static DIR: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| generate_reference("encoders.py", "e2e-encoder-weights"))
+}
+
+#[test]
+fn features_cache_every_frame_of_every_demo_and_resume() {
+    let dir = scratch("features");
+    let (demos, feats) = (dir.join("demos"), dir.join("features"));
+    // Seed 2 is a short (50-step) PickCube demo.
+    let o = run(&["demos", "--count", "1", "--seeds", "2..2", "--out", demos.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let weights = encoder_weights().join("dino_official.pth");
+    let args = [
+        "features", "--demos", demos.to_str().unwrap(), "--encoder", "dino-cls", "--weights", weights.to_str().unwrap(),
+        "--out", feats.to_str().unwrap(),
+    ];
+    let o = run(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    let shard = candle_core::safetensors::load(feats.join("demo_00002.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let t = shard["actions"].dims()[0];
+    assert!(t >= 40, "{t} frames");
+    assert_eq!(shard["tokens"].dims(), &[t, 2, 768], "both cameras' CLS tokens per frame");
+    assert_eq!(shard["proprio"].dims(), &[t, 7]);
+    assert_eq!(shard["goal_3d"].dims(), &[t, 3]);
+    let exact = shard["goal_2d_exact"].to_vec2::<f32>().unwrap();
+    let approx = shard["goal_2d_approx"].to_vec2::<f32>().unwrap();
+    assert!(exact.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
+    let diff = exact[0].iter().zip(&approx[0]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(diff > 1e-4 && diff < 0.1, "approximate calibration off by {diff}");
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(feats.join("features.json")).unwrap()).unwrap();
+    assert_eq!(manifest["replay_failures"].as_array().unwrap().len(), 0, "the demo must replay successfully");
+    // A second run keeps the shard.
+    let o = run(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("│ 1     ┆ 0       ┆ 1 "), "expected 1 demo, 0 written, 1 kept:\n{out}");
 }

@@ -64,7 +64,7 @@ fn steps_per_second(s: &mut Sim, actions: &[[f32; 8]], warmup: u32, steps: u32) 
 }
 
 fn python_steps_per_second(s: &Sim, actions: &[[f32; 8]], warmup: u32, steps: u32) -> Result<f64> {
-    Python::attach(|py| {
+    sim::with_sim(|py| {
         let bench = py.import("slotscope_sim.bench").py(py)?;
         let flat: Vec<f32> = actions.iter().flatten().copied().collect();
         let arr = numpy::PyArray1::from_vec(py, flat);

@@ -18,6 +18,8 @@ pub enum Command {
     Record(RecordArgs),
     /// Record motion-planner demonstrations (successful ones) in ManiSkill's trajectory format.
     Demos(DemosArgs),
+    /// Replay demos with both cameras, encode every frame once and cache the training inputs.
+    Features(FeaturesArgs),
     /// Classify recorded episode traces (JSON lines) with the failure taxonomy.
     Taxonomy(TaxonomyArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
@@ -166,6 +168,25 @@ pub struct DemosArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct FeaturesArgs {
+    /// A `slotscope demos --out` folder.
+    #[arg(long)]
+    pub demos: PathBuf,
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    #[arg(long, value_enum)]
+    pub encoder: EncoderArg,
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Output folder (one safetensors shard per demo; existing shards are kept).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The approximate calibration for `2d-approx` (default: assets/config/calibration_approx.toml).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
 pub struct TaxonomyArgs {
     /// Episode traces, one JSON object per line (`record --traces` writes them).
     pub traces: PathBuf,
@@ -199,6 +220,7 @@ pub fn main() -> ExitCode {
         Command::Encode(args) => crate::encode::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Taxonomy(args) => crate::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => crate::demos::run(&args),
+        Command::Features(args) => crate::features::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Encoder(args) } => {
             crate::bench_encoder::run(&args).map(|()| ExitCode::SUCCESS)

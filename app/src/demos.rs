@@ -42,7 +42,7 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
     }
     python::init()?;
     let start = Instant::now();
-    Python::attach(|py| -> Result<ExitCode> {
+    crate::sim::with_sim(|py| -> Result<ExitCode> {
         let module = py.import("slotscope_sim.demos").py(py)?;
         let done: Vec<(u64, bool, u32)> =
             module.call_method1("attempted", (args.out.to_string_lossy().as_ref(),)).py(py)?.extract()?;

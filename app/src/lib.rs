@@ -6,6 +6,7 @@ pub mod bench_encoder;
 pub mod cli;
 pub mod demos;
 pub mod encode;
+pub mod features;
 pub mod python;
 pub mod record;
 pub mod recording;

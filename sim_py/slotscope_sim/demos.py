@@ -81,3 +81,22 @@ class DemoWriter:
 
     def close(self) -> None:
         self.env.close()
+
+
+def load(out_dir: str) -> list:
+    """Every kept demo in `out_dir`, in seed order: [(seed, actions float32 [T, 8])]."""
+    import glob
+
+    import h5py
+
+    demos = []
+    for js in sorted(glob.glob(os.path.join(out_dir, "part-*.json"))):
+        with open(js) as f:
+            meta = json.load(f)
+        h5 = js[: -len(".json")] + ".h5"
+        with h5py.File(h5, "r") as f:
+            for ep in meta["episodes"]:
+                actions = np.asarray(f[f"traj_{ep['episode_id']}"]["actions"], dtype=np.float32)
+                demos.append((int(ep["episode_seed"]), np.ascontiguousarray(actions)))
+    demos.sort(key=lambda d: d[0])
+    return demos

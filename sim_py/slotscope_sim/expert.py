@@ -4,12 +4,17 @@ The planner runs in its own env of the same registered class with no observation
 its actions replay unchanged through a rendering :class:`~slotscope_sim.Session`.
 """
 
+import threading
+
 import gymnasium as gym
 import numpy as np
 
 from . import envs as _envs
 
 _PLANNER_ENVS: dict = {}
+# The planner env and its action log are shared: one plan at a time per process, even when
+# several Rust threads drive Python (the GIL alone does not keep a solve atomic).
+_LOCK = threading.Lock()
 
 
 class _ActionRecorder(gym.Wrapper):
@@ -45,8 +50,9 @@ def plan_expert(env_id: str, seed: int):
     from mani_skill.examples.motionplanning.panda.solutions import solvePickCube, solveStackCube
 
     solve = {"PickCube-v1": solvePickCube, "StackCube-v1": solveStackCube}[env_id]
-    env = _planner_env(env_id)
-    res = solve(env, seed=int(seed), debug=False, vis=False)
-    ok = res != -1 and bool(res[-1]["success"][0])
-    actions = np.stack(env.actions).astype(np.float32) if env.actions else np.zeros((0, 8), np.float32)
+    with _LOCK:
+        env = _planner_env(env_id)
+        res = solve(env, seed=int(seed), debug=False, vis=False)
+        ok = res != -1 and bool(res[-1]["success"][0])
+        actions = np.stack(env.actions).astype(np.float32) if env.actions else np.zeros((0, 8), np.float32)
     return np.ascontiguousarray(actions), ok

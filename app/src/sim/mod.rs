@@ -11,6 +11,17 @@ use anyhow::{bail, Result};
 use pyo3::prelude::*;
 use slotscope_core::{Action, Observation, SegmentationMap};
 
+/// One simulator call at a time per process. Python threads interleave at bytecode
+/// boundaries, and ManiSkill seeds episodes through torch's global RNG (`fork_rng` +
+/// `manual_seed`), so two episodes reset from two Rust threads could mix their seeds.
+static SIM_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Runs `f` with the GIL and the simulator to itself (the lock first, then the GIL, always).
+pub fn with_sim<R>(f: impl for<'py> FnOnce(Python<'py>) -> R) -> R {
+    let _guard = SIM_LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    Python::attach(f)
+}
+
 /// The tasks slotscope knows. The names are ManiSkill's ids.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum EnvId {
@@ -64,7 +75,7 @@ pub struct Sim {
 impl Sim {
     pub fn new(config: SimConfig) -> Result<Sim> {
         python::init()?;
-        Python::attach(|py| {
+        with_sim(|py| {
             let module = py.import("slotscope_sim").py(py)?;
             let kwargs = pyo3::types::PyDict::new(py);
             kwargs.set_item("resolution", config.resolution)?;
@@ -97,7 +108,7 @@ impl Sim {
 
     /// Starts an episode. The same seed always gives the same initial state.
     pub fn reset(&mut self, seed: u64) -> Result<Observation> {
-        Python::attach(|py| {
+        with_sim(|py| {
             let obs = self.session.bind(py).call_method1("reset", (seed,)).py(py)?;
             convert::observation(&obs)
         })
@@ -108,7 +119,7 @@ impl Sim {
         if let Some(i) = action.iter().position(|a| !a.is_finite()) {
             bail!("action component {i} is {}; actions must be finite", action[i]);
         }
-        Python::attach(|py| {
+        with_sim(|py| {
             let a = numpy::PyArray1::from_slice(py, action);
             let obs = self.session.bind(py).call_method1("step", (a,)).py(py)?;
             convert::observation(&obs)
@@ -117,7 +128,7 @@ impl Sim {
 
     /// The full simulator state (flat), for bit-exact comparisons.
     pub fn state(&self) -> Result<Vec<f32>> {
-        Python::attach(|py| {
+        with_sim(|py| {
             let s = self.session.bind(py).call_method0("state").py(py)?;
             convert::f32_vec(&s)
         })
@@ -128,7 +139,7 @@ impl Sim {
 /// action sequence to step. `None` when the planner itself fails for this seed.
 pub fn plan_expert(env: EnvId, seed: u64) -> Result<Option<Vec<Action>>> {
     python::init()?;
-    Python::attach(|py| {
+    with_sim(|py| {
         let module = py.import("slotscope_sim").py(py)?;
         let res = module.call_method1("plan_expert", (env.as_str(), seed)).py(py)?;
         let (actions, ok): (Bound<'_, PyAny>, bool) = res.extract()?;
