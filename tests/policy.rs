@@ -69,3 +69,85 @@ fn token_layout_is_frame_major_with_the_action_token_last() {
     // A goal mode with a goal token needs the goal input.
     assert!(policy.forward(&inputs(io["visual"].clone(), None), false).is_err());
 }
+
+#[test]
+fn every_parameter_gets_a_gradient() {
+    // Fused LayerNorm / softmax kernels in candle have no backward; the policy must not use them.
+    let dev = Device::Cpu;
+    let varmap = candle_nn::VarMap::new();
+    let mut cfg = PolicyConfig::tiny(GoalMode::TwoDExact);
+    cfg.visual_dim = 8;
+    let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+    let x = PolicyInputs {
+        visual: Tensor::randn(0f32, 1.0, (2, 5, 14, 8), &dev).unwrap(),
+        proprio: Tensor::randn(0f32, 1.0, (2, 5, 7), &dev).unwrap(),
+        goal: Some(Tensor::rand(0f32, 1.0, (2, 5, 4), &dev).unwrap()),
+    };
+    let target = Tensor::randn(0f32, 1.0, (2, 10, 8), &dev).unwrap();
+    let loss = slotscope::train::bc_loss(&policy.forward(&x, false).unwrap(), &(target.abs().unwrap().clamp(0f32, 1f32).unwrap())).unwrap();
+    let grads = loss.backward().unwrap();
+    let data = varmap.data().lock().unwrap();
+    let missing: Vec<&String> = data.iter().filter(|(_, v)| grads.get(v.as_tensor()).is_none()).map(|(k, _)| k).collect();
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+    assert!(data.len() > 20);
+}
+
+#[test]
+fn train_learns_a_synthetic_task_and_checkpoints_load() {
+    use std::collections::HashMap;
+    let dir = scratch("train");
+    let feats = dir.join("features");
+    std::fs::create_dir_all(&feats).unwrap();
+    let dev = Device::Cpu;
+    // 4 demos × 30 frames: joint targets = proprio + 0.1, gripper open for the first half;
+    // the visual tokens carry the phase t/30, so both are learnable.
+    for demo in 0..4u32 {
+        let t = 30usize;
+        let phase: Vec<f32> = (0..t).flat_map(|i| std::iter::repeat(i as f32 / t as f32).take(2 * 8)).collect();
+        let proprio: Vec<f32> = (0..t).flat_map(|i| (0..7).map(move |j| ((i + j) as f32 * 0.05 + demo as f32 * 0.1).sin())).collect();
+        let actions: Vec<f32> = (0..t)
+            .flat_map(|i| {
+                let mut a: Vec<f32> = (0..7).map(|j| ((i + j) as f32 * 0.05 + demo as f32 * 0.1).sin() + 0.1).collect();
+                a.push(if i < t / 2 { 1.0 } else { -1.0 });
+                a
+            })
+            .collect();
+        let mut m: HashMap<String, Tensor> = HashMap::new();
+        m.insert("tokens".into(), Tensor::from_vec(phase, (t, 2, 8), &dev).unwrap());
+        m.insert("proprio".into(), Tensor::from_vec(proprio, (t, 7), &dev).unwrap());
+        m.insert("actions".into(), Tensor::from_vec(actions, (t, 8), &dev).unwrap());
+        m.insert("goal_2d_exact".into(), Tensor::full(0.5f32, (t, 4), &dev).unwrap());
+        candle_core::safetensors::save(&m, feats.join(format!("demo_{demo:05}.safetensors"))).unwrap();
+    }
+    let out = dir.join("run");
+    let o = run(&[
+        "train", "--features", feats.to_str().unwrap(), "--goal", "2d-exact", "--config", "tiny", "--epochs", "30",
+        "--save-every", "10", "--batch-size", "16", "--lr", "3e-3", "--out", out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    let losses: Vec<f64> = table
+        .lines()
+        .filter_map(|l| {
+            let cells: Vec<&str> = l.split(['│', '┆']).map(str::trim).filter(|c| !c.is_empty()).collect();
+            (cells.len() == 2).then(|| cells[1].parse().ok()).flatten()
+        })
+        .collect();
+    assert_eq!(losses.len(), 30, "{table}");
+    assert!(losses[29] < 0.5 * losses[0], "loss did not fall: {} → {}", losses[0], losses[29]);
+    for e in [10, 20, 30] {
+        assert!(out.join(format!("ckpt_{e:04}/model.safetensors")).is_file());
+    }
+    let (policy, cfg, norm) = slotscope::train::load_checkpoint(&out.join("ckpt_0030"), &dev).unwrap();
+    assert_eq!((cfg.visual_tokens, cfg.visual_dim), (2, 8));
+    let x = PolicyInputs {
+        visual: Tensor::full(0.1f32, (1, 5, 2, 8), &dev).unwrap(),
+        proprio: Tensor::zeros((1, 5, 7), DType::F32, &dev).unwrap(),
+        goal: Some(Tensor::full(0.5f32, (1, 5, 4), &dev).unwrap()),
+    };
+    let chunk = policy.forward(&x, false).unwrap().squeeze(0).unwrap();
+    let actions = slotscope_core::policy::normalize::decode_chunk(&chunk, &norm).unwrap();
+    assert_eq!(actions.len(), 10);
+    // Early in the episode (phase 0.1) the demos keep the gripper open.
+    assert_eq!(actions[0][7], 1.0, "{actions:?}");
+}

@@ -20,6 +20,8 @@ pub enum Command {
     Demos(DemosArgs),
     /// Replay demos with both cameras, encode every frame once and cache the training inputs.
     Features(FeaturesArgs),
+    /// Behaviour cloning of the policy on cached features.
+    Train(TrainArgs),
     /// Classify recorded episode traces (JSON lines) with the failure taxonomy.
     Taxonomy(TaxonomyArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
@@ -186,6 +188,66 @@ pub struct FeaturesArgs {
     pub calibration: Option<PathBuf>,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum GoalArg {
+    #[value(name = "none")]
+    None,
+    #[value(name = "2d-approx")]
+    TwoDApprox,
+    #[value(name = "2d-exact")]
+    TwoDExact,
+    /// Privileged: world coordinates of the goal.
+    #[value(name = "3d-oracle")]
+    ThreeDOracle,
+}
+
+impl From<GoalArg> for slotscope_core::policy::GoalMode {
+    fn from(g: GoalArg) -> Self {
+        use slotscope_core::policy::GoalMode as G;
+        match g {
+            GoalArg::None => G::None,
+            GoalArg::TwoDApprox => G::TwoDApprox,
+            GoalArg::TwoDExact => G::TwoDExact,
+            GoalArg::ThreeDOracle => G::ThreeDOracle,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PolicyPreset {
+    /// 8 layers, 8 heads, 256 wide (the paper's).
+    Paper,
+    /// 2 layers, 4 heads, 64 wide: trains on two cores.
+    Tiny,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// A `slotscope features --out` folder.
+    #[arg(long)]
+    pub features: PathBuf,
+    #[arg(long, value_enum, default_value = "2d-exact")]
+    pub goal: GoalArg,
+    #[arg(long, value_enum, default_value = "paper")]
+    pub config: PolicyPreset,
+    #[arg(long, default_value_t = 200)]
+    pub epochs: u32,
+    #[arg(long, default_value_t = 50)]
+    pub save_every: u32,
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f64,
+    /// Seeds the initialisation and the sample order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run folder: ckpt_<epoch>/{model.safetensors, config.json, normalization.json}.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
 #[derive(Args, Debug)]
 pub struct TaxonomyArgs {
     /// Episode traces, one JSON object per line (`record --traces` writes them).
@@ -221,6 +283,7 @@ pub fn main() -> ExitCode {
         Command::Taxonomy(args) => crate::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => crate::demos::run(&args),
         Command::Features(args) => crate::features::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Train(args) => crate::train::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench { what: BenchCommand::Encoder(args) } => {
             crate::bench_encoder::run(&args).map(|()| ExitCode::SUCCESS)

@@ -13,3 +13,4 @@ pub mod recording;
 pub mod sim;
 pub mod summary;
 pub mod taxonomy;
+pub mod train;

@@ -1,0 +1,231 @@
+//! `slotscope train`: behaviour cloning of the policy on cached features.
+//!
+//! Samples: every frame t of every demo, with the window of the T frames ending at t (the
+//! first frame repeated before the start) and the H actions from t (the last action
+//! repeated after the end). Loss: mean squared error on the Z-scored joint targets plus
+//! binary cross-entropy on the gripper logit (the gripper is a two-valued command, decoded
+//! by a hard step, so a classification loss fits it; MSE would pull it to the mean near 0).
+//! AdamW; dropout only in training; a checkpoint (safetensors weights + config.json +
+//! normalization.json) every `--save-every` epochs and at the end.
+
+use crate::cli::{PolicyPreset, TrainArgs};
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_distr::Distribution;
+use slotscope_core::policy::normalize::{Normalization, ZScore};
+use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
+use std::path::Path;
+use std::time::Instant;
+
+struct Demo {
+    tokens: Tensor,       // [T, V, D]
+    proprio: Vec<[f32; 7]>,
+    goal: Option<Tensor>, // [T, G]
+    actions: Vec<[f32; 8]>,
+}
+
+fn goal_key(mode: GoalMode) -> Option<&'static str> {
+    match mode {
+        GoalMode::None => None,
+        GoalMode::TwoDApprox => Some("goal_2d_approx"),
+        GoalMode::TwoDExact => Some("goal_2d_exact"),
+        GoalMode::ThreeDOracle => Some("goal_3d"),
+    }
+}
+
+fn rows<const N: usize>(t: &Tensor) -> Result<Vec<[f32; N]>> {
+    Ok(t.to_vec2::<f32>()?.into_iter().map(|r| std::array::from_fn(|i| r[i])).collect())
+}
+
+fn load_features(dir: &Path, goal: GoalMode) -> Result<Vec<Demo>> {
+    let mut paths: Vec<_> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read --features {} (make it with `slotscope features`)", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    paths.sort();
+    if paths.is_empty() {
+        bail!("no demo_*.safetensors in {} (make them with `slotscope features`)", dir.display());
+    }
+    paths
+        .iter()
+        .map(|p| {
+            let t = candle_core::safetensors::load(p, &Device::Cpu)?;
+            let get = |k: &str| t.get(k).cloned().with_context(|| format!("{}: no tensor {k}", p.display()));
+            Ok(Demo {
+                tokens: get("tokens")?,
+                proprio: rows(&get("proprio")?)?,
+                goal: goal_key(goal).map(get).transpose()?,
+                actions: rows(&get("actions")?)?,
+            })
+        })
+        .collect()
+}
+
+/// LeRobot's GPT initialisation (N(0, 0.02) weights, zero biases, unit LayerNorms,
+/// `attn.c_proj.weight` at 0.02/√(2·n_layer)), the action token N(0, 1), from a seeded RNG.
+fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64) -> Result<()> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let data = varmap.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var: &Var = &data[name];
+        let shape = var.shape().clone();
+        let n = shape.elem_count();
+        let is_norm = name.contains("ln_") || name.contains("ln_f");
+        let values: Vec<f32> = if name.ends_with("bias") {
+            vec![0.0; n]
+        } else if is_norm {
+            vec![1.0; n]
+        } else {
+            let std = if name.ends_with("action_token") {
+                1.0
+            } else if name.ends_with("attn.c_proj.weight") {
+                0.02 / (2.0 * cfg.n_layer as f64).sqrt()
+            } else {
+                0.02
+            };
+            let normal = rand_distr::Normal::new(0.0, std).unwrap();
+            (0..n).map(|_| normal.sample(&mut rng) as f32).collect()
+        };
+        var.set(&Tensor::from_vec(values, shape, var.device())?)?;
+    }
+    Ok(())
+}
+
+pub fn run(args: &TrainArgs) -> Result<()> {
+    let goal = args.goal.into();
+    let demos = load_features(&args.features, goal)?;
+    let (_, v, d) = demos[0].tokens.dims3()?;
+    let mut cfg = match args.config {
+        PolicyPreset::Paper => PolicyConfig::paper(goal),
+        PolicyPreset::Tiny => PolicyConfig::tiny(goal),
+    };
+    cfg.visual_tokens = v;
+    cfg.visual_dim = d;
+    let all_actions: Vec<&[f32]> = demos.iter().flat_map(|dm| dm.actions.iter().map(|a| &a[..7])).collect();
+    let all_proprio: Vec<&[f32]> = demos.iter().flat_map(|dm| dm.proprio.iter().map(|p| &p[..])).collect();
+    let norm = Normalization { action_joints: ZScore::fit(&all_actions), proprio: ZScore::fit(&all_proprio) };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create --out {}", args.out.display()))?;
+
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+    init_weights(&varmap, &cfg, args.seed)?;
+    let mut opt = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW { lr: args.lr, weight_decay: args.weight_decay, ..Default::default() },
+    )?;
+    let samples: Vec<(usize, usize)> =
+        demos.iter().enumerate().flat_map(|(i, dm)| (0..dm.actions.len()).map(move |t| (i, t))).collect();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed);
+    let steps_per_epoch = samples.len().div_ceil(args.batch_size);
+    let bar = ProgressBar::new((args.epochs as usize * steps_per_epoch) as u64).with_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}").unwrap(),
+    );
+    let start = Instant::now();
+    let mut history = Vec::new();
+    for epoch in 1..=args.epochs {
+        let mut order = samples.clone();
+        order.shuffle(&mut rng);
+        let (mut sum, mut count) = (0.0f64, 0usize);
+        for chunk in order.chunks(args.batch_size) {
+            let (inputs, target) = batch(&demos, chunk, &cfg, &norm, &dev)?;
+            let pred = policy.forward(&inputs, true)?;
+            let loss = bc_loss(&pred, &target)?;
+            opt.backward_step(&loss)?;
+            sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+            count += chunk.len();
+            bar.inc(1);
+        }
+        let mean = sum / count as f64;
+        bar.set_message(format!("epoch {epoch}: loss {mean:.4}"));
+        history.push((epoch, mean));
+        if epoch % args.save_every == 0 || epoch == args.epochs {
+            save_checkpoint(&args.out.join(format!("ckpt_{epoch:04}")), &varmap, &cfg, &norm)?;
+        }
+    }
+    bar.finish_and_clear();
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED).set_header(["epoch", "mean loss"]);
+    for (e, l) in &history {
+        t.add_row([e.to_string(), format!("{l:.5}")]);
+    }
+    println!("{t}");
+    println!(
+        "{} demos, {} samples, {} epochs in {:.1} s; checkpoints in {}",
+        demos.len(),
+        samples.len(),
+        args.epochs,
+        start.elapsed().as_secs_f64(),
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn batch(demos: &[Demo], chunk: &[(usize, usize)], cfg: &PolicyConfig, norm: &Normalization, dev: &Device) -> Result<(PolicyInputs, Tensor)> {
+    let (mut visual, mut proprio, mut goal, mut target) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for &(i, t) in chunk {
+        let dm = &demos[i];
+        let frames: Vec<u32> = (0..cfg.frames).map(|k| (t + k).saturating_sub(cfg.frames - 1) as u32).collect();
+        let idx = Tensor::new(frames.as_slice(), dev)?;
+        visual.push(dm.tokens.index_select(&idx, 0)?);
+        let p: Vec<f32> = frames.iter().flat_map(|&f| norm.proprio.normalize(&dm.proprio[f as usize])).collect();
+        proprio.push(Tensor::from_vec(p, (cfg.frames, cfg.proprio_dim), dev)?);
+        if let Some(g) = &dm.goal {
+            goal.push(g.index_select(&idx, 0)?);
+        }
+        let last = dm.actions.len() - 1;
+        let mut y = Vec::with_capacity(cfg.chunk * 8);
+        for h in 0..cfg.chunk {
+            let a = dm.actions[(t + h).min(last)];
+            y.extend(norm.action_joints.normalize(&a[..7]));
+            y.push(if a[7] > 0.0 { 1.0 } else { 0.0 }); // gripper open = 1
+        }
+        target.push(Tensor::from_vec(y, (cfg.chunk, 8), dev)?);
+    }
+    let inputs = PolicyInputs {
+        visual: Tensor::stack(&visual, 0)?,
+        proprio: Tensor::stack(&proprio, 0)?,
+        goal: if goal.is_empty() { None } else { Some(Tensor::stack(&goal, 0)?) },
+    };
+    Ok((inputs, Tensor::stack(&target, 0)?))
+}
+
+/// MSE on the 7 Z-scored joints + BCE on the gripper logit (target 1 = open).
+pub fn bc_loss(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
+    let joints = candle_nn::loss::mse(&pred.narrow(2, 0, 7)?, &target.narrow(2, 0, 7)?)?;
+    Ok((joints + bce_with_logits(&pred.narrow(2, 7, 1)?, &target.narrow(2, 7, 1)?)?)?)
+}
+
+/// `max(x, 0) − x·y + ln(1 + e^−|x|)`: the overflow-free form. candle's
+/// `binary_cross_entropy_with_logit` takes `ln(sigmoid(x))`, which is −∞ once a confident
+/// logit saturates the sigmoid in f32, and the loss turns NaN.
+fn bce_with_logits(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let softplus = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    Ok(((x.relu()? - (x * y)?)? + softplus)?.mean_all()?)
+}
+
+fn save_checkpoint(dir: &Path, varmap: &VarMap, cfg: &PolicyConfig, norm: &Normalization) -> Result<()> {
+    std::fs::create_dir_all(dir)?;
+    varmap.save(dir.join("model.safetensors"))?;
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg)?)?;
+    std::fs::write(dir.join("normalization.json"), serde_json::to_string_pretty(norm)?)?;
+    Ok(())
+}
+
+/// Loads a checkpoint written by `train`.
+pub fn load_checkpoint(dir: &Path, device: &Device) -> Result<(Policy, PolicyConfig, Normalization)> {
+    let read = |f: &str| std::fs::read_to_string(dir.join(f)).with_context(|| format!("{}: no {f} (not a slotscope checkpoint)", dir.display()));
+    let cfg: PolicyConfig = serde_json::from_str(&read("config.json")?)?;
+    let norm: Normalization = serde_json::from_str(&read("normalization.json")?)?;
+    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, device)? };
+    Ok((Policy::new(&cfg, vb)?, cfg, norm))
+}
