@@ -134,7 +134,10 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         })
         .collect();
     assert_eq!(losses.len(), 30, "{table}");
-    assert!(losses[29] < 0.5 * losses[0], "loss did not fall: {} → {}", losses[0], losses[29]);
+    let best_late = losses[25..].iter().copied().fold(f64::INFINITY, f64::min);
+    assert!(best_late * 10.0 < losses[0], "the loss did not fall 10×: {} → {best_late}", losses[0]);
+    let curve = std::fs::read_to_string(out.join("loss.csv")).unwrap();
+    assert_eq!(curve.lines().count(), 31, "header + one line per epoch");
     for e in [10, 20, 30] {
         assert!(out.join(format!("ckpt_{e:04}/model.safetensors")).is_file());
     }
@@ -150,4 +153,47 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
     assert_eq!(actions.len(), 10);
     // Early in the episode (phase 0.1) the demos keep the gripper open.
     assert_eq!(actions[0][7], 1.0, "{actions:?}");
+}
+
+#[test]
+fn each_frames_action_token_sees_only_earlier_frames() {
+    let dir = fixtures();
+    let dev = Device::Cpu;
+    let cfg = PolicyConfig::paper(GoalMode::TwoDExact);
+    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("policy_2d-exact.safetensors")], DType::F32, &dev).unwrap() };
+    let policy = Policy::new(&cfg, vb).unwrap();
+    let io = candle_core::safetensors::load(dir.join("policy_2d-exact_io.safetensors"), &dev).unwrap();
+    let with_visual = |v: Tensor| PolicyInputs { visual: v, proprio: io["proprio"].clone(), goal: io.get("goal").cloned() };
+    let a = policy.action_token_outputs(&with_visual(io["visual"].clone()), false).unwrap();
+    // Change frame 2 only: action tokens of frames 0 and 1 must not move; frames 2–4 must.
+    let v = &io["visual"];
+    let changed = Tensor::cat(&[&v.narrow(1, 0, 2).unwrap(), &(v.narrow(1, 2, 1).unwrap() + 1.0).unwrap(), &v.narrow(1, 3, 2).unwrap()], 1).unwrap();
+    let b = policy.action_token_outputs(&with_visual(changed), false).unwrap();
+    let diff = |f: usize| (a.narrow(1, f, 1).unwrap() - b.narrow(1, f, 1).unwrap()).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+    assert_eq!((diff(0), diff(1)), (0.0, 0.0), "earlier frames saw a later one");
+    assert!(diff(2) > 0.0 && diff(3) > 0.0 && diff(4) > 0.0);
+}
+
+#[test]
+fn checkpoint_save_load_gives_identical_outputs() {
+    let dev = Device::Cpu;
+    let varmap = candle_nn::VarMap::new();
+    let mut cfg = PolicyConfig::tiny(GoalMode::None);
+    cfg.visual_dim = 8;
+    let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+    let norm = slotscope_core::policy::normalize::Normalization {
+        action_joints: slotscope_core::policy::normalize::ZScore { mean: vec![0.1; 7], std: vec![0.5; 7] },
+        proprio: slotscope_core::policy::normalize::ZScore { mean: vec![0.0; 7], std: vec![1.0; 7] },
+    };
+    let dir = scratch("ckpt-roundtrip");
+    slotscope::train::save_checkpoint(&dir.join("ckpt"), &varmap, &cfg, &norm).unwrap();
+    let (loaded, cfg2, norm2) = slotscope::train::load_checkpoint(&dir.join("ckpt"), &dev).unwrap();
+    assert_eq!((cfg2, norm2), (cfg, norm));
+    let x = PolicyInputs {
+        visual: Tensor::randn(0f32, 1.0, (2, 5, 14, 8), &dev).unwrap(),
+        proprio: Tensor::randn(0f32, 1.0, (2, 5, 7), &dev).unwrap(),
+        goal: None,
+    };
+    let (a, b) = (policy.forward(&x, false).unwrap(), loaded.forward(&x, false).unwrap());
+    assert_eq!(a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
 }

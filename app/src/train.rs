@@ -114,6 +114,19 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let all_proprio: Vec<&[f32]> = demos.iter().flat_map(|dm| dm.proprio.iter().map(|p| &p[..])).collect();
     let norm = Normalization { action_joints: ZScore::fit(&all_actions), proprio: ZScore::fit(&all_proprio) };
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    // The demo seeds this run trains on, for the evaluation's overlap check.
+    let manifest = args.features.join("features.json");
+    let seeds: Vec<u64> = match std::fs::read_to_string(&manifest) {
+        Ok(text) => serde_json::from_str::<serde_json::Value>(&text)?["demos"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|d| d["seed"].as_u64()).collect())
+            .unwrap_or_default(),
+        Err(_) => Vec::new(),
+    };
+    if let Some(s) = seeds.iter().find(|&&s| s >= crate::demos::FIRST_EVAL_SEED) {
+        bail!("{} holds demo seed {s}: training uses seeds 0–9999 only (evaluation starts at 10000)", manifest.display());
+    }
+    std::fs::write(args.out.join("seeds.json"), serde_json::to_string(&seeds)?)?;
 
     let dev = Device::Cpu;
     let varmap = VarMap::new();
@@ -148,6 +161,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let mean = sum / count as f64;
         bar.set_message(format!("epoch {epoch}: loss {mean:.4}"));
         history.push((epoch, mean));
+        let curve: String = std::iter::once("epoch,loss\n".to_owned())
+            .chain(history.iter().map(|(e, l)| format!("{e},{l}\n")))
+            .collect();
+        std::fs::write(args.out.join("loss.csv"), curve)?;
         if epoch % args.save_every == 0 || epoch == args.epochs {
             save_checkpoint(&args.out.join(format!("ckpt_{epoch:04}")), &varmap, &cfg, &norm)?;
         }
@@ -213,7 +230,7 @@ fn bce_with_logits(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     Ok(((x.relu()? - (x * y)?)? + softplus)?.mean_all()?)
 }
 
-fn save_checkpoint(dir: &Path, varmap: &VarMap, cfg: &PolicyConfig, norm: &Normalization) -> Result<()> {
+pub fn save_checkpoint(dir: &Path, varmap: &VarMap, cfg: &PolicyConfig, norm: &Normalization) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     varmap.save(dir.join("model.safetensors"))?;
     std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg)?)?;

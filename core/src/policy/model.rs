@@ -98,11 +98,17 @@ impl Policy {
 
     /// The raw chunk `[B, H, action_dim]`: normalised joint targets, then the gripper logit.
     pub fn forward(&self, x: &PolicyInputs, train: bool) -> Result<Tensor> {
-        let tokens = self.tokens(x)?;
-        let out = self.gpt.forward(&tokens, train)?;
-        let last = out.dim(1)? - 1; // the current frame's action token
-        let h = out.narrow(1, last, 1)?.squeeze(1)?;
+        let per_frame = self.action_token_outputs(x, train)?;
+        let h = per_frame.narrow(1, self.cfg.frames - 1, 1)?.squeeze(1)?; // the current frame's
         let b = h.dim(0)?;
         self.action_head.forward(&h)?.reshape((b, self.cfg.chunk, self.cfg.action_dim))
+    }
+
+    /// The GPT's output at every frame's action token, `[B, T, gpt_output_dim]`.
+    pub fn action_token_outputs(&self, x: &PolicyInputs, train: bool) -> Result<Tensor> {
+        let out = self.gpt.forward(&self.tokens(x)?, train)?;
+        let n = self.cfg.tokens_per_frame();
+        let idx: Vec<u32> = (0..self.cfg.frames).map(|f| (f * n + n - 1) as u32).collect();
+        out.index_select(&Tensor::new(idx.as_slice(), out.device())?, 1)
     }
 }
