@@ -443,4 +443,14 @@ fn features_cache_every_frame_of_every_demo_and_resume() {
     assert!(o.status.success(), "{}", text(&o));
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(out.contains("│ 1     ┆ 0       ┆ 1 "), "expected 1 demo, 0 written, 1 kept:\n{out}");
+    // … and a short tiny training run on them gives a loadable checkpoint.
+    let run_dir = dir.join("run");
+    let o = run(&[
+        "train", "--features", feats.to_str().unwrap(), "--config", "tiny", "--epochs", "2", "--save-every", "1",
+        "--batch-size", "16", "--out", run_dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let (_, cfg, _) = slotscope::train::load_checkpoint(&run_dir.join("ckpt_0002"), &candle_core::Device::Cpu).unwrap();
+    assert_eq!((cfg.visual_tokens, cfg.visual_dim), (2, 768));
+    assert_eq!(std::fs::read_to_string(run_dir.join("seeds.json")).unwrap(), "[2]");
 }
