@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod bench_encoder;
+pub mod bench_policy;
 pub mod cli;
 pub mod demos;
 pub mod encode;
