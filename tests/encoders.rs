@@ -25,7 +25,8 @@ fn fixtures() -> &'static Path {
 }
 
 fn load(path: &Path) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(path, &Device::Cpu).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    candle_core::safetensors::load(path, &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 fn encode(encoder: &str, weights: &str, name: &str) -> HashMap<String, Tensor> {
@@ -53,14 +54,33 @@ fn encode_one(encoder: &str, weights: &str) -> std::process::Output {
     let dir = fixtures();
     let out = dir.join(format!("one-{encoder}.safetensors"));
     let (w, a) = (dir.join(weights), dir.join("a.png"));
-    run(&["encode", "--encoder", encoder, "--weights", w.to_str().unwrap(), "--image", a.to_str().unwrap(), "--out", out.to_str().unwrap()])
+    run(&[
+        "encode",
+        "--encoder",
+        encoder,
+        "--weights",
+        w.to_str().unwrap(),
+        "--image",
+        a.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims());
     let a = a.to_dtype(DType::F32).unwrap();
     let b = b.to_dtype(DType::F32).unwrap();
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 fn reference() -> HashMap<String, Tensor> {
@@ -68,12 +88,22 @@ fn reference() -> HashMap<String, Tensor> {
 }
 
 fn check_dino(encoder: &str, weights: &str) {
-    let got = encode(encoder, weights, &format!("{encoder}-{}", weights.replace('/', "_")));
+    let got = encode(
+        encoder,
+        weights,
+        &format!("{encoder}-{}", weights.replace('/', "_")),
+    );
     let refs = reference();
     let d = max_abs_diff(&got["tokens"], &refs[&format!("{encoder}.tokens")]);
-    assert!(d <= TOKENS_TOL, "{encoder} from {weights}: tokens max |Δ| = {d:e}");
+    assert!(
+        d <= TOKENS_TOL,
+        "{encoder} from {weights}: tokens max |Δ| = {d:e}"
+    );
     let d = max_abs_diff(&got["attention"], &refs[&format!("{encoder}.attention")]);
-    assert!(d <= MASKS_TOL, "{encoder} from {weights}: CLS attention max |Δ| = {d:e}");
+    assert!(
+        d <= MASKS_TOL,
+        "{encoder} from {weights}: CLS attention max |Δ| = {d:e}"
+    );
     assert!(!got.contains_key("masks"));
 }
 
@@ -113,19 +143,54 @@ fn spot_matches_the_pytorch_reference() {
     assert!(d <= MASKS_TOL, "masks max |Δ| = {d:e}");
     assert_eq!(got["tokens"].dims(), &[2, 7, 256]);
     // Rows of the masks are softmaxes over the slots.
-    let sums = got["masks"].sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let sums = got["masks"]
+        .sum(2)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
     // Per-patch argmax identical except exact ties.
-    let ours = got["masks"].argmax(2).unwrap().flatten_all().unwrap().to_vec1::<u32>().unwrap();
-    let theirs = refs["spot.masks"].argmax(2).unwrap().flatten_all().unwrap().to_vec1::<u32>().unwrap();
-    let margin = refs["spot.argmax_margin"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let disagreements = (0..ours.len()).filter(|&i| ours[i] != theirs[i] && margin[i] > TIE).count();
-    assert_eq!(disagreements, 0, "argmax differs on {disagreements} non-tied patches");
-    let counts = got["patch_counts"].to_dtype(DType::U32).unwrap().to_vec2::<u32>().unwrap();
+    let ours = got["masks"]
+        .argmax(2)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u32>()
+        .unwrap();
+    let theirs = refs["spot.masks"]
+        .argmax(2)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u32>()
+        .unwrap();
+    let margin = refs["spot.argmax_margin"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let disagreements = (0..ours.len())
+        .filter(|&i| ours[i] != theirs[i] && margin[i] > TIE)
+        .count();
+    assert_eq!(
+        disagreements, 0,
+        "argmax differs on {disagreements} non-tied patches"
+    );
+    let counts = got["patch_counts"]
+        .to_dtype(DType::U32)
+        .unwrap()
+        .to_vec2::<u32>()
+        .unwrap();
     for row in &counts {
         assert_eq!(row.iter().sum::<u32>(), 196);
     }
-    let ref_counts = refs["spot.patch_counts"].to_dtype(DType::U32).unwrap().to_vec2::<u32>().unwrap();
+    let ref_counts = refs["spot.patch_counts"]
+        .to_dtype(DType::U32)
+        .unwrap()
+        .to_vec2::<u32>()
+        .unwrap();
     if margin.iter().all(|m| *m > TIE) {
         assert_eq!(counts, ref_counts);
     }
@@ -136,11 +201,26 @@ fn a_wrong_file_names_missing_and_mismatched_keys_and_the_format() {
     let o = encode_one("dino-dense", "dino_broken.safetensors");
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    let line = err.lines().find(|l| l.starts_with("error:")).unwrap_or_default().to_owned();
-    for want in ["1 missing", "blocks.3.mlp.fc1.bias", "1 shape mismatch", "pos_embed", "[1, 50, 768]", "safetensors", "DINO/timm naming"] {
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("error:"))
+        .unwrap_or_default()
+        .to_owned();
+    for want in [
+        "1 missing",
+        "blocks.3.mlp.fc1.bias",
+        "1 shape mismatch",
+        "pos_embed",
+        "[1, 50, 768]",
+        "safetensors",
+        "DINO/timm naming",
+    ] {
         assert!(line.contains(want), "{want:?} not in {line:?}");
     }
-    assert!(!err.contains("backtrace") && !err.contains("   0: "), "the error must be one line: {err}");
+    assert!(
+        !err.contains("backtrace") && !err.contains("   0: "),
+        "the error must be one line: {err}"
+    );
 }
 
 #[test]
@@ -156,13 +236,27 @@ fn other_image_sizes_are_resized_and_cropped() {
     let dir = fixtures();
     // 448×300 → short side 224 (336×224) → centre crop 224² starting at x = 56.
     // Red left of x = 84 (x = 63 once resized): the crop keeps 7 red columns, then blue.
-    let img = image::RgbImage::from_fn(448, 300, |x, _| if x < 84 { image::Rgb([255, 0, 0]) } else { image::Rgb([0, 0, 255]) });
+    let img = image::RgbImage::from_fn(448, 300, |x, _| {
+        if x < 84 {
+            image::Rgb([255, 0, 0])
+        } else {
+            image::Rgb([0, 0, 255])
+        }
+    });
     let path = dir.join("wide.png");
     img.save(&path).unwrap();
     let pixels = slotscope::encode::load_image(&path).unwrap();
     assert_eq!(pixels.len(), 224 * 224 * 3);
     let px = |x: usize, y: usize| &pixels[(y * 224 + x) * 3..(y * 224 + x) * 3 + 3];
-    assert!(px(2, 100)[0] > 200 && px(2, 100)[2] < 50, "column 2 should be red: {:?}", px(2, 100));
-    assert!(px(12, 100)[2] > 200 && px(12, 100)[0] < 50, "column 12 should be blue: {:?}", px(12, 100));
+    assert!(
+        px(2, 100)[0] > 200 && px(2, 100)[2] < 50,
+        "column 2 should be red: {:?}",
+        px(2, 100)
+    );
+    assert!(
+        px(12, 100)[2] > 200 && px(12, 100)[0] < 50,
+        "column 12 should be blue: {:?}",
+        px(12, 100)
+    );
     assert!(px(223, 0)[2] > 200);
 }

@@ -22,11 +22,26 @@ fn check(goal: GoalMode, name: &str) {
     let weights = dir.join(format!("policy_{name}.safetensors"));
     let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[weights], DType::F32, &dev).unwrap() };
     let policy = Policy::new(&PolicyConfig::paper(goal), vb).unwrap();
-    let io = candle_core::safetensors::load(dir.join(format!("policy_{name}_io.safetensors")), &dev).unwrap();
-    let inputs = PolicyInputs { visual: io["visual"].clone(), proprio: io["proprio"].clone(), goal: io.get("goal").cloned() };
+    let io =
+        candle_core::safetensors::load(dir.join(format!("policy_{name}_io.safetensors")), &dev)
+            .unwrap();
+    let inputs = PolicyInputs {
+        visual: io["visual"].clone(),
+        proprio: io["proprio"].clone(),
+        goal: io.get("goal").cloned(),
+    };
     let ours = policy.forward(&inputs, false).unwrap();
     assert_eq!(ours.dims(), &[3, 10, 8]);
-    let d = (ours - &io["chunk"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let d = (ours - &io["chunk"])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     assert!(d <= 1e-5, "{name}: chunk max |Δ| = {d:e}");
 }
 
@@ -52,10 +67,22 @@ fn token_layout_is_frame_major_with_the_action_token_last() {
     assert_eq!(PolicyConfig::paper(GoalMode::None).tokens_per_frame(), 16);
     let dir = fixtures();
     let dev = Device::Cpu;
-    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("policy_2d-exact.safetensors")], DType::F32, &dev).unwrap() };
+    let vb = unsafe {
+        VarBuilder::from_mmaped_safetensors(
+            &[dir.join("policy_2d-exact.safetensors")],
+            DType::F32,
+            &dev,
+        )
+        .unwrap()
+    };
     let policy = Policy::new(&cfg, vb).unwrap();
-    let io = candle_core::safetensors::load(dir.join("policy_2d-exact_io.safetensors"), &dev).unwrap();
-    let inputs = |visual: Tensor, goal: Option<Tensor>| PolicyInputs { visual, proprio: io["proprio"].clone(), goal };
+    let io =
+        candle_core::safetensors::load(dir.join("policy_2d-exact_io.safetensors"), &dev).unwrap();
+    let inputs = |visual: Tensor, goal: Option<Tensor>| PolicyInputs {
+        visual,
+        proprio: io["proprio"].clone(),
+        goal,
+    };
     let base = inputs(io["visual"].clone(), io.get("goal").cloned());
     assert_eq!(policy.tokens(&base).unwrap().dims(), &[3, 85, 256]);
     let a = policy.forward(&base, false).unwrap();
@@ -63,11 +90,25 @@ fn token_layout_is_frame_major_with_the_action_token_last() {
     let oldest = io["visual"].narrow(1, 0, 1).unwrap();
     let rest = io["visual"].narrow(1, 1, 4).unwrap();
     let visual = Tensor::cat(&[&(oldest + 1.0).unwrap(), &rest], 1).unwrap();
-    let b = policy.forward(&inputs(visual, io.get("goal").cloned()), false).unwrap();
-    let d = (&a - b).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-    assert!(d > 0.0, "the oldest frame has no effect on the current action");
+    let b = policy
+        .forward(&inputs(visual, io.get("goal").cloned()), false)
+        .unwrap();
+    let d = (&a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        d > 0.0,
+        "the oldest frame has no effect on the current action"
+    );
     // A goal mode with a goal token needs the goal input.
-    assert!(policy.forward(&inputs(io["visual"].clone(), None), false).is_err());
+    assert!(policy
+        .forward(&inputs(io["visual"].clone(), None), false)
+        .is_err());
 }
 
 #[test]
@@ -84,10 +125,18 @@ fn every_parameter_gets_a_gradient() {
         goal: Some(Tensor::rand(0f32, 1.0, (2, 5, 4), &dev).unwrap()),
     };
     let target = Tensor::randn(0f32, 1.0, (2, 10, 8), &dev).unwrap();
-    let loss = slotscope::train::bc_loss(&policy.forward(&x, false).unwrap(), &(target.abs().unwrap().clamp(0f32, 1f32).unwrap())).unwrap();
+    let loss = slotscope::train::bc_loss(
+        &policy.forward(&x, false).unwrap(),
+        &(target.abs().unwrap().clamp(0f32, 1f32).unwrap()),
+    )
+    .unwrap();
     let grads = loss.backward().unwrap();
     let data = varmap.data().lock().unwrap();
-    let missing: Vec<&String> = data.iter().filter(|(_, v)| grads.get(v.as_tensor()).is_none()).map(|(k, _)| k).collect();
+    let missing: Vec<&String> = data
+        .iter()
+        .filter(|(_, v)| grads.get(v.as_tensor()).is_none())
+        .map(|(k, _)| k)
+        .collect();
     assert!(missing.is_empty(), "no gradient for {missing:?}");
     assert!(data.len() > 20);
 }
@@ -103,45 +152,88 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
     // the visual tokens carry the phase t/30, so both are learnable.
     for demo in 0..4u32 {
         let t = 30usize;
-        let phase: Vec<f32> = (0..t).flat_map(|i| std::iter::repeat(i as f32 / t as f32).take(2 * 8)).collect();
-        let proprio: Vec<f32> = (0..t).flat_map(|i| (0..7).map(move |j| ((i + j) as f32 * 0.05 + demo as f32 * 0.1).sin())).collect();
+        let phase: Vec<f32> = (0..t)
+            .flat_map(|i| std::iter::repeat(i as f32 / t as f32).take(2 * 8))
+            .collect();
+        let proprio: Vec<f32> = (0..t)
+            .flat_map(|i| (0..7).map(move |j| ((i + j) as f32 * 0.05 + demo as f32 * 0.1).sin()))
+            .collect();
         let actions: Vec<f32> = (0..t)
             .flat_map(|i| {
-                let mut a: Vec<f32> = (0..7).map(|j| ((i + j) as f32 * 0.05 + demo as f32 * 0.1).sin() + 0.1).collect();
+                let mut a: Vec<f32> = (0..7)
+                    .map(|j| ((i + j) as f32 * 0.05 + demo as f32 * 0.1).sin() + 0.1)
+                    .collect();
                 a.push(if i < t / 2 { 1.0 } else { -1.0 });
                 a
             })
             .collect();
         let mut m: HashMap<String, Tensor> = HashMap::new();
-        m.insert("tokens".into(), Tensor::from_vec(phase, (t, 2, 8), &dev).unwrap());
-        m.insert("proprio".into(), Tensor::from_vec(proprio, (t, 7), &dev).unwrap());
-        m.insert("actions".into(), Tensor::from_vec(actions, (t, 8), &dev).unwrap());
-        m.insert("goal_2d_exact".into(), Tensor::full(0.5f32, (t, 4), &dev).unwrap());
-        candle_core::safetensors::save(&m, feats.join(format!("demo_{demo:05}.safetensors"))).unwrap();
+        m.insert(
+            "tokens".into(),
+            Tensor::from_vec(phase, (t, 2, 8), &dev).unwrap(),
+        );
+        m.insert(
+            "proprio".into(),
+            Tensor::from_vec(proprio, (t, 7), &dev).unwrap(),
+        );
+        m.insert(
+            "actions".into(),
+            Tensor::from_vec(actions, (t, 8), &dev).unwrap(),
+        );
+        m.insert(
+            "goal_2d_exact".into(),
+            Tensor::full(0.5f32, (t, 4), &dev).unwrap(),
+        );
+        candle_core::safetensors::save(&m, feats.join(format!("demo_{demo:05}.safetensors")))
+            .unwrap();
     }
     let out = dir.join("run");
     let o = run(&[
-        "train", "--features", feats.to_str().unwrap(), "--goal", "2d-exact", "--config", "tiny", "--epochs", "30",
-        "--save-every", "10", "--batch-size", "16", "--lr", "3e-3", "--out", out.to_str().unwrap(),
+        "train",
+        "--features",
+        feats.to_str().unwrap(),
+        "--goal",
+        "2d-exact",
+        "--config",
+        "tiny",
+        "--epochs",
+        "30",
+        "--save-every",
+        "10",
+        "--batch-size",
+        "16",
+        "--lr",
+        "3e-3",
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", text(&o));
     let table = String::from_utf8_lossy(&o.stdout);
     let losses: Vec<f64> = table
         .lines()
         .filter_map(|l| {
-            let cells: Vec<&str> = l.split(['│', '┆']).map(str::trim).filter(|c| !c.is_empty()).collect();
+            let cells: Vec<&str> = l
+                .split(['│', '┆'])
+                .map(str::trim)
+                .filter(|c| !c.is_empty())
+                .collect();
             (cells.len() == 2).then(|| cells[1].parse().ok()).flatten()
         })
         .collect();
     assert_eq!(losses.len(), 30, "{table}");
     let best_late = losses[25..].iter().copied().fold(f64::INFINITY, f64::min);
-    assert!(best_late * 10.0 < losses[0], "the loss did not fall 10×: {} → {best_late}", losses[0]);
+    assert!(
+        best_late * 10.0 < losses[0],
+        "the loss did not fall 10×: {} → {best_late}",
+        losses[0]
+    );
     let curve = std::fs::read_to_string(out.join("loss.csv")).unwrap();
     assert_eq!(curve.lines().count(), 31, "header + one line per epoch");
     for e in [10, 20, 30] {
         assert!(out.join(format!("ckpt_{e:04}/model.safetensors")).is_file());
     }
-    let (policy, cfg, norm) = slotscope::train::load_checkpoint(&out.join("ckpt_0030"), &dev).unwrap();
+    let (policy, cfg, norm) =
+        slotscope::train::load_checkpoint(&out.join("ckpt_0030"), &dev).unwrap();
     assert_eq!((cfg.visual_tokens, cfg.visual_dim), (2, 8));
     let x = PolicyInputs {
         visual: Tensor::full(0.1f32, (1, 5, 2, 8), &dev).unwrap(),
@@ -160,17 +252,54 @@ fn each_frames_action_token_sees_only_earlier_frames() {
     let dir = fixtures();
     let dev = Device::Cpu;
     let cfg = PolicyConfig::paper(GoalMode::TwoDExact);
-    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("policy_2d-exact.safetensors")], DType::F32, &dev).unwrap() };
+    let vb = unsafe {
+        VarBuilder::from_mmaped_safetensors(
+            &[dir.join("policy_2d-exact.safetensors")],
+            DType::F32,
+            &dev,
+        )
+        .unwrap()
+    };
     let policy = Policy::new(&cfg, vb).unwrap();
-    let io = candle_core::safetensors::load(dir.join("policy_2d-exact_io.safetensors"), &dev).unwrap();
-    let with_visual = |v: Tensor| PolicyInputs { visual: v, proprio: io["proprio"].clone(), goal: io.get("goal").cloned() };
-    let a = policy.action_token_outputs(&with_visual(io["visual"].clone()), false).unwrap();
+    let io =
+        candle_core::safetensors::load(dir.join("policy_2d-exact_io.safetensors"), &dev).unwrap();
+    let with_visual = |v: Tensor| PolicyInputs {
+        visual: v,
+        proprio: io["proprio"].clone(),
+        goal: io.get("goal").cloned(),
+    };
+    let a = policy
+        .action_token_outputs(&with_visual(io["visual"].clone()), false)
+        .unwrap();
     // Change frame 2 only: action tokens of frames 0 and 1 must not move; frames 2–4 must.
     let v = &io["visual"];
-    let changed = Tensor::cat(&[&v.narrow(1, 0, 2).unwrap(), &(v.narrow(1, 2, 1).unwrap() + 1.0).unwrap(), &v.narrow(1, 3, 2).unwrap()], 1).unwrap();
-    let b = policy.action_token_outputs(&with_visual(changed), false).unwrap();
-    let diff = |f: usize| (a.narrow(1, f, 1).unwrap() - b.narrow(1, f, 1).unwrap()).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-    assert_eq!((diff(0), diff(1)), (0.0, 0.0), "earlier frames saw a later one");
+    let changed = Tensor::cat(
+        &[
+            &v.narrow(1, 0, 2).unwrap(),
+            &(v.narrow(1, 2, 1).unwrap() + 1.0).unwrap(),
+            &v.narrow(1, 3, 2).unwrap(),
+        ],
+        1,
+    )
+    .unwrap();
+    let b = policy
+        .action_token_outputs(&with_visual(changed), false)
+        .unwrap();
+    let diff = |f: usize| {
+        (a.narrow(1, f, 1).unwrap() - b.narrow(1, f, 1).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    assert_eq!(
+        (diff(0), diff(1)),
+        (0.0, 0.0),
+        "earlier frames saw a later one"
+    );
     assert!(diff(2) > 0.0 && diff(3) > 0.0 && diff(4) > 0.0);
 }
 
@@ -182,8 +311,14 @@ fn checkpoint_save_load_gives_identical_outputs() {
     cfg.visual_dim = 8;
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
     let norm = slotscope_core::policy::normalize::Normalization {
-        action_joints: slotscope_core::policy::normalize::ZScore { mean: vec![0.1; 7], std: vec![0.5; 7] },
-        proprio: slotscope_core::policy::normalize::ZScore { mean: vec![0.0; 7], std: vec![1.0; 7] },
+        action_joints: slotscope_core::policy::normalize::ZScore {
+            mean: vec![0.1; 7],
+            std: vec![0.5; 7],
+        },
+        proprio: slotscope_core::policy::normalize::ZScore {
+            mean: vec![0.0; 7],
+            std: vec![1.0; 7],
+        },
     };
     let dir = scratch("ckpt-roundtrip");
     slotscope::train::save_checkpoint(&dir.join("ckpt"), &varmap, &cfg, &norm).unwrap();
@@ -194,6 +329,12 @@ fn checkpoint_save_load_gives_identical_outputs() {
         proprio: Tensor::randn(0f32, 1.0, (2, 5, 7), &dev).unwrap(),
         goal: None,
     };
-    let (a, b) = (policy.forward(&x, false).unwrap(), loaded.forward(&x, false).unwrap());
-    assert_eq!(a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    let (a, b) = (
+        policy.forward(&x, false).unwrap(),
+        loaded.forward(&x, false).unwrap(),
+    );
+    assert_eq!(
+        a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        b.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    );
 }

@@ -19,9 +19,14 @@ pub fn sim(args: &BenchSimArgs) -> Result<()> {
         bail!("the motion planner found no solution for seed {SEED}");
     };
     let mut table = Table::new();
-    table
-        .load_preset(UTF8_FULL_CONDENSED)
-        .set_header(["env", "cameras", "resolution", "Rust via bridge (steps/s)", "Python loop (steps/s)", "Rust / Python"]);
+    table.load_preset(UTF8_FULL_CONDENSED).set_header([
+        "env",
+        "cameras",
+        "resolution",
+        "Rust via bridge (steps/s)",
+        "Python loop (steps/s)",
+        "Rust / Python",
+    ]);
     for resolution in [224u32, 128] {
         let mut config = SimConfig::new(args.env);
         config.resolution = resolution;
@@ -40,7 +45,10 @@ pub fn sim(args: &BenchSimArgs) -> Result<()> {
         eprintln!("{resolution}²: {rust:.2} steps/s through the bridge, {python:.2} in Python");
     }
     println!("{table}");
-    println!("(each figure: {} timed steps after {} warm-up steps, expert actions for seed {SEED})", args.steps, args.warmup);
+    println!(
+        "(each figure: {} timed steps after {} warm-up steps, expert actions for seed {SEED})",
+        args.steps, args.warmup
+    );
     Ok(())
 }
 
@@ -69,7 +77,10 @@ fn python_steps_per_second(s: &Sim, actions: &[[f32; 8]], warmup: u32, steps: u3
         let flat: Vec<f32> = actions.iter().flatten().copied().collect();
         let arr = numpy::PyArray1::from_vec(py, flat);
         let rate: f64 = bench
-            .call_method1("steps_per_second", (s.session(py), arr, SEED, warmup, steps))
+            .call_method1(
+                "steps_per_second",
+                (s.session(py), arr, SEED, warmup, steps),
+            )
             .py(py)?
             .extract()?;
         Ok(rate)

@@ -26,7 +26,10 @@ fn fixtures(weights: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
     let dir = std::env::temp_dir().join("slotscope-bench-encoder");
     let ckpt = dir.join("checkpoint.pt.tar");
     if !dir.join("a.png").is_file() || (weights.is_none() && !ckpt.is_file()) {
-        eprintln!("generating seeded weights and images in {} (tests/reference/encoders.py)", dir.display());
+        eprintln!(
+            "generating seeded weights and images in {} (tests/reference/encoders.py)",
+            dir.display()
+        );
         let o = Command::new(python())
             .arg(reference_dir().join("encoders.py"))
             .arg("--out")
@@ -34,7 +37,10 @@ fn fixtures(weights: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
             .output()
             .with_context(|| format!("running {}", python().display()))?;
         if !o.status.success() {
-            bail!("tests/reference/encoders.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+            bail!(
+                "tests/reference/encoders.py failed:\n{}",
+                String::from_utf8_lossy(&o.stderr)
+            );
         }
     }
     Ok((dir.clone(), weights.map(Path::to_path_buf).unwrap_or(ckpt)))
@@ -47,7 +53,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     let (dir, weights) = fixtures(args.weights.as_deref())?;
-    let images = [load_image(&dir.join("a.png"))?, load_image(&dir.join("b.png"))?];
+    let images = [
+        load_image(&dir.join("a.png"))?,
+        load_image(&dir.join("b.png"))?,
+    ];
     let device = Device::Cpu;
     let x = preprocess(&[&images[0], &images[1]], &device)?;
     let bar = ProgressBar::new(EncoderKind::ALL.len() as u64 + 1)
@@ -55,7 +64,8 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     let mut rust = HashMap::new();
     for kind in EncoderKind::ALL {
         bar.set_message(format!("candle {kind}"));
-        let enc = Encoder::load(kind, &weights, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
+        let enc = Encoder::load(kind, &weights, &device)
+            .map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
         let mut times = Vec::new();
         for i in 0..args.warmup + args.iters {
             let t0 = Instant::now();
@@ -72,16 +82,28 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     cmd.arg(reference_dir().join("bench.py"))
         .arg("--weights")
         .arg(&weights)
-        .args(["--iters", &args.iters.to_string(), "--warmup", &args.warmup.to_string()])
-        .args(["--threads", &candle_core::utils::get_num_threads().to_string()]);
+        .args([
+            "--iters",
+            &args.iters.to_string(),
+            "--warmup",
+            &args.warmup.to_string(),
+        ])
+        .args([
+            "--threads",
+            &candle_core::utils::get_num_threads().to_string(),
+        ]);
     if args.bf16 {
         cmd.arg("--bf16");
     }
     let o = cmd.output().context("running tests/reference/bench.py")?;
     if !o.status.success() {
-        bail!("tests/reference/bench.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+        bail!(
+            "tests/reference/bench.py failed:\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
-    let torch: serde_json::Value = serde_json::from_slice(o.stdout.trim_ascii()).context("bench.py output")?;
+    let torch: serde_json::Value =
+        serde_json::from_slice(o.stdout.trim_ascii()).context("bench.py output")?;
     bar.finish_and_clear();
 
     let mut table = Table::new();
@@ -95,7 +117,9 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     for kind in EncoderKind::ALL {
         let ours = rust[&kind];
         let theirs = torch[kind.id()].as_f64().unwrap_or(f64::NAN);
-        let bf16 = torch.get(format!("{}/bf16", kind.id())).and_then(|v| v.as_f64());
+        let bf16 = torch
+            .get(format!("{}/bf16", kind.id()))
+            .and_then(|v| v.as_f64());
         table.add_row([
             kind.id().to_owned(),
             format!("{ours:.1}"),

@@ -38,10 +38,20 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let varmap = VarMap::new();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
     let x1 = inputs(1, &dev)?;
-    let infer = median_ms(|| Ok(policy.forward(&x1, false).map(|_| ())?), args.warmup, args.iters)?;
+    let infer = median_ms(
+        || Ok(policy.forward(&x1, false).map(|_| ())?),
+        args.warmup,
+        args.iters,
+    )?;
     let xb = inputs(args.batch, &dev)?;
     let y = Tensor::rand(0f32, 1.0, (args.batch, 10, 8), &dev)?;
-    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), candle_nn::ParamsAdamW { lr: 1e-4, ..Default::default() })?;
+    let mut opt = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: 1e-4,
+            ..Default::default()
+        },
+    )?;
     let train = median_ms(
         || {
             let loss = crate::train::bc_loss(&policy.forward(&xb, true)?, &y)?;
@@ -54,21 +64,57 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference/bench_policy.py");
     let o = std::process::Command::new(crate::python::venv_dir().join("bin/python"))
         .arg(script)
-        .args(["--iters", &args.iters.to_string(), "--warmup", &args.warmup.to_string(), "--batch", &args.batch.to_string()])
-        .args(["--threads", &candle_core::utils::get_num_threads().to_string()])
+        .args([
+            "--iters",
+            &args.iters.to_string(),
+            "--warmup",
+            &args.warmup.to_string(),
+            "--batch",
+            &args.batch.to_string(),
+        ])
+        .args([
+            "--threads",
+            &candle_core::utils::get_num_threads().to_string(),
+        ])
         .output()
         .context("running tests/reference/bench_policy.py")?;
     if !o.status.success() {
-        bail!("tests/reference/bench_policy.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+        bail!(
+            "tests/reference/bench_policy.py failed:\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
     let torch: serde_json::Value = serde_json::from_slice(o.stdout.trim_ascii())?;
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header(["paper policy (2d-exact)", "candle (ms)", "PyTorch (ms)", "candle / PyTorch"]);
-    for (name, ours, key) in [("one policy step, batch 1", infer, "infer"), (&*format!("one training step, batch {}", args.batch), train, "train")] {
+    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+        "paper policy (2d-exact)",
+        "candle (ms)",
+        "PyTorch (ms)",
+        "candle / PyTorch",
+    ]);
+    for (name, ours, key) in [
+        ("one policy step, batch 1", infer, "infer"),
+        (
+            &*format!("one training step, batch {}", args.batch),
+            train,
+            "train",
+        ),
+    ] {
         let theirs = torch[key].as_f64().unwrap_or(f64::NAN);
-        t.add_row([name.to_owned(), format!("{ours:.2}"), format!("{theirs:.2}"), format!("{:.2}", ours / theirs)]);
+        t.add_row([
+            name.to_owned(),
+            format!("{ours:.2}"),
+            format!("{theirs:.2}"),
+            format!("{:.2}", ours / theirs),
+        ]);
     }
     println!("{t}");
-    println!("median of {} after {} warm-up; {} threads; torch {}", args.iters, args.warmup, candle_core::utils::get_num_threads(), torch["_torch"].as_str().unwrap_or("?"));
+    println!(
+        "median of {} after {} warm-up; {} threads; torch {}",
+        args.iters,
+        args.warmup,
+        candle_core::utils::get_num_threads(),
+        torch["_torch"].as_str().unwrap_or("?")
+    );
     Ok(())
 }

@@ -6,7 +6,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser, Debug)]
-#[command(name = "slotscope", version, about = "Record, replay and inspect object-centric visuomotor policies on ManiSkill3")]
+#[command(
+    name = "slotscope",
+    version,
+    about = "Record, replay and inspect object-centric visuomotor policies on ManiSkill3"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -297,11 +301,15 @@ pub fn main() -> ExitCode {
         Command::Demos(args) => crate::demos::run(&args),
         Command::Features(args) => crate::features::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => crate::train::run(&args).map(|()| ExitCode::SUCCESS),
-        Command::Bench { what: BenchCommand::Sim(args) } => crate::bench::sim(&args).map(|()| ExitCode::SUCCESS),
-        Command::Bench { what: BenchCommand::Policy(args) } => crate::bench_policy::run(&args).map(|()| ExitCode::SUCCESS),
-        Command::Bench { what: BenchCommand::Encoder(args) } => {
-            crate::bench_encoder::run(&args).map(|()| ExitCode::SUCCESS)
-        }
+        Command::Bench {
+            what: BenchCommand::Sim(args),
+        } => crate::bench::sim(&args).map(|()| ExitCode::SUCCESS),
+        Command::Bench {
+            what: BenchCommand::Policy(args),
+        } => crate::bench_policy::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Bench {
+            what: BenchCommand::Encoder(args),
+        } => crate::bench_encoder::run(&args).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -17,7 +17,9 @@ pub const FIRST_EVAL_SEED: u64 = 10_000;
 
 /// `"a..b"`: seeds a through b, both included (the paper's "seeds 0–9,999" is `0..9999`).
 pub fn parse_seeds(s: &str) -> Result<std::ops::RangeInclusive<u64>> {
-    let (a, b) = s.split_once("..").with_context(|| format!("--seeds {s:?}: expected FIRST..LAST, e.g. 0..9999"))?;
+    let (a, b) = s
+        .split_once("..")
+        .with_context(|| format!("--seeds {s:?}: expected FIRST..LAST, e.g. 0..9999"))?;
     let (a, b): (u64, u64) = (a.trim().parse()?, b.trim().parse()?);
     if a > b {
         bail!("--seeds {s:?}: the first seed is after the last");
@@ -34,24 +36,35 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
             args.seeds
         );
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let interrupted = Arc::new(AtomicBool::new(false));
     {
         let flag = interrupted.clone();
-        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+            .context("installing the Ctrl-C handler")?;
     }
     python::init()?;
     let start = Instant::now();
     crate::sim::with_sim(|py| -> Result<ExitCode> {
         let module = py.import("slotscope_sim.demos").py(py)?;
-        let done: Vec<(u64, bool, u32)> =
-            module.call_method1("attempted", (args.out.to_string_lossy().as_ref(),)).py(py)?.extract()?;
+        let done: Vec<(u64, bool, u32)> = module
+            .call_method1("attempted", (args.out.to_string_lossy().as_ref(),))
+            .py(py)?
+            .extract()?;
         let attempted: std::collections::HashSet<u64> = done.iter().map(|d| d.0).collect();
-        let mut kept: Vec<u32> = done.iter().filter(|d| d.1 && seeds.contains(&d.0)).map(|d| d.2).collect();
+        let mut kept: Vec<u32> = done
+            .iter()
+            .filter(|d| d.1 && seeds.contains(&d.0))
+            .map(|d| d.2)
+            .collect();
         let previously = kept.len();
         let todo: Vec<u64> = seeds.clone().filter(|s| !attempted.contains(s)).collect();
         let bar = ProgressBar::new(args.count as u64).with_style(
-            ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} demos  {msg}").unwrap(),
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} demos  {msg}",
+            )
+            .unwrap(),
         );
         bar.set_position(kept.len().min(args.count as usize) as u64);
         let mut tried = 0usize;
@@ -59,27 +72,44 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
         if kept.len() < args.count as usize && !todo.is_empty() {
             let writer = module
                 .getattr("DemoWriter")?
-                .call1((args.env.as_str(), args.out.to_string_lossy().as_ref(), todo[0]))
+                .call1((
+                    args.env.as_str(),
+                    args.out.to_string_lossy().as_ref(),
+                    todo[0],
+                ))
                 .py(py)?;
             for seed in todo {
                 if kept.len() >= args.count as usize || interrupted.load(Ordering::SeqCst) {
                     break;
                 }
-                let (ok, steps): (bool, u32) = writer.call_method1("record", (seed,)).py(py)?.extract()?;
+                let (ok, steps): (bool, u32) =
+                    writer.call_method1("record", (seed,)).py(py)?.extract()?;
                 tried += 1;
                 if ok {
                     kept.push(steps);
                     bar.inc(1);
                 }
-                bar.set_message(format!("seed {seed}, {} kept of {tried} tried this run", kept.len() - previously));
+                bar.set_message(format!(
+                    "seed {seed}, {} kept of {tried} tried this run",
+                    kept.len() - previously
+                ));
             }
             writer.call_method0("close").py(py)?;
         }
         bar.finish_and_clear();
         let mut t = Table::new();
-        t.load_preset(UTF8_FULL_CONDENSED)
-            .set_header(["env", "demos kept", "tried this run", "earlier runs", "steps min / mean / max", "wall time"]);
-        let (min, max) = (kept.iter().min().copied().unwrap_or(0), kept.iter().max().copied().unwrap_or(0));
+        t.load_preset(UTF8_FULL_CONDENSED).set_header([
+            "env",
+            "demos kept",
+            "tried this run",
+            "earlier runs",
+            "steps min / mean / max",
+            "wall time",
+        ]);
+        let (min, max) = (
+            kept.iter().min().copied().unwrap_or(0),
+            kept.iter().max().copied().unwrap_or(0),
+        );
         let mean = kept.iter().map(|&s| s as f64).sum::<f64>() / kept.len().max(1) as f64;
         t.add_row([
             args.env.to_string(),
@@ -90,13 +120,22 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
             format!("{:.1} s", start.elapsed().as_secs_f64()),
         ]);
         println!("{t}");
-        println!("demos: {} (ManiSkill trajectory format, part-*.h5 + .json)", args.out.display());
+        println!(
+            "demos: {} (ManiSkill trajectory format, part-*.h5 + .json)",
+            args.out.display()
+        );
         if interrupted.load(Ordering::SeqCst) {
-            eprintln!("interrupted: the demos above are saved; run the same command again to continue");
+            eprintln!(
+                "interrupted: the demos above are saved; run the same command again to continue"
+            );
             return Ok(ExitCode::from(EXIT_INTERRUPTED));
         }
         if kept.len() < args.count as usize {
-            bail!("only {} successful demos in seeds {}; widen --seeds", kept.len(), args.seeds);
+            bail!(
+                "only {} successful demos in seeds {}; widen --seeds",
+                kept.len(),
+                args.seeds
+            );
         }
         Ok(ExitCode::SUCCESS)
     })

@@ -26,21 +26,32 @@ pub fn device(arg: DeviceArg) -> Result<Device> {
 /// shorter side is resized to 224 with a triangle (bilinear, antialiased) filter, then the
 /// centre 224×224 is cropped.
 pub fn load_image(path: &Path) -> Result<Vec<u8>> {
-    let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?.to_rgb8();
+    let img = image::open(path)
+        .with_context(|| format!("cannot read image {}", path.display()))?
+        .to_rgb8();
     let (w, h) = img.dimensions();
     let s = IMAGE_SIZE as u32;
     if (w, h) == (s, s) {
         return Ok(img.into_raw());
     }
-    let (nw, nh) = if w <= h { (s, (h as u64 * s as u64 / w as u64) as u32) } else { ((w as u64 * s as u64 / h as u64) as u32, s) };
+    let (nw, nh) = if w <= h {
+        (s, (h as u64 * s as u64 / w as u64) as u32)
+    } else {
+        ((w as u64 * s as u64 / h as u64) as u32, s)
+    };
     let resized = image::imageops::resize(&img, nw, nh, FilterType::Triangle);
     let (x0, y0) = ((nw - s) / 2, (nh - s) / 2);
-    Ok(image::imageops::crop_imm(&resized, x0, y0, s, s).to_image().into_raw())
+    Ok(image::imageops::crop_imm(&resized, x0, y0, s, s)
+        .to_image()
+        .into_raw())
 }
 
 /// Encodes every camera of one observation as one batch and turns the outputs into what the
 /// recording shows. Renders that are not 224² are resized (triangle filter) for the encoder.
-pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) -> Result<Vec<crate::recording::CameraEncoding>> {
+pub fn encode_observation(
+    encoder: &Encoder,
+    obs: &slotscope_core::Observation,
+) -> Result<Vec<crate::recording::CameraEncoding>> {
     let s = IMAGE_SIZE as u32;
     let images: Vec<Vec<u8>> = obs
         .cameras
@@ -49,7 +60,8 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
             if (c.width(), c.height()) == (s, s) {
                 c.rgb.clone()
             } else {
-                let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone()).expect("rgb matches its size");
+                let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone())
+                    .expect("rgb matches its size");
                 image::imageops::resize(&img, s, s, FilterType::Triangle).into_raw()
             }
         })
@@ -58,7 +70,11 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
     let out = encoder.encode(&preprocess(&refs, encoder.device())?)?;
     let grid = IMAGE_SIZE / 16;
     let winners = match &out.masks {
-        Some(m) => Some(m.argmax(candle_core::D::Minus1)?.to_device(&Device::Cpu)?.to_vec2::<u32>()?),
+        Some(m) => Some(
+            m.argmax(candle_core::D::Minus1)?
+                .to_device(&Device::Cpu)?
+                .to_vec2::<u32>()?,
+        ),
         None => None,
     };
     let counts = match &out.patch_counts {
@@ -80,7 +96,11 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
 }
 
 /// Loads an encoder with a one-line error.
-pub fn load_encoder(kind: slotscope_core::encoders::EncoderKind, weights: &Path, device: &Device) -> Result<Encoder> {
+pub fn load_encoder(
+    kind: slotscope_core::encoders::EncoderKind,
+    weights: &Path,
+    device: &Device,
+) -> Result<Encoder> {
     Encoder::load(kind, weights, device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))
 }
 
@@ -89,9 +109,14 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         bail!("give at least one --image");
     }
     // Fail on the output before the (slow) weight loading.
-    std::fs::File::create(&args.out).with_context(|| format!("cannot write --out {}", args.out.display()))?;
+    std::fs::File::create(&args.out)
+        .with_context(|| format!("cannot write --out {}", args.out.display()))?;
     let device = device(args.device)?;
-    let images: Vec<Vec<u8>> = args.image.iter().map(|p| load_image(p)).collect::<Result<_>>()?;
+    let images: Vec<Vec<u8>> = args
+        .image
+        .iter()
+        .map(|p| load_image(p))
+        .collect::<Result<_>>()?;
     let t0 = Instant::now();
     let encoder = load_encoder(args.encoder.into(), &args.weights, &device)?;
     let load_s = t0.elapsed().as_secs_f64();
@@ -102,14 +127,21 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
     let enc_s = t1.elapsed().as_secs_f64();
     let mut tensors: HashMap<String, Tensor> = HashMap::new();
     tensors.insert("tokens".into(), out.tokens.to_device(&Device::Cpu)?);
-    for (name, t) in [("masks", &out.masks), ("patch_counts", &out.patch_counts), ("attention", &out.attention)] {
+    for (name, t) in [
+        ("masks", &out.masks),
+        ("patch_counts", &out.patch_counts),
+        ("attention", &out.attention),
+    ] {
         if let Some(t) = t {
             tensors.insert(name.into(), t.to_device(&Device::Cpu)?);
         }
     }
     candle_core::safetensors::save(&tensors, &args.out)?;
     eprintln!("weights: {}", encoder.description());
-    let mut names: Vec<_> = tensors.iter().map(|(k, v)| format!("{k} {:?}", v.dims())).collect();
+    let mut names: Vec<_> = tensors
+        .iter()
+        .map(|(k, v)| format!("{k} {:?}", v.dims()))
+        .collect();
     names.sort();
     println!(
         "{}: {} image(s) → {} ({}); load {load_s:.2} s, encode {:.1} ms",

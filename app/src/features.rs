@@ -24,7 +24,8 @@ pub fn default_calibration() -> PathBuf {
 }
 
 pub fn load_calibration(path: &Path) -> Result<ApproxCalibration> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read the calibration {}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the calibration {}", path.display()))?;
     toml::from_str(&text).with_context(|| format!("bad calibration file {}", path.display()))
 }
 
@@ -32,29 +33,52 @@ fn load_demos(dir: &Path) -> Result<Vec<(u64, Vec<[f32; 8]>)>> {
     python::init()?;
     crate::sim::with_sim(|py| {
         let m = py.import("slotscope_sim.demos").py(py)?;
-        let list = m.call_method1("load", (dir.to_string_lossy().as_ref(),)).py(py)?;
+        let list = m
+            .call_method1("load", (dir.to_string_lossy().as_ref(),))
+            .py(py)?;
         let mut out = Vec::new();
         for item in list.try_iter()? {
             let (seed, actions): (u64, numpy::PyReadonlyArray2<'_, f32>) = item?.extract()?;
             let a = actions.as_array();
-            out.push((seed, a.rows().into_iter().map(|r| std::array::from_fn(|i| r[i])).collect()));
+            out.push((
+                seed,
+                a.rows()
+                    .into_iter()
+                    .map(|r| std::array::from_fn(|i| r[i]))
+                    .collect(),
+            ));
         }
         Ok(out)
     })
 }
 
 pub fn run(args: &FeaturesArgs) -> Result<()> {
-    let calibration = load_calibration(args.calibration.as_deref().unwrap_or(&default_calibration()))?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let calibration = load_calibration(
+        args.calibration
+            .as_deref()
+            .unwrap_or(&default_calibration()),
+    )?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &Device::Cpu)?;
     let demos = load_demos(&args.demos)?;
     if demos.is_empty() {
-        bail!("no demos in {} (make them with `slotscope demos --out {}`)", args.demos.display(), args.demos.display());
+        bail!(
+            "no demos in {} (make them with `slotscope demos --out {}`)",
+            args.demos.display(),
+            args.demos.display()
+        );
     }
-    let mut sim = Sim::new(SimConfig { max_episode_steps: 10_000, ..SimConfig::new(args.env) })?;
+    let mut sim = Sim::new(SimConfig {
+        max_episode_steps: 10_000,
+        ..SimConfig::new(args.env)
+    })?;
     let total: u64 = demos.iter().map(|d| d.1.len() as u64).sum();
     let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {msg}").unwrap(),
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {msg}",
+        )
+        .unwrap(),
     );
     let start = Instant::now();
     let (mut written, mut skipped, mut replay_failures) = (0usize, 0usize, Vec::new());
@@ -73,18 +97,28 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
             let refs: Vec<&[u8]> = images.iter().map(|v| v.as_slice()).collect();
             let tokens = encoder.encode(&preprocess(&refs, &Device::Cpu)?)?.tokens; // [cams, N, D]
             let (c, n, d) = tokens.dims3()?;
-            cols.entry("tokens").or_default().push(tokens.reshape((1, c * n, d))?);
+            cols.entry("tokens")
+                .or_default()
+                .push(tokens.reshape((1, c * n, d))?);
             let [b, s] = [&obs.cameras[0].camera, &obs.cameras[1].camera];
             let goal = obs.goal.map(f64::from);
-            let approx = |i: usize, cam: &slotscope_core::Camera| -> Result<slotscope_core::Camera> {
-                let name = &obs.cameras[i].name;
-                Ok(calibration.get(name).with_context(|| format!("calibration has no [{name}]"))?.apply(cam))
-            };
+            let approx =
+                |i: usize, cam: &slotscope_core::Camera| -> Result<slotscope_core::Camera> {
+                    let name = &obs.cameras[i].name;
+                    Ok(calibration
+                        .get(name)
+                        .with_context(|| format!("calibration has no [{name}]"))?
+                        .apply(cam))
+                };
             let (ab, as_) = (approx(0, b)?, approx(1, s)?);
             let row = |v: &[f32]| Tensor::from_slice(v, (1, v.len()), &Device::Cpu);
             cols.entry("proprio").or_default().push(row(&obs.qpos)?);
-            cols.entry("goal_2d_exact").or_default().push(row(&goal_2d([b, s], goal))?);
-            cols.entry("goal_2d_approx").or_default().push(row(&goal_2d([&ab, &as_], goal))?);
+            cols.entry("goal_2d_exact")
+                .or_default()
+                .push(row(&goal_2d([b, s], goal))?);
+            cols.entry("goal_2d_approx")
+                .or_default()
+                .push(row(&goal_2d([&ab, &as_], goal))?);
             cols.entry("goal_3d").or_default().push(row(&obs.goal)?);
             cols.entry("actions").or_default().push(row(a)?);
             obs = sim.step(a)?;
@@ -93,8 +127,10 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         if !obs.success {
             replay_failures.push(*seed);
         }
-        let tensors: HashMap<String, Tensor> =
-            cols.into_iter().map(|(k, v)| Ok((k.to_owned(), Tensor::cat(&v, 0)?))).collect::<Result<_>>()?;
+        let tensors: HashMap<String, Tensor> = cols
+            .into_iter()
+            .map(|(k, v)| Ok((k.to_owned(), Tensor::cat(&v, 0)?)))
+            .collect::<Result<_>>()?;
         // Write to a temporary name first: a shard that exists is complete.
         let tmp = shard.with_extension("partial");
         candle_core::safetensors::save(&tensors, &tmp)?;
@@ -109,9 +145,19 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         "demos": demos.iter().map(|d| serde_json::json!({"seed": d.0, "frames": d.1.len()})).collect::<Vec<_>>(),
         "replay_failures": replay_failures,
     });
-    std::fs::write(args.out.join("features.json"), serde_json::to_string_pretty(&manifest)?)?;
+    std::fs::write(
+        args.out.join("features.json"),
+        serde_json::to_string_pretty(&manifest)?,
+    )?;
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header(["demos", "written", "kept from earlier", "frames", "replays not successful", "wall time"]);
+    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+        "demos",
+        "written",
+        "kept from earlier",
+        "frames",
+        "replays not successful",
+        "wall time",
+    ]);
     t.add_row([
         demos.len().to_string(),
         written.to_string(),
@@ -121,7 +167,10 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         format!("{:.1} s", start.elapsed().as_secs_f64()),
     ]);
     println!("{t}");
-    println!("features: {} (one demo_<seed>.safetensors per demo, features.json)", args.out.display());
+    println!(
+        "features: {} (one demo_<seed>.safetensors per demo, features.json)",
+        args.out.display()
+    );
     Ok(())
 }
 
@@ -130,6 +179,7 @@ fn to_224(c: &slotscope_core::CameraFrame) -> Vec<u8> {
     if (c.width(), c.height()) == (s, s) {
         return c.rgb.clone();
     }
-    let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone()).expect("rgb matches its size");
+    let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone())
+        .expect("rgb matches its size");
     image::imageops::resize(&img, s, s, image::imageops::FilterType::Triangle).into_raw()
 }

@@ -15,14 +15,19 @@ pub fn venv_dir() -> PathBuf {
     if let Some(v) = std::env::var_os("SLOTSCOPE_VENV") {
         return PathBuf::from(v);
     }
-    let home = std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/root"));
+    let home = std::env::var_os("HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/root"));
     home.join(".cache/slotscope/venv")
 }
 
 fn site_packages(venv: &std::path::Path) -> Result<PathBuf> {
     let lib = venv.join("lib");
     let entries = std::fs::read_dir(&lib).with_context(|| {
-        format!("Python venv not found at {} (set SLOTSCOPE_VENV or {SETUP_HINT})", venv.display())
+        format!(
+            "Python venv not found at {} (set SLOTSCOPE_VENV or {SETUP_HINT})",
+            venv.display()
+        )
     })?;
     for e in entries.flatten() {
         let sp = e.path().join("site-packages");
@@ -30,7 +35,10 @@ fn site_packages(venv: &std::path::Path) -> Result<PathBuf> {
             return Ok(sp);
         }
     }
-    bail!("{} has no lib/python3.*/site-packages: the venv is broken; {SETUP_HINT}", venv.display())
+    bail!(
+        "{} has no lib/python3.*/site-packages: the venv is broken; {SETUP_HINT}",
+        venv.display()
+    )
 }
 
 static READY: OnceLock<std::result::Result<(), String>> = OnceLock::new();
@@ -47,14 +55,20 @@ pub fn init() -> Result<()> {
 fn init_once() -> Result<()> {
     let venv = venv_dir();
     if !venv.join("pyvenv.cfg").is_file() {
-        bail!("Python venv not found at {} (set SLOTSCOPE_VENV or {SETUP_HINT})", venv.display());
+        bail!(
+            "Python venv not found at {} (set SLOTSCOPE_VENV or {SETUP_HINT})",
+            venv.display()
+        );
     }
     let site = site_packages(&venv)?;
     Python::initialize();
     Python::attach(|py| -> Result<()> {
         let info = py.version_info();
         let version = (info.major, info.minor);
-        let want = site.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned());
+        let want = site
+            .parent()
+            .and_then(|p| p.file_name())
+            .map(|n| n.to_string_lossy().into_owned());
         let have = format!("python{}.{}", version.0, version.1);
         if want.as_deref() != Some(have.as_str()) {
             bail!(
@@ -70,7 +84,10 @@ fn init_once() -> Result<()> {
             .map_err(|e| py_error(py, e))?;
         // Put the venv first so its packages win over any system ones.
         let sys = py.import("sys").map_err(|e| py_error(py, e))?;
-        let path = sys.getattr("path")?.cast_into::<PyList>().map_err(|e| anyhow!("{e}"))?;
+        let path = sys
+            .getattr("path")?
+            .cast_into::<PyList>()
+            .map_err(|e| anyhow!("{e}"))?;
         path.insert(0, site.to_string_lossy().as_ref())?;
         // The binary drives the sim_py of the checkout it was built from, whichever checkout
         // the venv's editable install points at.
@@ -78,11 +95,20 @@ fn init_once() -> Result<()> {
         if own.join("slotscope_sim/__init__.py").is_file() {
             path.insert(0, own.to_string_lossy().as_ref())?;
         }
-        sys.setattr("executable", venv.join("bin/python").to_string_lossy().as_ref())?;
-        for (module, what) in [("mani_skill", "ManiSkill"), ("slotscope_sim", "the slotscope_sim package")] {
+        sys.setattr(
+            "executable",
+            venv.join("bin/python").to_string_lossy().as_ref(),
+        )?;
+        for (module, what) in [
+            ("mani_skill", "ManiSkill"),
+            ("slotscope_sim", "the slotscope_sim package"),
+        ] {
             if let Err(e) = py.import(module) {
                 if e.is_instance_of::<pyo3::exceptions::PyModuleNotFoundError>(py) {
-                    bail!("{what} is not installed in the venv at {}; {SETUP_HINT}", venv.display());
+                    bail!(
+                        "{what} is not installed in the venv at {}; {SETUP_HINT}",
+                        venv.display()
+                    );
                 }
                 return Err(py_error(py, e));
             }
@@ -94,11 +120,18 @@ fn init_once() -> Result<()> {
 /// A Python exception as a Rust error: the exception line first, then the full traceback.
 pub fn py_error(py: Python<'_>, err: PyErr) -> anyhow::Error {
     let summary = err.value(py).to_string();
-    let kind = err.get_type(py).name().map(|n| n.to_string()).unwrap_or_else(|_| "Exception".into());
+    let kind = err
+        .get_type(py)
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_else(|_| "Exception".into());
     let traceback = (|| -> PyResult<String> {
         let tb = py.import("traceback")?;
         // The traceback lives in the PyErr, not (yet) on the exception object.
-        let lines = tb.call_method1("format_exception", (err.get_type(py), err.value(py), err.traceback(py)))?;
+        let lines = tb.call_method1(
+            "format_exception",
+            (err.get_type(py), err.value(py), err.traceback(py)),
+        )?;
         let joined: String = lines.extract::<Vec<String>>()?.concat();
         Ok(joined)
     })()
@@ -109,7 +142,8 @@ pub fn py_error(py: Python<'_>, err: PyErr) -> anyhow::Error {
 
 /// Extra advice for errors whose fix is a system package.
 fn render_hint(message: &str) -> String {
-    if message.contains("physical device") || message.contains("Vulkan") || message.contains("vk::") {
+    if message.contains("physical device") || message.contains("Vulkan") || message.contains("vk::")
+    {
         "\nhint: no usable Vulkan device; install Mesa lavapipe: \
          `apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1` (scripts/setup.sh does this)"
             .into()

@@ -18,26 +18,37 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     // Fail on the output paths and the config before paying for the simulator.
     let file = RrdFile::create(&args.out)?;
     let thresholds = crate::taxonomy::load_thresholds(
-        args.taxonomy_config.as_deref().unwrap_or(&crate::taxonomy::default_config()),
+        args.taxonomy_config
+            .as_deref()
+            .unwrap_or(&crate::taxonomy::default_config()),
     )?;
     let encoder = match (&args.encoder, &args.weights) {
-        (Some(kind), Some(w)) => Some(crate::encode::load_encoder((*kind).into(), w, &candle_core::Device::Cpu)?),
+        (Some(kind), Some(w)) => Some(crate::encode::load_encoder(
+            (*kind).into(),
+            w,
+            &candle_core::Device::Cpu,
+        )?),
         _ => None,
     };
     let mut traces = match &args.traces {
         Some(p) => Some(std::io::BufWriter::new(
-            std::fs::File::create(p).with_context(|| format!("cannot write --traces {}", p.display()))?,
+            std::fs::File::create(p)
+                .with_context(|| format!("cannot write --traces {}", p.display()))?,
         )),
         None => None,
     };
     let interrupted = Arc::new(AtomicBool::new(false));
     {
         let flag = interrupted.clone();
-        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+            .context("installing the Ctrl-C handler")?;
     }
 
     let bar = ProgressBar::new(args.episodes as u64).with_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}").unwrap(),
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
+        )
+        .unwrap(),
     );
     bar.set_message("starting the simulator");
     bar.enable_steady_tick(std::time::Duration::from_millis(200));
@@ -47,13 +58,26 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     config.max_episode_steps = args.max_steps.max(1);
     let mut sim = Sim::new(config)?;
 
-    let run_id = format!("{:x}", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_millis());
+    let run_id = format!(
+        "{:x}",
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)?
+            .as_millis()
+    );
     let start = Instant::now();
     let mut rows = Vec::new();
     for i in 0..args.episodes {
         let seed = args.seed + i as u64;
         bar.set_message(format!("seed {seed}: planning"));
-        let ctx = EpisodeContext { file: &file, args, run_id: &run_id, bar: &bar, interrupted: &interrupted, thresholds: &thresholds, encoder: encoder.as_ref() };
+        let ctx = EpisodeContext {
+            file: &file,
+            args,
+            run_id: &run_id,
+            bar: &bar,
+            interrupted: &interrupted,
+            thresholds: &thresholds,
+            encoder: encoder.as_ref(),
+        };
         let (row, trace) = record_episode(&mut sim, &ctx, seed, i as u64)?;
         if let Some(w) = traces.as_mut() {
             serde_json::to_writer(&mut *w, &trace)?;
@@ -76,7 +100,11 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     println!("{}", episodes_table(&rows, wall));
     println!("recording: {}", args.out.display());
     if interrupted.load(Ordering::SeqCst) {
-        eprintln!("interrupted: the {} finished episode(s) above are in {}", rows.len().saturating_sub(1), args.out.display());
+        eprintln!(
+            "interrupted: the {} finished episode(s) above are in {}",
+            rows.len().saturating_sub(1),
+            args.out.display()
+        );
         return Ok(ExitCode::from(EXIT_INTERRUPTED));
     }
     Ok(ExitCode::SUCCESS)
@@ -93,12 +121,33 @@ struct EpisodeContext<'a> {
     encoder: Option<&'a slotscope_core::encoders::Encoder>,
 }
 
-fn record_episode(sim: &mut Sim, ctx: &EpisodeContext, seed: u64, index: u64) -> Result<(EpisodeRow, EpisodeTrace)> {
-    let EpisodeContext { file, args, run_id, bar, interrupted, thresholds, encoder } = *ctx;
-    let log_frame = |log: &mut EpisodeLog, step: u32, obs: &slotscope_core::Observation, action: Option<&Action>| -> Result<()> {
+fn record_episode(
+    sim: &mut Sim,
+    ctx: &EpisodeContext,
+    seed: u64,
+    index: u64,
+) -> Result<(EpisodeRow, EpisodeTrace)> {
+    let EpisodeContext {
+        file,
+        args,
+        run_id,
+        bar,
+        interrupted,
+        thresholds,
+        encoder,
+    } = *ctx;
+    let log_frame = |log: &mut EpisodeLog,
+                     step: u32,
+                     obs: &slotscope_core::Observation,
+                     action: Option<&Action>|
+     -> Result<()> {
         log.log_step(step, obs, action)?;
         if let Some(enc) = encoder {
-            for (cam, e) in obs.cameras.iter().zip(crate::encode::encode_observation(enc, obs)?) {
+            for (cam, e) in obs
+                .cameras
+                .iter()
+                .zip(crate::encode::encode_observation(enc, obs)?)
+            {
                 log.log_encoding(step, cam, &e)?;
             }
         }
@@ -114,15 +163,27 @@ fn record_episode(sim: &mut Sim, ctx: &EpisodeContext, seed: u64, index: u64) ->
         policy: "expert".into(),
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
-        with_slots: encoder.is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
+        with_slots: encoder
+            .is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
     };
     let mut log = EpisodeLog::begin(file, &info, index, run_id)?;
     let mut obs = sim.reset(seed)?;
     let Some(actions) = actions else {
         log_frame(&mut log, 0, &obs, None)?;
-        let outcome = Outcome::Failure { steps: 0, reason: "the motion planner found no solution".into() };
+        let outcome = Outcome::Failure {
+            steps: 0,
+            reason: "the motion planner found no solution".into(),
+        };
         log.end(0, &outcome, None)?;
-        return Ok((EpisodeRow { seed, steps: 0, success: false, note: outcome.text() }, trace));
+        return Ok((
+            EpisodeRow {
+                seed,
+                steps: 0,
+                success: false,
+                note: outcome.text(),
+            },
+            trace,
+        ));
     };
     let limit = (actions.len() as u32).min(args.max_steps);
     let mut step = 0u32;
@@ -131,7 +192,15 @@ fn record_episode(sim: &mut Sim, ctx: &EpisodeContext, seed: u64, index: u64) ->
             let outcome = Outcome::Interrupted { steps: step };
             log_frame(&mut log, step, &obs, None)?;
             log.end(step, &outcome, None)?;
-            return Ok((EpisodeRow { seed, steps: step, success: false, note: outcome.text() }, trace));
+            return Ok((
+                EpisodeRow {
+                    seed,
+                    steps: step,
+                    success: false,
+                    note: outcome.text(),
+                },
+                trace,
+            ));
         }
         let action = &actions[step as usize];
         log_frame(&mut log, step, &obs, Some(action))?;
@@ -141,16 +210,42 @@ fn record_episode(sim: &mut Sim, ctx: &EpisodeContext, seed: u64, index: u64) ->
         bar.set_message(format!("seed {seed}: step {step}/{limit}"));
     }
     log_frame(&mut log, step, &obs, None)?;
-    let verdict = if step > 0 { Some(classify(&trace, thresholds)?) } else { None };
+    let verdict = if step > 0 {
+        Some(classify(&trace, thresholds)?)
+    } else {
+        None
+    };
     let outcome = match &verdict {
         Some(c) if c.label == Label::Success => Outcome::Success { steps: step },
         Some(c) => {
-            let cut = if step < actions.len() as u32 { format!(", stopped at --max-steps {}", args.max_steps) } else { String::new() };
-            Outcome::Failure { steps: step, reason: format!("{}{cut}", crate::taxonomy::describe(c)) }
+            let cut = if step < actions.len() as u32 {
+                format!(", stopped at --max-steps {}", args.max_steps)
+            } else {
+                String::new()
+            };
+            Outcome::Failure {
+                steps: step,
+                reason: format!("{}{cut}", crate::taxonomy::describe(c)),
+            }
         }
-        None => Outcome::Failure { steps: 0, reason: "no steps".into() },
+        None => Outcome::Failure {
+            steps: 0,
+            reason: "no steps".into(),
+        },
     };
-    log.end(step, &outcome, verdict.as_ref().filter(|c| c.label != Label::Success))?;
+    log.end(
+        step,
+        &outcome,
+        verdict.as_ref().filter(|c| c.label != Label::Success),
+    )?;
     file.flush()?;
-    Ok((EpisodeRow { seed, steps: step, success: obs.success, note: outcome.text() }, trace))
+    Ok((
+        EpisodeRow {
+            seed,
+            steps: step,
+            success: obs.success,
+            note: outcome.text(),
+        },
+        trace,
+    ))
 }

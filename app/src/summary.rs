@@ -14,7 +14,8 @@ pub struct EpisodeRow {
 
 pub fn episodes_table(rows: &[EpisodeRow], wall: Duration) -> String {
     let mut per = Table::new();
-    per.load_preset(UTF8_FULL_CONDENSED).set_header(["seed", "steps", "outcome"]);
+    per.load_preset(UTF8_FULL_CONDENSED)
+        .set_header(["seed", "steps", "outcome"]);
     for r in rows {
         per.add_row([r.seed.to_string(), r.steps.to_string(), r.note.clone()]);
     }

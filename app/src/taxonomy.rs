@@ -25,8 +25,12 @@ pub fn default_config() -> PathBuf {
 }
 
 pub fn load_thresholds(path: &Path) -> Result<Thresholds> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read the taxonomy config {} (see assets/config/taxonomy.toml)", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| {
+        format!(
+            "cannot read the taxonomy config {} (see assets/config/taxonomy.toml)",
+            path.display()
+        )
+    })?;
     toml::from_str(&text).with_context(|| format!("bad taxonomy config {}", path.display()))
 }
 
@@ -48,13 +52,22 @@ pub fn read_traces(path: &Path) -> Result<Vec<EpisodeTrace>> {
 
 /// One line on why an episode ended as it did, for logs and tables.
 pub fn describe(c: &Classification) -> String {
-    let at = c.deciding_step.map(|s| format!(" at step {s}")).unwrap_or_default();
+    let at = c
+        .deciding_step
+        .map(|s| format!(" at step {s}"))
+        .unwrap_or_default();
     match c.label {
         Label::Success => format!("Success{at}"),
         Label::Idle => format!("Idle (mean action variance {:.2e})", c.mean_action_variance),
         Label::NoGrasp => format!("No-Grasp (closest approach {:.3} m{at})", c.min_tcp_to_goal),
-        Label::Drop => format!("Drop{at} (grasped at step {})", c.first_grasp_step.unwrap_or(0)),
-        Label::NearMiss => format!("Near-Miss (closest approach {:.3} m{at})", c.min_tcp_to_goal),
+        Label::Drop => format!(
+            "Drop{at} (grasped at step {})",
+            c.first_grasp_step.unwrap_or(0)
+        ),
+        Label::NearMiss => format!(
+            "Near-Miss (closest approach {:.3} m{at})",
+            c.min_tcp_to_goal
+        ),
         Label::Unknown => format!("Unknown (closest approach {:.3} m{at})", c.min_tcp_to_goal),
     }
 }
@@ -64,13 +77,30 @@ pub fn class_table(rows: &[(u64, Classification)]) -> String {
     for (_, c) in rows {
         *counts.entry(c.label).or_default() += 1;
     }
-    let failed = rows.iter().filter(|(_, c)| c.label != Label::Success).count();
+    let failed = rows
+        .iter()
+        .filter(|(_, c)| c.label != Label::Success)
+        .count();
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header(["class", "episodes", "share of all", "share of failures"]);
+    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+        "class",
+        "episodes",
+        "share of all",
+        "share of failures",
+    ]);
     for label in Label::ALL {
         let n = counts.get(&label).copied().unwrap_or(0);
-        let of_failed = if label == Label::Success || failed == 0 { "—".into() } else { format!("{:.1}%", 100.0 * n as f64 / failed as f64) };
-        t.add_row([label.name().to_owned(), n.to_string(), format!("{:.1}%", 100.0 * n as f64 / rows.len().max(1) as f64), of_failed]);
+        let of_failed = if label == Label::Success || failed == 0 {
+            "—".into()
+        } else {
+            format!("{:.1}%", 100.0 * n as f64 / failed as f64)
+        };
+        t.add_row([
+            label.name().to_owned(),
+            n.to_string(),
+            format!("{:.1}%", 100.0 * n as f64 / rows.len().max(1) as f64),
+            of_failed,
+        ]);
     }
     t.to_string()
 }
@@ -80,10 +110,16 @@ pub fn run(args: &TaxonomyArgs) -> Result<()> {
     let traces = read_traces(&args.traces)?;
     let mut rows = Vec::with_capacity(traces.len());
     let mut per = Table::new();
-    per.load_preset(UTF8_FULL_CONDENSED).set_header(["seed", "steps", "label", "evidence"]);
+    per.load_preset(UTF8_FULL_CONDENSED)
+        .set_header(["seed", "steps", "label", "evidence"]);
     for t in &traces {
         let c = classify(t, &thresholds)?;
-        per.add_row([t.seed.to_string(), t.actions.len().to_string(), c.label.to_string(), describe(&c)]);
+        per.add_row([
+            t.seed.to_string(),
+            t.actions.len().to_string(),
+            c.label.to_string(),
+            describe(&c),
+        ]);
         rows.push((t.seed, c));
     }
     println!("{per}");

@@ -23,7 +23,7 @@ use std::path::Path;
 use std::time::Instant;
 
 struct Demo {
-    tokens: Tensor,       // [T, V, D]
+    tokens: Tensor, // [T, V, D]
     proprio: Vec<[f32; 7]>,
     goal: Option<Tensor>, // [T, G]
     actions: Vec<[f32; 8]>,
@@ -39,25 +39,40 @@ fn goal_key(mode: GoalMode) -> Option<&'static str> {
 }
 
 fn rows<const N: usize>(t: &Tensor) -> Result<Vec<[f32; N]>> {
-    Ok(t.to_vec2::<f32>()?.into_iter().map(|r| std::array::from_fn(|i| r[i])).collect())
+    Ok(t.to_vec2::<f32>()?
+        .into_iter()
+        .map(|r| std::array::from_fn(|i| r[i]))
+        .collect())
 }
 
 fn load_features(dir: &Path, goal: GoalMode) -> Result<Vec<Demo>> {
     let mut paths: Vec<_> = std::fs::read_dir(dir)
-        .with_context(|| format!("cannot read --features {} (make it with `slotscope features`)", dir.display()))?
+        .with_context(|| {
+            format!(
+                "cannot read --features {} (make it with `slotscope features`)",
+                dir.display()
+            )
+        })?
         .flatten()
         .map(|e| e.path())
         .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
         .collect();
     paths.sort();
     if paths.is_empty() {
-        bail!("no demo_*.safetensors in {} (make them with `slotscope features`)", dir.display());
+        bail!(
+            "no demo_*.safetensors in {} (make them with `slotscope features`)",
+            dir.display()
+        );
     }
     paths
         .iter()
         .map(|p| {
             let t = candle_core::safetensors::load(p, &Device::Cpu)?;
-            let get = |k: &str| t.get(k).cloned().with_context(|| format!("{}: no tensor {k}", p.display()));
+            let get = |k: &str| {
+                t.get(k)
+                    .cloned()
+                    .with_context(|| format!("{}: no tensor {k}", p.display()))
+            };
             Ok(Demo {
                 tokens: get("tokens")?,
                 proprio: rows(&get("proprio")?)?,
@@ -110,10 +125,20 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     };
     cfg.visual_tokens = v;
     cfg.visual_dim = d;
-    let all_actions: Vec<&[f32]> = demos.iter().flat_map(|dm| dm.actions.iter().map(|a| &a[..7])).collect();
-    let all_proprio: Vec<&[f32]> = demos.iter().flat_map(|dm| dm.proprio.iter().map(|p| &p[..])).collect();
-    let norm = Normalization { action_joints: ZScore::fit(&all_actions), proprio: ZScore::fit(&all_proprio) };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let all_actions: Vec<&[f32]> = demos
+        .iter()
+        .flat_map(|dm| dm.actions.iter().map(|a| &a[..7]))
+        .collect();
+    let all_proprio: Vec<&[f32]> = demos
+        .iter()
+        .flat_map(|dm| dm.proprio.iter().map(|p| &p[..]))
+        .collect();
+    let norm = Normalization {
+        action_joints: ZScore::fit(&all_actions),
+        proprio: ZScore::fit(&all_proprio),
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     // The demo seeds this run trains on, for the evaluation's overlap check.
     let manifest = args.features.join("features.json");
     let seeds: Vec<u64> = match std::fs::read_to_string(&manifest) {
@@ -124,7 +149,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         Err(_) => Vec::new(),
     };
     if let Some(s) = seeds.iter().find(|&&s| s >= crate::demos::FIRST_EVAL_SEED) {
-        bail!("{} holds demo seed {s}: training uses seeds 0–9999 only (evaluation starts at 10000)", manifest.display());
+        bail!(
+            "{} holds demo seed {s}: training uses seeds 0–9999 only (evaluation starts at 10000)",
+            manifest.display()
+        );
     }
     std::fs::write(args.out.join("seeds.json"), serde_json::to_string(&seeds)?)?;
 
@@ -134,14 +162,24 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     init_weights(&varmap, &cfg, args.seed)?;
     let mut opt = candle_nn::AdamW::new(
         varmap.all_vars(),
-        candle_nn::ParamsAdamW { lr: args.lr, weight_decay: args.weight_decay, ..Default::default() },
+        candle_nn::ParamsAdamW {
+            lr: args.lr,
+            weight_decay: args.weight_decay,
+            ..Default::default()
+        },
     )?;
-    let samples: Vec<(usize, usize)> =
-        demos.iter().enumerate().flat_map(|(i, dm)| (0..dm.actions.len()).map(move |t| (i, t))).collect();
+    let samples: Vec<(usize, usize)> = demos
+        .iter()
+        .enumerate()
+        .flat_map(|(i, dm)| (0..dm.actions.len()).map(move |t| (i, t)))
+        .collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed);
     let steps_per_epoch = samples.len().div_ceil(args.batch_size);
     let bar = ProgressBar::new((args.epochs as usize * steps_per_epoch) as u64).with_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}").unwrap(),
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}",
+        )
+        .unwrap(),
     );
     let start = Instant::now();
     let mut history = Vec::new();
@@ -166,12 +204,18 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             .collect();
         std::fs::write(args.out.join("loss.csv"), curve)?;
         if epoch % args.save_every == 0 || epoch == args.epochs {
-            save_checkpoint(&args.out.join(format!("ckpt_{epoch:04}")), &varmap, &cfg, &norm)?;
+            save_checkpoint(
+                &args.out.join(format!("ckpt_{epoch:04}")),
+                &varmap,
+                &cfg,
+                &norm,
+            )?;
         }
     }
     bar.finish_and_clear();
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header(["epoch", "mean loss"]);
+    t.load_preset(UTF8_FULL_CONDENSED)
+        .set_header(["epoch", "mean loss"]);
     for (e, l) in &history {
         t.add_row([e.to_string(), format!("{l:.5}")]);
     }
@@ -187,14 +231,26 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn batch(demos: &[Demo], chunk: &[(usize, usize)], cfg: &PolicyConfig, norm: &Normalization, dev: &Device) -> Result<(PolicyInputs, Tensor)> {
-    let (mut visual, mut proprio, mut goal, mut target) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+fn batch(
+    demos: &[Demo],
+    chunk: &[(usize, usize)],
+    cfg: &PolicyConfig,
+    norm: &Normalization,
+    dev: &Device,
+) -> Result<(PolicyInputs, Tensor)> {
+    let (mut visual, mut proprio, mut goal, mut target) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &(i, t) in chunk {
         let dm = &demos[i];
-        let frames: Vec<u32> = (0..cfg.frames).map(|k| (t + k).saturating_sub(cfg.frames - 1) as u32).collect();
+        let frames: Vec<u32> = (0..cfg.frames)
+            .map(|k| (t + k).saturating_sub(cfg.frames - 1) as u32)
+            .collect();
         let idx = Tensor::new(frames.as_slice(), dev)?;
         visual.push(dm.tokens.index_select(&idx, 0)?);
-        let p: Vec<f32> = frames.iter().flat_map(|&f| norm.proprio.normalize(&dm.proprio[f as usize])).collect();
+        let p: Vec<f32> = frames
+            .iter()
+            .flat_map(|&f| norm.proprio.normalize(&dm.proprio[f as usize]))
+            .collect();
         proprio.push(Tensor::from_vec(p, (cfg.frames, cfg.proprio_dim), dev)?);
         if let Some(g) = &dm.goal {
             goal.push(g.index_select(&idx, 0)?);
@@ -211,7 +267,11 @@ fn batch(demos: &[Demo], chunk: &[(usize, usize)], cfg: &PolicyConfig, norm: &No
     let inputs = PolicyInputs {
         visual: Tensor::stack(&visual, 0)?,
         proprio: Tensor::stack(&proprio, 0)?,
-        goal: if goal.is_empty() { None } else { Some(Tensor::stack(&goal, 0)?) },
+        goal: if goal.is_empty() {
+            None
+        } else {
+            Some(Tensor::stack(&goal, 0)?)
+        },
     };
     Ok((inputs, Tensor::stack(&target, 0)?))
 }
@@ -230,19 +290,35 @@ fn bce_with_logits(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     Ok(((x.relu()? - (x * y)?)? + softplus)?.mean_all()?)
 }
 
-pub fn save_checkpoint(dir: &Path, varmap: &VarMap, cfg: &PolicyConfig, norm: &Normalization) -> Result<()> {
+pub fn save_checkpoint(
+    dir: &Path,
+    varmap: &VarMap,
+    cfg: &PolicyConfig,
+    norm: &Normalization,
+) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     varmap.save(dir.join("model.safetensors"))?;
     std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg)?)?;
-    std::fs::write(dir.join("normalization.json"), serde_json::to_string_pretty(norm)?)?;
+    std::fs::write(
+        dir.join("normalization.json"),
+        serde_json::to_string_pretty(norm)?,
+    )?;
     Ok(())
 }
 
 /// Loads a checkpoint written by `train`.
-pub fn load_checkpoint(dir: &Path, device: &Device) -> Result<(Policy, PolicyConfig, Normalization)> {
-    let read = |f: &str| std::fs::read_to_string(dir.join(f)).with_context(|| format!("{}: no {f} (not a slotscope checkpoint)", dir.display()));
+pub fn load_checkpoint(
+    dir: &Path,
+    device: &Device,
+) -> Result<(Policy, PolicyConfig, Normalization)> {
+    let read = |f: &str| {
+        std::fs::read_to_string(dir.join(f))
+            .with_context(|| format!("{}: no {f} (not a slotscope checkpoint)", dir.display()))
+    };
     let cfg: PolicyConfig = serde_json::from_str(&read("config.json")?)?;
     let norm: Normalization = serde_json::from_str(&read("normalization.json")?)?;
-    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, device)? };
+    let vb = unsafe {
+        VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, device)?
+    };
     Ok((Policy::new(&cfg, vb)?, cfg, norm))
 }

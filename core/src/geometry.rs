@@ -32,20 +32,31 @@ impl Rigid {
             rotation[r] = [m[r][0], m[r][1], m[r][2]];
             translation[r] = m[r][3];
         }
-        Rigid { rotation, translation }
+        Rigid {
+            rotation,
+            translation,
+        }
     }
 
     pub fn to_3x4(&self) -> [[f64; 4]; 3] {
         let mut m = [[0.0; 4]; 3];
         for r in 0..3 {
-            m[r] = [self.rotation[r][0], self.rotation[r][1], self.rotation[r][2], self.translation[r]];
+            m[r] = [
+                self.rotation[r][0],
+                self.rotation[r][1],
+                self.rotation[r][2],
+                self.translation[r],
+            ];
         }
         m
     }
 
     /// From a position and a unit quaternion in SAPIEN's `[w, x, y, z]` order.
     pub fn from_pose(p: Vec3, q_wxyz: [f64; 4]) -> Rigid {
-        Rigid { rotation: quat_to_mat(q_wxyz), translation: p }
+        Rigid {
+            rotation: quat_to_mat(q_wxyz),
+            translation: p,
+        }
     }
 
     pub fn apply(&self, p: Vec3) -> Vec3 {
@@ -62,7 +73,10 @@ impl Rigid {
     pub fn inverse(&self) -> Rigid {
         let rt = transpose(&self.rotation);
         let t = mat_vec(&rt, self.translation);
-        Rigid { rotation: rt, translation: [-t[0], -t[1], -t[2]] }
+        Rigid {
+            rotation: rt,
+            translation: [-t[0], -t[1], -t[2]],
+        }
     }
 
     pub fn compose(&self, inner: &Rigid) -> Rigid {
@@ -118,8 +132,15 @@ impl Camera {
         Camera {
             width,
             height,
-            intrinsics: [[f, 0.0, width as f64 / 2.0], [0.0, f, height as f64 / 2.0], [0.0, 0.0, 1.0]],
-            world_to_camera: Rigid { rotation, translation: [-t[0], -t[1], -t[2]] },
+            intrinsics: [
+                [f, 0.0, width as f64 / 2.0],
+                [0.0, f, height as f64 / 2.0],
+                [0.0, 0.0, 1.0],
+            ],
+            world_to_camera: Rigid {
+                rotation,
+                translation: [-t[0], -t[1], -t[2]],
+            },
         }
     }
 
@@ -132,13 +153,20 @@ impl Camera {
         let k = &self.intrinsics;
         let u = (k[0][0] * c[0] + k[0][1] * c[1]) / c[2] + k[0][2];
         let v = (k[1][1] * c[1]) / c[2] + k[1][2];
-        Some(Projection { pixel: [u, v], depth: c[2] })
+        Some(Projection {
+            pixel: [u, v],
+            depth: c[2],
+        })
     }
 
     /// The pixel divided by the image size: the 2D goal token's `[u, v]` in [0, 1] when visible.
     pub fn project_normalized(&self, world: Vec3) -> Option<[f64; 2]> {
-        self.project(world)
-            .map(|p| [p.pixel[0] / self.width as f64, p.pixel[1] / self.height as f64])
+        self.project(world).map(|p| {
+            [
+                p.pixel[0] / self.width as f64,
+                p.pixel[1] / self.height as f64,
+            ]
+        })
     }
 
     /// Inverse of [`Camera::project`]: the world point at `depth` behind `pixel`.
@@ -146,7 +174,9 @@ impl Camera {
         let k = &self.intrinsics;
         let y = (pixel[1] - k[1][2]) / k[1][1];
         let x = (pixel[0] - k[0][2] - k[0][1] * y) / k[0][0];
-        self.world_to_camera.inverse().apply([x * depth, y * depth, depth])
+        self.world_to_camera
+            .inverse()
+            .apply([x * depth, y * depth, depth])
     }
 
     /// Camera → world: the camera's pose, as a viewer's `Transform3D` wants it.
@@ -165,9 +195,21 @@ pub fn quat_to_mat(q: [f64; 4]) -> Mat3 {
     let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
     let [w, x, y, z] = [q[0] / n, q[1] / n, q[2] / n, q[3] / n];
     [
-        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
-        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
     ]
 }
 
@@ -176,16 +218,36 @@ pub fn mat_to_quat(m: &Mat3) -> [f64; 4] {
     let tr = m[0][0] + m[1][1] + m[2][2];
     let q = if tr > 0.0 {
         let s = (tr + 1.0).sqrt() * 2.0;
-        [0.25 * s, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s]
+        [
+            0.25 * s,
+            (m[2][1] - m[1][2]) / s,
+            (m[0][2] - m[2][0]) / s,
+            (m[1][0] - m[0][1]) / s,
+        ]
     } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
         let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
-        [(m[2][1] - m[1][2]) / s, 0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s]
+        [
+            (m[2][1] - m[1][2]) / s,
+            0.25 * s,
+            (m[0][1] + m[1][0]) / s,
+            (m[0][2] + m[2][0]) / s,
+        ]
     } else if m[1][1] > m[2][2] {
         let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
-        [(m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s]
+        [
+            (m[0][2] - m[2][0]) / s,
+            (m[0][1] + m[1][0]) / s,
+            0.25 * s,
+            (m[1][2] + m[2][1]) / s,
+        ]
     } else {
         let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
-        [(m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s]
+        [
+            (m[1][0] - m[0][1]) / s,
+            (m[0][2] + m[2][0]) / s,
+            (m[1][2] + m[2][1]) / s,
+            0.25 * s,
+        ]
     };
     if q[0] < 0.0 {
         [-q[0], -q[1], -q[2], -q[3]]
@@ -204,7 +266,11 @@ fn sub(a: Vec3, b: Vec3) -> Vec3 {
 }
 
 fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 fn normalize(a: Vec3) -> Vec3 {
@@ -271,7 +337,10 @@ mod tests {
         assert_eq!(p.depth, 1.0);
         // (0.1, 0.2, 0.5): camera coords (0.1, −0.2, 0.5) → u = 100·0.2 + 112, v = −100·0.4 + 112.
         let p = cam.project([0.1, 0.2, 0.5]).unwrap();
-        assert!(close(p.pixel[0], 132.0, 1e-12) && close(p.pixel[1], 72.0, 1e-12), "{p:?}");
+        assert!(
+            close(p.pixel[0], 132.0, 1e-12) && close(p.pixel[1], 72.0, 1e-12),
+            "{p:?}"
+        );
         assert!(close(p.depth, 0.5, 1e-12));
         let n = cam.project_normalized([0.1, 0.2, 0.5]).unwrap();
         assert!(close(n[0], 132.0 / 224.0, 1e-12) && close(n[1], 72.0 / 224.0, 1e-12));
@@ -287,11 +356,20 @@ mod tests {
     #[test]
     fn look_at_matches_maniskill_base_camera() {
         // ManiSkill's base_camera: eye (0.3, 0, 0.6) → target (−0.1, 0, 0.1), fov π/2, 128².
-        let cam = Camera::look_at([0.3, 0.0, 0.6], [-0.1, 0.0, 0.1], std::f64::consts::FRAC_PI_2, 128, 128);
+        let cam = Camera::look_at(
+            [0.3, 0.0, 0.6],
+            [-0.1, 0.0, 0.1],
+            std::f64::consts::FRAC_PI_2,
+            128,
+            128,
+        );
         assert!(close(cam.intrinsics[0][0], 64.0, 1e-9));
         // The target lies on the optical axis: the image centre.
         let p = cam.project([-0.1, 0.0, 0.1]).unwrap();
-        assert!(close(p.pixel[0], 64.0, 1e-9) && close(p.pixel[1], 64.0, 1e-9), "{p:?}");
+        assert!(
+            close(p.pixel[0], 64.0, 1e-9) && close(p.pixel[1], 64.0, 1e-9),
+            "{p:?}"
+        );
         // The camera faces −x, so world +y lies on the image's right.
         let right = cam.project([-0.1, 0.1, 0.1]).unwrap();
         assert!(right.pixel[0] > 64.0);
@@ -317,7 +395,11 @@ mod tests {
         let id = t.compose(&t.inverse());
         for r in 0..3 {
             for c in 0..3 {
-                assert!(close(id.rotation[r][c], if r == c { 1.0 } else { 0.0 }, 1e-12));
+                assert!(close(
+                    id.rotation[r][c],
+                    if r == c { 1.0 } else { 0.0 },
+                    1e-12
+                ));
             }
             assert!(close(id.translation[r], 0.0, 1e-12));
         }
@@ -326,7 +408,12 @@ mod tests {
 
     #[test]
     fn quaternion_round_trip() {
-        for q in [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.5, 0.5, -0.5, 0.5], [0.2, -0.7, 0.1, 0.6]] {
+        for q in [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.5, 0.5, -0.5, 0.5],
+            [0.2, -0.7, 0.1, 0.6],
+        ] {
             let n = (q.iter().map(|v: &f64| v * v).sum::<f64>()).sqrt();
             let mut q: [f64; 4] = q.map(|v| v / n);
             if q[0] < 0.0 {

@@ -40,7 +40,10 @@ pub struct Pose {
 
 impl Pose {
     pub fn from_raw(raw: [f32; 7]) -> Pose {
-        Pose { p: [raw[0], raw[1], raw[2]], q: [raw[3], raw[4], raw[5], raw[6]] }
+        Pose {
+            p: [raw[0], raw[1], raw[2]],
+            q: [raw[3], raw[4], raw[5], raw[6]],
+        }
     }
     pub fn to_rigid(&self) -> Rigid {
         Rigid::from_pose(self.p.map(f64::from), self.q.map(f64::from))

@@ -45,7 +45,10 @@ impl ObjectClass {
     }
 
     pub fn parse(s: &str) -> ObjectClass {
-        ObjectClass::ALL.into_iter().find(|c| c.name() == s).unwrap_or(ObjectClass::Other)
+        ObjectClass::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .unwrap_or(ObjectClass::Other)
     }
 
     /// A fixed colour per class (RGBA), so every recording reads the same.
@@ -79,7 +82,11 @@ pub struct SegmentationMap {
 
 impl SegmentationMap {
     pub fn ids_of(&self, class: ObjectClass) -> Vec<u16> {
-        self.segments.iter().filter(|s| s.class == class).map(|s| s.id).collect()
+        self.segments
+            .iter()
+            .filter(|s| s.class == class)
+            .map(|s| s.id)
+            .collect()
     }
 
     pub fn get(&self, id: u16) -> Option<&Segment> {
@@ -106,7 +113,10 @@ pub fn mask_stats(seg: &[u16], width: u32, ids: &[u16]) -> Option<MaskStats> {
             sy += (i / w) as f64 + 0.5;
         }
     }
-    (n > 0).then(|| MaskStats { pixels: n, centroid: [sx / n as f64, sy / n as f64] })
+    (n > 0).then(|| MaskStats {
+        pixels: n,
+        centroid: [sx / n as f64, sy / n as f64],
+    })
 }
 
 #[cfg(test)]

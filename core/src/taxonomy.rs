@@ -22,7 +22,11 @@ pub struct Thresholds {
 impl Default for Thresholds {
     /// The values of `assets/config/taxonomy.toml`.
     fn default() -> Self {
-        Thresholds { idle_action_variance: 1e-4, drop_min_steps: 3, near_miss_distance: 0.1 }
+        Thresholds {
+            idle_action_variance: 1e-4,
+            drop_min_steps: 3,
+            near_miss_distance: 0.1,
+        }
     }
 }
 
@@ -42,7 +46,10 @@ pub struct EpisodeTrace {
 
 impl EpisodeTrace {
     pub fn new(seed: u64) -> EpisodeTrace {
-        EpisodeTrace { seed, ..Default::default() }
+        EpisodeTrace {
+            seed,
+            ..Default::default()
+        }
     }
 
     /// Records one control step: the action taken and the observation it led to.
@@ -67,7 +74,14 @@ pub enum Label {
 }
 
 impl Label {
-    pub const ALL: [Label; 6] = [Label::Success, Label::Idle, Label::NoGrasp, Label::Drop, Label::NearMiss, Label::Unknown];
+    pub const ALL: [Label; 6] = [
+        Label::Success,
+        Label::Idle,
+        Label::NoGrasp,
+        Label::Drop,
+        Label::NearMiss,
+        Label::Unknown,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -106,7 +120,13 @@ pub enum TraceError {
     #[error("episode {seed}: the trace has no steps")]
     Empty { seed: u64 },
     #[error("episode {seed}: per-step arrays differ in length (actions {actions}, is_grasped {grasped}, tcp_to_goal {dist}, success {success})")]
-    Ragged { seed: u64, actions: usize, grasped: usize, dist: usize, success: usize },
+    Ragged {
+        seed: u64,
+        actions: usize,
+        grasped: usize,
+        dist: usize,
+        success: usize,
+    },
 }
 
 pub fn classify(trace: &EpisodeTrace, t: &Thresholds) -> Result<Classification, TraceError> {
@@ -125,12 +145,16 @@ pub fn classify(trace: &EpisodeTrace, t: &Thresholds) -> Result<Classification, 
         return Err(TraceError::Empty { seed });
     }
     let variance = mean_action_variance(&trace.actions);
-    let (closest_step, min_dist) = trace
-        .tcp_to_goal
-        .iter()
-        .copied()
-        .enumerate()
-        .fold((0, f64::INFINITY), |best, (i, d)| if d < best.1 { (i, d) } else { best });
+    let (closest_step, min_dist) =
+        trace
+            .tcp_to_goal
+            .iter()
+            .copied()
+            .enumerate()
+            .fold(
+                (0, f64::INFINITY),
+                |best, (i, d)| if d < best.1 { (i, d) } else { best },
+            );
     let first_grasp = trace.is_grasped.iter().position(|&g| g);
     let result = |label, deciding_step| Classification {
         label,
@@ -141,7 +165,10 @@ pub fn classify(trace: &EpisodeTrace, t: &Thresholds) -> Result<Classification, 
         first_grasp_step: first_grasp,
     };
     if trace.success[n - 1] {
-        return Ok(result(Label::Success, trace.success.iter().position(|&s| s)));
+        return Ok(result(
+            Label::Success,
+            trace.success.iter().position(|&s| s),
+        ));
     }
     if variance < t.idle_action_variance {
         return Ok(result(Label::Idle, None));
@@ -150,7 +177,11 @@ pub fn classify(trace: &EpisodeTrace, t: &Thresholds) -> Result<Classification, 
         return Ok(result(Label::NoGrasp, Some(closest_step)));
     };
     // The final release: the last grasped step, followed by a long enough ungrasped tail.
-    let last_grasped = trace.is_grasped.iter().rposition(|&g| g).expect("grasped at least once");
+    let last_grasped = trace
+        .is_grasped
+        .iter()
+        .rposition(|&g| g)
+        .expect("grasped at least once");
     if last_grasped >= first && n - 1 - last_grasped >= t.drop_min_steps.max(1) {
         return Ok(result(Label::Drop, Some(last_grasped + 1)));
     }
@@ -169,7 +200,11 @@ pub fn mean_action_variance(actions: &[[f32; 8]]) -> f64 {
     (0..8)
         .map(|d| {
             let mean = actions.iter().map(|a| a[d] as f64).sum::<f64>() / n;
-            actions.iter().map(|a| (a[d] as f64 - mean).powi(2)).sum::<f64>() / n
+            actions
+                .iter()
+                .map(|a| (a[d] as f64 - mean).powi(2))
+                .sum::<f64>()
+                / n
         })
         .sum::<f64>()
         / 8.0
@@ -181,13 +216,27 @@ mod tests {
 
     /// A 40-step trace: a moving arm (unless `still`), grasp over `grasp`, distance
     /// falling linearly from `start` to `end`, success at the end when `succeed`.
-    fn trace(still: bool, grasp: std::ops::Range<usize>, start: f64, end: f64, succeed: bool) -> EpisodeTrace {
+    fn trace(
+        still: bool,
+        grasp: std::ops::Range<usize>,
+        start: f64,
+        end: f64,
+        succeed: bool,
+    ) -> EpisodeTrace {
         let n = 40;
         let actions = (0..n)
             .map(|i| {
-                let x = if still { 0.001 * ((i % 2) as f32) } else { (i as f32) * 0.05 };
+                let x = if still {
+                    0.001 * ((i % 2) as f32)
+                } else {
+                    (i as f32) * 0.05
+                };
                 // A still policy also holds its gripper command.
-                let g = if !still && grasp.contains(&i) { -1.0 } else { 1.0 };
+                let g = if !still && grasp.contains(&i) {
+                    -1.0
+                } else {
+                    1.0
+                };
                 [x, -x, x, -1.5, 0.0, 1.8, 0.7, g]
             })
             .collect();
@@ -195,7 +244,9 @@ mod tests {
             seed: 1,
             actions,
             is_grasped: (0..n).map(|i| grasp.contains(&i)).collect(),
-            tcp_to_goal: (0..n).map(|i| start + (end - start) * i as f64 / (n - 1) as f64).collect(),
+            tcp_to_goal: (0..n)
+                .map(|i| start + (end - start) * i as f64 / (n - 1) as f64)
+                .collect(),
             success: (0..n).map(|i| succeed && i == n - 1).collect(),
         }
     }
@@ -206,12 +257,21 @@ mod tests {
 
     #[test]
     fn every_class() {
-        assert_eq!(label(&trace(false, 10..40, 0.3, 0.01, true)), Label::Success);
+        assert_eq!(
+            label(&trace(false, 10..40, 0.3, 0.01, true)),
+            Label::Success
+        );
         assert_eq!(label(&trace(true, 0..0, 0.3, 0.3, false)), Label::Idle);
         assert_eq!(label(&trace(false, 0..0, 0.3, 0.2, false)), Label::NoGrasp);
         assert_eq!(label(&trace(false, 10..20, 0.3, 0.2, false)), Label::Drop);
-        assert_eq!(label(&trace(false, 10..40, 0.3, 0.05, false)), Label::NearMiss);
-        assert_eq!(label(&trace(false, 10..40, 0.3, 0.2, false)), Label::Unknown);
+        assert_eq!(
+            label(&trace(false, 10..40, 0.3, 0.05, false)),
+            Label::NearMiss
+        );
+        assert_eq!(
+            label(&trace(false, 10..40, 0.3, 0.2, false)),
+            Label::Unknown
+        );
     }
 
     #[test]
@@ -233,7 +293,10 @@ mod tests {
     fn deciding_steps() {
         let t = Thresholds::default();
         let drop = classify(&trace(false, 10..20, 0.3, 0.2, false), &t).unwrap();
-        assert_eq!((drop.deciding_step, drop.first_grasp_step), (Some(20), Some(10)));
+        assert_eq!(
+            (drop.deciding_step, drop.first_grasp_step),
+            (Some(20), Some(10))
+        );
         let near = classify(&trace(false, 10..40, 0.3, 0.05, false), &t).unwrap();
         assert_eq!(near.deciding_step, Some(39));
         assert!((near.min_tcp_to_goal - 0.05).abs() < 1e-12);
@@ -242,15 +305,24 @@ mod tests {
     #[test]
     fn a_short_release_at_the_end_is_not_a_drop() {
         // Grasp lost for 2 steps (< drop_min_steps): flicker, so the held-to-the-end rules apply.
-        assert_eq!(label(&trace(false, 10..38, 0.3, 0.05, false)), Label::NearMiss);
+        assert_eq!(
+            label(&trace(false, 10..38, 0.3, 0.05, false)),
+            Label::NearMiss
+        );
     }
 
     #[test]
     fn malformed_traces_are_errors() {
         let mut t = trace(false, 0..0, 0.3, 0.2, false);
         t.success.pop();
-        assert!(matches!(classify(&t, &Thresholds::default()), Err(TraceError::Ragged { .. })));
-        assert_eq!(classify(&EpisodeTrace::default(), &Thresholds::default()), Err(TraceError::Empty { seed: 0 }));
+        assert!(matches!(
+            classify(&t, &Thresholds::default()),
+            Err(TraceError::Ragged { .. })
+        ));
+        assert_eq!(
+            classify(&EpisodeTrace::default(), &Thresholds::default()),
+            Err(TraceError::Empty { seed: 0 })
+        );
     }
 
     #[test]

@@ -25,23 +25,40 @@ pub fn scratch(name: &str) -> PathBuf {
 }
 
 pub fn text(o: &Output) -> String {
-    format!("stdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    format!(
+        "stdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }
 
 /// The recordings (not blueprints) in an `.rrd` file, in recording-id order.
 pub fn recordings(path: &Path) -> Vec<ChunkStore> {
     let mut f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let stores = ChunkStore::from_rrd_reader(&ChunkStoreConfig::ALL_DISABLED, &mut f).expect("decoding the .rrd");
-    stores.into_iter().filter(|(id, _)| id.kind() == StoreKind::Recording).map(|(_, s)| s).collect()
+    let stores = ChunkStore::from_rrd_reader(&ChunkStoreConfig::ALL_DISABLED, &mut f)
+        .expect("decoding the .rrd");
+    stores
+        .into_iter()
+        .filter(|(id, _)| id.kind() == StoreKind::Recording)
+        .map(|(_, s)| s)
+        .collect()
 }
 
 pub fn entities(store: &ChunkStore) -> BTreeSet<String> {
-    store.all_entities_sorted().into_iter().map(|e| e.to_string().trim_start_matches('/').to_owned()).collect()
+    store
+        .all_entities_sorted()
+        .into_iter()
+        .map(|e| e.to_string().trim_start_matches('/').to_owned())
+        .collect()
 }
 
 /// Every (step, value batch) of one component on one entity, in step order.
 /// Static rows come back with step `-1`.
-pub fn rows<C: Component>(store: &ChunkStore, entity: &str, component: ComponentIdentifier) -> Vec<(i64, Vec<C>)> {
+pub fn rows<C: Component>(
+    store: &ChunkStore,
+    entity: &str,
+    component: ComponentIdentifier,
+) -> Vec<(i64, Vec<C>)> {
     let want = format!("/{entity}");
     let mut out = Vec::new();
     for chunk in store.iter_physical_chunks() {
@@ -61,18 +78,28 @@ pub fn rows<C: Component>(store: &ChunkStore, entity: &str, component: Component
 
 /// The `rerun` CLI from the venv (rerun-sdk 0.36.3).
 pub fn rerun_cli() -> PathBuf {
-    let venv = std::env::var_os("SLOTSCOPE_VENV").map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(std::env::var_os("HOME").unwrap_or_else(|| "/root".into())).join(".cache/slotscope/venv")
-    });
+    let venv = std::env::var_os("SLOTSCOPE_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(std::env::var_os("HOME").unwrap_or_else(|| "/root".into()))
+                .join(".cache/slotscope/venv")
+        });
     venv.join("bin/rerun")
 }
 
 /// Runs `tests/reference/{script}` (the venv's Python) into a fresh scratch folder.
 pub fn generate_reference(script: &str, name: &str) -> PathBuf {
     let dir = scratch(name);
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference").join(script);
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/reference")
+        .join(script);
     let py = rerun_cli().parent().unwrap().join("python");
-    let o = Command::new(py).arg(path).arg("--out").arg(&dir).output().unwrap();
+    let o = Command::new(py)
+        .arg(path)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{script} failed: {}", text(&o));
     dir
 }

@@ -2,25 +2,35 @@
 //! robot, action and episode plots below, on the `step` timeline.
 
 use rerun::blueprint::{
-    BarChartView, Blueprint, BlueprintActivation, Horizontal, Spatial2DView, Spatial3DView, TextDocumentView, TextLogView,
-    TimePanel, TimeSeriesView, Vertical,
+    BarChartView, Blueprint, BlueprintActivation, Horizontal, Spatial2DView, Spatial3DView,
+    TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 use rerun::RecordingStream;
 
 pub fn send(rec: &RecordingStream, with_slots: bool) -> rerun::RecordingStreamResult<()> {
     let top = Horizontal::new([
-        Spatial2DView::new("base camera").with_origin("world/cameras/base").into(),
-        Spatial2DView::new("side camera").with_origin("world/cameras/side").into(),
+        Spatial2DView::new("base camera")
+            .with_origin("world/cameras/base")
+            .into(),
+        Spatial2DView::new("side camera")
+            .with_origin("world/cameras/side")
+            .into(),
         Spatial3DView::new("world").with_origin("world").into(),
     ]);
     let mut plots: Vec<rerun::blueprint::ContainerLike> = vec![
-        TimeSeriesView::new("joint positions").with_origin("robot/qpos").into(),
-        TimeSeriesView::new("action").with_origin("policy/action").into(),
+        TimeSeriesView::new("joint positions")
+            .with_origin("robot/qpos")
+            .into(),
+        TimeSeriesView::new("action")
+            .with_origin("policy/action")
+            .into(),
         TimeSeriesView::new("TCP→goal (m), grasp")
             .with_contents(["/episode/tcp_to_goal", "/episode/is_grasped"])
             .into(),
         Vertical::new([
-            TextDocumentView::new("episode").with_origin("episode/info").into(),
+            TextDocumentView::new("episode")
+                .with_origin("episode/info")
+                .into(),
             TextLogView::new("outcome").with_origin("episode").into(),
         ])
         .into(),
@@ -29,8 +39,12 @@ pub fn send(rec: &RecordingStream, with_slots: bool) -> rerun::RecordingStreamRe
         plots.insert(
             0,
             Vertical::new([
-                BarChartView::new("base: patches per slot").with_origin("slots/base/patch_counts").into(),
-                BarChartView::new("side: patches per slot").with_origin("slots/side/patch_counts").into(),
+                BarChartView::new("base: patches per slot")
+                    .with_origin("slots/base/patch_counts")
+                    .into(),
+                BarChartView::new("side: patches per slot")
+                    .with_origin("slots/side/patch_counts")
+                    .into(),
             ])
             .into(),
         );
@@ -38,5 +52,11 @@ pub fn send(rec: &RecordingStream, with_slots: bool) -> rerun::RecordingStreamRe
     let plots = Horizontal::new(plots);
     Blueprint::new(Vertical::new([top.into(), plots.into()]).with_row_shares([3.0, 2.0]))
         .with_time_panel(TimePanel::new().with_timeline("step"))
-        .send(rec, BlueprintActivation { make_active: true, make_default: true })
+        .send(
+            rec,
+            BlueprintActivation {
+                make_active: true,
+                make_default: true,
+            },
+        )
 }

@@ -4,9 +4,9 @@ use super::{RrdFile, APP_ID};
 use anyhow::Result;
 use image::codecs::jpeg::JpegEncoder;
 use rerun::{
-    AnnotationContext, ChannelDatatype, EncodedImage, ImageFormat, MediaType, Pinhole, Points2D, Points3D,
-    Quaternion, RecordingStream, RecordingStreamBuilder, Rgba32, Scalars, SegmentationImage, SeriesLines,
-    TextLog, TextLogLevel, Transform3D, ViewCoordinates,
+    AnnotationContext, ChannelDatatype, EncodedImage, ImageFormat, MediaType, Pinhole, Points2D,
+    Points3D, Quaternion, RecordingStream, RecordingStreamBuilder, Rgba32, Scalars,
+    SegmentationImage, SeriesLines, TextLog, TextLogLevel, Transform3D, ViewCoordinates,
 };
 use slotscope_core::taxonomy::Classification;
 use slotscope_core::{Action, CameraFrame, EpisodeInfo, ObjectClass, Observation};
@@ -14,8 +14,15 @@ use slotscope_core::{Action, CameraFrame, EpisodeInfo, ObjectClass, Observation}
 /// JPEG quality for camera frames: small files, artefacts well below a patch (16 px).
 const JPEG_QUALITY: u8 = 90;
 /// SPOT's own palette (slot k = colour k).
-const SLOT_COLORS: [[u8; 3]; 7] =
-    [[0xe6, 0x19, 0x4b], [0x3c, 0xb4, 0x4b], [0xff, 0xe1, 0x19], [0x43, 0x63, 0xd8], [0xf5, 0x82, 0x31], [0x91, 0x1e, 0xb4], [0x46, 0xf0, 0xf0]];
+const SLOT_COLORS: [[u8; 3]; 7] = [
+    [0xe6, 0x19, 0x4b],
+    [0x3c, 0xb4, 0x4b],
+    [0xff, 0xe1, 0x19],
+    [0x43, 0x63, 0xd8],
+    [0xf5, 0x82, 0x31],
+    [0x91, 0x1e, 0xb4],
+    [0x46, 0xf0, 0xf0],
+];
 const JOINTS: [&str; 8] = ["j1", "j2", "j3", "j4", "j5", "j6", "j7", "gripper"];
 
 /// Camera entity names: ManiSkill's `base_camera` → `base`, `side_camera` → `side`.
@@ -60,38 +67,63 @@ pub struct EpisodeLog {
 
 impl EpisodeLog {
     /// Opens a recording for one episode and logs what never changes in it.
-    pub fn begin(file: &RrdFile, info: &EpisodeInfo, episode_index: u64, run_id: &str) -> Result<EpisodeLog> {
+    pub fn begin(
+        file: &RrdFile,
+        info: &EpisodeInfo,
+        episode_index: u64,
+        run_id: &str,
+    ) -> Result<EpisodeLog> {
         let rec = RecordingStreamBuilder::new(APP_ID)
             .recording_id(format!("{}-seed{}-{run_id}", info.env_id, info.seed))
             .send_properties(true)
-            .recording_name(format!("{} seed {} ({})", info.env_id, info.seed, info.policy))
+            .recording_name(format!(
+                "{} seed {} ({})",
+                info.env_id, info.seed, info.policy
+            ))
             .set_sinks(vec![file.handle()])?;
         // Reproducible files: no wall-clock timeline.
         rec.set_log_time_enabled(false);
         super::blueprint::send(&rec, info.with_slots)?;
         rec.log_static("world", &ViewCoordinates::RIGHT_HAND_Z_UP())?;
-        let classes: Vec<(u16, String, Rgba32)> = std::iter::once((0u16, "background".to_owned(), class_color(ObjectClass::Background)))
-            .chain(info.segmentation.segments.iter().map(|s| {
-                let label = match s.class {
-                    ObjectClass::Robot | ObjectClass::Other => format!("{} ({})", s.class.name(), s.name),
-                    _ => s.class.name().to_owned(),
-                };
-                (s.id, label, class_color(s.class))
-            }))
-            .collect();
-        let context = AnnotationContext::new(classes.iter().map(|(id, label, c)| (*id, label.as_str(), *c)));
+        let classes: Vec<(u16, String, Rgba32)> = std::iter::once((
+            0u16,
+            "background".to_owned(),
+            class_color(ObjectClass::Background),
+        ))
+        .chain(info.segmentation.segments.iter().map(|s| {
+            let label = match s.class {
+                ObjectClass::Robot | ObjectClass::Other => {
+                    format!("{} ({})", s.class.name(), s.name)
+                }
+                _ => s.class.name().to_owned(),
+            };
+            (s.id, label, class_color(s.class))
+        }))
+        .collect();
+        let context = AnnotationContext::new(
+            classes
+                .iter()
+                .map(|(id, label, c)| (*id, label.as_str(), *c)),
+        );
         rec.log_static("world/cameras", &context)?;
         rec.log_static("robot/qpos", &SeriesLines::new().with_names(JOINTS))?;
         // Slot overlays: slot k is class k + 1 under world/cameras/{cam}/slots.
-        let slot_classes: Vec<(u16, String, Rgba32)> = std::iter::once((0u16, "background".to_owned(), Rgba32::TRANSPARENT))
-            .chain(SLOT_COLORS.iter().enumerate().map(|(k, c)| {
-                (slotscope_core::slots::slot_class_id(k), format!("slot {k}"), Rgba32::from_rgb(c[0], c[1], c[2]))
-            }))
-            .collect();
+        let slot_classes: Vec<(u16, String, Rgba32)> =
+            std::iter::once((0u16, "background".to_owned(), Rgba32::TRANSPARENT))
+                .chain(SLOT_COLORS.iter().enumerate().map(|(k, c)| {
+                    (
+                        slotscope_core::slots::slot_class_id(k),
+                        format!("slot {k}"),
+                        Rgba32::from_rgb(c[0], c[1], c[2]),
+                    )
+                }))
+                .collect();
         for cam in &info.cameras {
             rec.log_static(
                 format!("world/cameras/{}/slots", camera_entity(cam)),
-                &AnnotationContext::new(slot_classes.iter().map(|(id, l, c)| (*id, l.as_str(), *c))),
+                &AnnotationContext::new(
+                    slot_classes.iter().map(|(id, l, c)| (*id, l.as_str(), *c)),
+                ),
             )?;
         }
         rec.log_static("policy/action", &SeriesLines::new().with_names(JOINTS))?;
@@ -103,31 +135,59 @@ impl EpisodeLog {
             )),
         )?;
         rec.set_time_sequence("episode", episode_index as i64);
-        Ok(EpisodeLog { rec, tcp_trail: Vec::new() })
+        Ok(EpisodeLog {
+            rec,
+            tcp_trail: Vec::new(),
+        })
     }
 
     /// Logs the observation at `step` and the action that will be taken from it, if any.
-    pub fn log_step(&mut self, step: u32, obs: &Observation, action: Option<&Action>) -> Result<()> {
+    pub fn log_step(
+        &mut self,
+        step: u32,
+        obs: &Observation,
+        action: Option<&Action>,
+    ) -> Result<()> {
         let rec = &self.rec;
         rec.set_time_sequence("step", step as i64);
         rec.set_duration_secs("sim_time", step as f64 * 0.05);
         for cam in &obs.cameras {
             self.log_camera(cam, obs.goal, step == 0)?;
         }
-        rec.log("world/goal", &Points3D::new([obs.goal]).with_radii([0.025]).with_colors([class_color(ObjectClass::Goal)]))?;
+        rec.log(
+            "world/goal",
+            &Points3D::new([obs.goal])
+                .with_radii([0.025])
+                .with_colors([class_color(ObjectClass::Goal)]),
+        )?;
         self.tcp_trail.push(obs.tcp.p);
-        rec.log("world/tcp", &Points3D::new(self.tcp_trail.iter().copied()).with_radii([0.004]))?;
+        rec.log(
+            "world/tcp",
+            &Points3D::new(self.tcp_trail.iter().copied()).with_radii([0.004]),
+        )?;
         for (j, name) in JOINTS.iter().take(7).enumerate() {
-            rec.log(format!("robot/qpos/{name}"), &Scalars::single(obs.qpos[j] as f64))?;
+            rec.log(
+                format!("robot/qpos/{name}"),
+                &Scalars::single(obs.qpos[j] as f64),
+            )?;
         }
-        rec.log("robot/qpos/gripper", &Scalars::single(obs.gripper_width() as f64))?;
+        rec.log(
+            "robot/qpos/gripper",
+            &Scalars::single(obs.gripper_width() as f64),
+        )?;
         if let Some(a) = action {
             for (j, name) in JOINTS.iter().enumerate() {
-                rec.log(format!("policy/action/{name}"), &Scalars::single(a[j] as f64))?;
+                rec.log(
+                    format!("policy/action/{name}"),
+                    &Scalars::single(a[j] as f64),
+                )?;
             }
         }
         rec.log("episode/tcp_to_goal", &Scalars::single(obs.tcp_to_goal()))?;
-        rec.log("episode/is_grasped", &Scalars::single(if obs.is_grasped { 1.0 } else { 0.0 }))?;
+        rec.log(
+            "episode/is_grasped",
+            &Scalars::single(if obs.is_grasped { 1.0 } else { 0.0 }),
+        )?;
         Ok(())
     }
 
@@ -143,11 +203,18 @@ impl EpisodeLog {
             let mask = slotscope_core::slots::upsample_patch_winners(winners, enc.grid, w, h);
             rec.log(
                 format!("{root}/slots"),
-                &SegmentationImage::new(mask, ImageFormat::segmentation([w, h], ChannelDatatype::U8)).with_opacity(0.45),
+                &SegmentationImage::new(
+                    mask,
+                    ImageFormat::segmentation([w, h], ChannelDatatype::U8),
+                )
+                .with_opacity(0.45),
             )?;
         }
         if let Some(counts) = &enc.patch_counts {
-            rec.log(format!("slots/{name}/patch_counts"), &rerun::BarChart::new(counts.as_slice()))?;
+            rec.log(
+                format!("slots/{name}/patch_counts"),
+                &rerun::BarChart::new(counts.as_slice()),
+            )?;
         }
         if let Some(att) = &enc.cls_attention {
             // Mean over heads on the patch grid, as a heat map.
@@ -175,8 +242,11 @@ impl EpisodeLog {
                         pose.translation.map(|v| v as f32),
                         Quaternion::from_wxyz(pose.quaternion_wxyz().map(|v| v as f32)),
                     ) as &dyn rerun::AsComponents,
-                    &Pinhole::from_focal_length_and_resolution([fx as f32, fy as f32], [c.width as f32, c.height as f32])
-                        .with_principal_point([cx as f32, cy as f32]),
+                    &Pinhole::from_focal_length_and_resolution(
+                        [fx as f32, fy as f32],
+                        [c.width as f32, c.height as f32],
+                    )
+                    .with_principal_point([cx as f32, cy as f32]),
                 ],
             )?;
         }
@@ -187,12 +257,22 @@ impl EpisodeLog {
             c.height,
             image::ExtendedColorType::Rgb8,
         )?;
-        rec.log(format!("{root}/rgb"), &EncodedImage::from_file_contents(jpeg).with_media_type(MediaType::JPEG))?;
-        let seg_bytes: Vec<u8> = cam.segmentation.iter().flat_map(|v| v.to_le_bytes()).collect();
+        rec.log(
+            format!("{root}/rgb"),
+            &EncodedImage::from_file_contents(jpeg).with_media_type(MediaType::JPEG),
+        )?;
+        let seg_bytes: Vec<u8> = cam
+            .segmentation
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         rec.log(
             format!("{root}/segmentation"),
-            &SegmentationImage::new(seg_bytes, ImageFormat::segmentation([c.width, c.height], ChannelDatatype::U16))
-                .with_opacity(0.5),
+            &SegmentationImage::new(
+                seg_bytes,
+                ImageFormat::segmentation([c.width, c.height], ChannelDatatype::U16),
+            )
+            .with_opacity(0.5),
         )?;
         let goal = goal.map(f64::from);
         match c.project(goal) {
@@ -210,12 +290,19 @@ impl EpisodeLog {
 
     /// Logs the outcome (and, for a failure, its taxonomy label at the deciding step) and
     /// closes the recording (its data is then in the file's queue).
-    pub fn end(self, step: u32, outcome: &Outcome, taxonomy: Option<&Classification>) -> Result<()> {
+    pub fn end(
+        self,
+        step: u32,
+        outcome: &Outcome,
+        taxonomy: Option<&Classification>,
+    ) -> Result<()> {
         if let Some(c) = taxonomy {
-            self.rec.set_time_sequence("step", c.deciding_step.unwrap_or(0) as i64);
+            self.rec
+                .set_time_sequence("step", c.deciding_step.unwrap_or(0) as i64);
             self.rec.log(
                 "episode/taxonomy",
-                &TextLog::new(format!("{}: {}", c.label, crate::taxonomy::describe(c))).with_level(TextLogLevel::WARN),
+                &TextLog::new(format!("{}: {}", c.label, crate::taxonomy::describe(c)))
+                    .with_level(TextLogLevel::WARN),
             )?;
         }
         self.rec.set_time_sequence("step", step as i64);
@@ -224,7 +311,10 @@ impl EpisodeLog {
             Outcome::Failure { .. } => TextLogLevel::WARN,
             Outcome::Interrupted { .. } => TextLogLevel::ERROR,
         };
-        self.rec.log("episode/outcome", &TextLog::new(outcome.text()).with_level(level))?;
+        self.rec.log(
+            "episode/outcome",
+            &TextLog::new(outcome.text()).with_level(level),
+        )?;
         self.rec.flush_blocking()?;
         Ok(())
     }

@@ -17,13 +17,23 @@ pub struct RrdFile {
 impl RrdFile {
     pub fn create(path: &Path) -> Result<RrdFile> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .with_context(|| format!("cannot create the folder for --out {}", path.display()))?;
+            std::fs::create_dir_all(dir).with_context(|| {
+                format!("cannot create the folder for --out {}", path.display())
+            })?;
         }
         // Probe writability ourselves: the sink would only log a failure on its thread.
-        std::fs::File::create(path).with_context(|| format!("cannot write --out {}: choose a writable path", path.display()))?;
-        let sink = FileSink::new(path).with_context(|| format!("cannot open --out {}", path.display()))?;
-        Ok(RrdFile { sink: Arc::new(sink), path: path.to_owned() })
+        std::fs::File::create(path).with_context(|| {
+            format!(
+                "cannot write --out {}: choose a writable path",
+                path.display()
+            )
+        })?;
+        let sink =
+            FileSink::new(path).with_context(|| format!("cannot open --out {}", path.display()))?;
+        Ok(RrdFile {
+            sink: Arc::new(sink),
+            path: path.to_owned(),
+        })
     }
 
     pub fn path(&self) -> &Path {

@@ -4,10 +4,13 @@ use anyhow::{bail, Context, Result};
 use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use slotscope_core::{Action, Camera, CameraFrame, ObjectClass, Observation, Pose, Rigid, Segment, SegmentationMap};
+use slotscope_core::{
+    Action, Camera, CameraFrame, ObjectClass, Observation, Pose, Rigid, Segment, SegmentationMap,
+};
 
 fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> Result<Bound<'py, PyAny>> {
-    d.get_item(key)?.with_context(|| format!("observation has no {key:?}"))
+    d.get_item(key)?
+        .with_context(|| format!("observation has no {key:?}"))
 }
 
 fn fixed<const N: usize>(v: &Bound<'_, PyAny>, what: &str) -> Result<[f32; N]> {
@@ -36,24 +39,37 @@ pub fn observation(obs: &Bound<'_, PyAny>) -> Result<Observation> {
     for (name, cam) in cams.iter() {
         let name: String = name.extract()?;
         let cam = cam.cast::<PyDict>().map_err(|e| anyhow::anyhow!("{e}"))?;
-        let rgb: PyReadonlyArray3<'_, u8> = item(cam, "rgb")?.extract().map_err(|e| anyhow::anyhow!("{name} rgb: {e}"))?;
-        let seg: PyReadonlyArray2<'_, u16> =
-            item(cam, "segmentation")?.extract().map_err(|e| anyhow::anyhow!("{name} segmentation: {e}"))?;
+        let rgb: PyReadonlyArray3<'_, u8> = item(cam, "rgb")?
+            .extract()
+            .map_err(|e| anyhow::anyhow!("{name} rgb: {e}"))?;
+        let seg: PyReadonlyArray2<'_, u16> = item(cam, "segmentation")?
+            .extract()
+            .map_err(|e| anyhow::anyhow!("{name} segmentation: {e}"))?;
         let [h, w, c] = <[usize; 3]>::try_from(rgb.shape()).unwrap();
         if c != 3 || seg.shape() != [h, w] {
-            bail!("{name}: rgb {:?} and segmentation {:?} disagree", rgb.shape(), seg.shape());
+            bail!(
+                "{name}: rgb {:?} and segmentation {:?} disagree",
+                rgb.shape(),
+                seg.shape()
+            );
         }
         let camera = Camera {
             width: w as u32,
             height: h as u32,
             intrinsics: mat::<3, 3>(&item(cam, "intrinsics")?, "intrinsics")?,
-            world_to_camera: Rigid::from_3x4(&mat::<3, 4>(&item(cam, "extrinsics")?, "extrinsics")?),
+            world_to_camera: Rigid::from_3x4(&mat::<3, 4>(
+                &item(cam, "extrinsics")?,
+                "extrinsics",
+            )?),
         };
         cameras.push(CameraFrame {
             name,
             camera,
             rgb: rgb.as_slice().context("rgb must be contiguous")?.to_vec(),
-            segmentation: seg.as_slice().context("segmentation must be contiguous")?.to_vec(),
+            segmentation: seg
+                .as_slice()
+                .context("segmentation must be contiguous")?
+                .to_vec(),
         });
     }
     let q: [f32; 9] = fixed(&item(d, "qpos")?, "qpos")?;
@@ -74,7 +90,11 @@ pub fn segmentation_map(v: &Bound<'_, PyAny>) -> Result<SegmentationMap> {
     let mut segments = Vec::with_capacity(d.len());
     for (id, entry) in d.iter() {
         let (name, class): (String, String) = entry.extract()?;
-        segments.push(Segment { id: id.extract()?, name, class: ObjectClass::parse(&class) });
+        segments.push(Segment {
+            id: id.extract()?,
+            name,
+            class: ObjectClass::parse(&class),
+        });
     }
     segments.sort_by_key(|s| s.id);
     Ok(SegmentationMap { segments })
@@ -85,7 +105,11 @@ pub fn actions(v: &Bound<'_, PyAny>) -> Result<Vec<Action>> {
     if a.shape()[1] != 8 {
         bail!("expected 8-dim actions, got {:?}", a.shape());
     }
-    Ok(a.as_array().rows().into_iter().map(|r| std::array::from_fn(|i| r[i])).collect())
+    Ok(a.as_array()
+        .rows()
+        .into_iter()
+        .map(|r| std::array::from_fn(|i| r[i]))
+        .collect())
 }
 
 pub fn f32_vec(v: &Bound<'_, PyAny>) -> Result<Vec<f32>> {

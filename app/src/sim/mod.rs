@@ -18,7 +18,9 @@ static SIM_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Runs `f` with the GIL and the simulator to itself (the lock first, then the GIL, always).
 pub fn with_sim<R>(f: impl for<'py> FnOnce(Python<'py>) -> R) -> R {
-    let _guard = SIM_LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    let _guard = SIM_LOCK
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
     Python::attach(f)
 }
 
@@ -60,7 +62,12 @@ pub struct SimConfig {
 
 impl SimConfig {
     pub fn new(env: EnvId) -> SimConfig {
-        SimConfig { env, resolution: 224, show_goal: true, max_episode_steps: 200 }
+        SimConfig {
+            env,
+            resolution: 224,
+            show_goal: true,
+            max_episode_steps: 200,
+        }
     }
 }
 
@@ -81,10 +88,18 @@ impl Sim {
             kwargs.set_item("resolution", config.resolution)?;
             kwargs.set_item("show_goal", config.show_goal)?;
             kwargs.set_item("max_episode_steps", config.max_episode_steps)?;
-            let session = module.getattr("Session")?.call((config.env.as_str(),), Some(&kwargs)).py(py)?;
+            let session = module
+                .getattr("Session")?
+                .call((config.env.as_str(),), Some(&kwargs))
+                .py(py)?;
             let segmentation = convert::segmentation_map(&session.getattr("segmentation")?)?;
             let cameras: Vec<String> = session.getattr("camera_names")?.extract()?;
-            Ok(Sim { session: session.unbind(), config, segmentation, cameras })
+            Ok(Sim {
+                session: session.unbind(),
+                config,
+                segmentation,
+                cameras,
+            })
         })
     }
 
@@ -109,7 +124,11 @@ impl Sim {
     /// Starts an episode. The same seed always gives the same initial state.
     pub fn reset(&mut self, seed: u64) -> Result<Observation> {
         with_sim(|py| {
-            let obs = self.session.bind(py).call_method1("reset", (seed,)).py(py)?;
+            let obs = self
+                .session
+                .bind(py)
+                .call_method1("reset", (seed,))
+                .py(py)?;
             convert::observation(&obs)
         })
     }
@@ -117,7 +136,10 @@ impl Sim {
     /// One control step (5 physics substeps, 0.05 s).
     pub fn step(&mut self, action: &Action) -> Result<Observation> {
         if let Some(i) = action.iter().position(|a| !a.is_finite()) {
-            bail!("action component {i} is {}; actions must be finite", action[i]);
+            bail!(
+                "action component {i} is {}; actions must be finite",
+                action[i]
+            );
         }
         with_sim(|py| {
             let a = numpy::PyArray1::from_slice(py, action);
@@ -141,7 +163,9 @@ pub fn plan_expert(env: EnvId, seed: u64) -> Result<Option<Vec<Action>>> {
     python::init()?;
     with_sim(|py| {
         let module = py.import("slotscope_sim").py(py)?;
-        let res = module.call_method1("plan_expert", (env.as_str(), seed)).py(py)?;
+        let res = module
+            .call_method1("plan_expert", (env.as_str(), seed))
+            .py(py)?;
         let (actions, ok): (Bound<'_, PyAny>, bool) = res.extract()?;
         if !ok {
             return Ok(None);

@@ -45,11 +45,18 @@ pub fn read(path: &Path) -> Result<RawWeights> {
     let mut magic = [0u8; 9];
     let n = std::fs::File::open(path)
         .and_then(|mut f| f.read(&mut magic))
-        .map_err(|e| candle_core::Error::Msg(format!("cannot read weights {}: {e}", path.display())))?;
+        .map_err(|e| {
+            candle_core::Error::Msg(format!("cannot read weights {}: {e}", path.display()))
+        })?;
     if n >= 4 && &magic[..4] == b"PK\x03\x04" {
         let (pth, container) = match candle_core::pickle::PthTensors::new(path, Some("model")) {
-            Ok(p) if !p.tensor_infos().is_empty() => (p, "PyTorch zip checkpoint, state dict under 'model'"),
-            _ => (candle_core::pickle::PthTensors::new(path, None)?, "PyTorch zip checkpoint, top-level state dict"),
+            Ok(p) if !p.tensor_infos().is_empty() => {
+                (p, "PyTorch zip checkpoint, state dict under 'model'")
+            }
+            _ => (
+                candle_core::pickle::PthTensors::new(path, None)?,
+                "PyTorch zip checkpoint, top-level state dict",
+            ),
         };
         let mut tensors = HashMap::new();
         for name in pth.tensor_infos().keys() {
@@ -57,11 +64,17 @@ pub fn read(path: &Path) -> Result<RawWeights> {
                 tensors.insert(name.clone(), t);
             }
         }
-        return Ok(RawWeights { tensors, container: container.into() });
+        return Ok(RawWeights {
+            tensors,
+            container: container.into(),
+        });
     }
     if n >= 9 && magic[8] == b'{' {
         let tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
-        return Ok(RawWeights { tensors, container: "safetensors".into() });
+        return Ok(RawWeights {
+            tensors,
+            container: "safetensors".into(),
+        });
     }
     candle_core::bail!(
         "{} is neither a PyTorch zip checkpoint nor safetensors (a legacy non-zip torch.save file: re-save it with torch >= 1.6)",
@@ -72,11 +85,15 @@ pub fn read(path: &Path) -> Result<RawWeights> {
 impl RawWeights {
     pub fn naming(&self) -> Option<Naming> {
         let has = |k: &str| self.tensors.contains_key(k);
-        if has("encoder.blocks.0.attn.qkv.weight") || self.tensors.keys().any(|k| k.starts_with("slot_attn.")) {
+        if has("encoder.blocks.0.attn.qkv.weight")
+            || self.tensors.keys().any(|k| k.starts_with("slot_attn."))
+        {
             Some(Naming::Spot)
         } else if has("blocks.0.attn.qkv.weight") {
             Some(Naming::Dino)
-        } else if has("embeddings.patch_embeddings.projection.weight") || has("vit.embeddings.patch_embeddings.projection.weight") {
+        } else if has("embeddings.patch_embeddings.projection.weight")
+            || has("vit.embeddings.patch_embeddings.projection.weight")
+        {
             Some(Naming::HuggingFace)
         } else {
             None
@@ -117,7 +134,12 @@ impl Source {
                 sample.join(", ")
             ))
         })?;
-        let description = format!("{} ({}, {})", path.display(), raw.container, naming.describe());
+        let description = format!(
+            "{} ({}, {})",
+            path.display(),
+            raw.container,
+            naming.describe()
+        );
         let mut tensors = HashMap::new();
         let mut origin = HashMap::new();
         let mut ignored = BTreeSet::new();
@@ -152,9 +174,13 @@ impl Source {
             }
             Naming::HuggingFace => {
                 let strip = |k: &str| k.strip_prefix("vit.").unwrap_or(k).to_owned();
-                let mut by_name: HashMap<String, (String, Tensor)> =
-                    raw.tensors.into_iter().map(|(k, t)| (strip(&k), (k, t))).collect();
-                for (hf, (file, t)) in std::mem::take(&mut by_name).into_iter().collect::<Vec<_>>() {
+                let mut by_name: HashMap<String, (String, Tensor)> = raw
+                    .tensors
+                    .into_iter()
+                    .map(|(k, t)| (strip(&k), (k, t)))
+                    .collect();
+                for (hf, (file, t)) in std::mem::take(&mut by_name).into_iter().collect::<Vec<_>>()
+                {
                     match hf_to_dino(&hf) {
                         HfKey::Direct(canon) => put(format!("vit.{canon}"), &file, t),
                         HfKey::Qkv { block, part, bias } => {
@@ -167,15 +193,24 @@ impl Source {
                     }
                 }
                 // q, k, v rows concatenated in that order: DINO's fused qkv.
-                let blocks: BTreeSet<usize> = by_name.keys().filter_map(|k| k.split('.').next()?.parse().ok()).collect();
+                let blocks: BTreeSet<usize> = by_name
+                    .keys()
+                    .filter_map(|k| k.split('.').next()?.parse().ok())
+                    .collect();
                 for b in blocks {
                     for kind in ["weight", "bias"] {
-                        let parts: Option<Vec<(String, Tensor)>> =
-                            ["query", "key", "value"].iter().map(|p| by_name.remove(&format!("{b}.{p}.{kind}"))).collect();
+                        let parts: Option<Vec<(String, Tensor)>> = ["query", "key", "value"]
+                            .iter()
+                            .map(|p| by_name.remove(&format!("{b}.{p}.{kind}")))
+                            .collect();
                         if let Some(parts) = parts {
                             let files: Vec<String> = parts.iter().map(|(f, _)| f.clone()).collect();
                             let ts: Vec<Tensor> = parts.into_iter().map(|(_, t)| t).collect();
-                            put(format!("vit.blocks.{b}.attn.qkv.{kind}"), &files.join("+"), Tensor::cat(&ts, 0)?);
+                            put(
+                                format!("vit.blocks.{b}.attn.qkv.{kind}"),
+                                &files.join("+"),
+                                Tensor::cat(&ts, 0)?,
+                            );
                         }
                     }
                 }
@@ -184,17 +219,29 @@ impl Source {
                 }
             }
         }
-        Ok(Source { tensors, origin, ignored, description })
+        Ok(Source {
+            tensors,
+            origin,
+            ignored,
+            description,
+        })
     }
 
     fn file_name(&self, canon: &str) -> String {
-        self.origin.get(canon).cloned().unwrap_or_else(|| canon.to_owned())
+        self.origin
+            .get(canon)
+            .cloned()
+            .unwrap_or_else(|| canon.to_owned())
     }
 }
 
 enum HfKey {
     Direct(String),
-    Qkv { block: usize, part: &'static str, bias: &'static str },
+    Qkv {
+        block: usize,
+        part: &'static str,
+        bias: &'static str,
+    },
     Unused,
     Unknown,
 }
@@ -203,8 +250,12 @@ fn hf_to_dino(k: &str) -> HfKey {
     match k {
         "embeddings.cls_token" => return HfKey::Direct("cls_token".into()),
         "embeddings.position_embeddings" => return HfKey::Direct("pos_embed".into()),
-        "embeddings.patch_embeddings.projection.weight" => return HfKey::Direct("patch_embed.proj.weight".into()),
-        "embeddings.patch_embeddings.projection.bias" => return HfKey::Direct("patch_embed.proj.bias".into()),
+        "embeddings.patch_embeddings.projection.weight" => {
+            return HfKey::Direct("patch_embed.proj.weight".into())
+        }
+        "embeddings.patch_embeddings.projection.bias" => {
+            return HfKey::Direct("patch_embed.proj.bias".into())
+        }
         "layernorm.weight" => return HfKey::Direct("norm.weight".into()),
         "layernorm.bias" => return HfKey::Direct("norm.bias".into()),
         _ => {}
@@ -212,10 +263,18 @@ fn hf_to_dino(k: &str) -> HfKey {
     if k.starts_with("pooler.") || k.starts_with("classifier.") {
         return HfKey::Unused;
     }
-    let Some(rest) = k.strip_prefix("encoder.layer.") else { return HfKey::Unknown };
-    let Some((block, tail)) = rest.split_once('.') else { return HfKey::Unknown };
-    let Ok(block) = block.parse::<usize>() else { return HfKey::Unknown };
-    let Some((module, kind)) = tail.rsplit_once('.') else { return HfKey::Unknown };
+    let Some(rest) = k.strip_prefix("encoder.layer.") else {
+        return HfKey::Unknown;
+    };
+    let Some((block, tail)) = rest.split_once('.') else {
+        return HfKey::Unknown;
+    };
+    let Ok(block) = block.parse::<usize>() else {
+        return HfKey::Unknown;
+    };
+    let Some((module, kind)) = tail.rsplit_once('.') else {
+        return HfKey::Unknown;
+    };
     let kind: &'static str = match kind {
         "weight" => "weight",
         "bias" => "bias",
@@ -227,9 +286,27 @@ fn hf_to_dino(k: &str) -> HfKey {
         "attention.output.dense" => "attn.proj",
         "intermediate.dense" => "mlp.fc1",
         "output.dense" => "mlp.fc2",
-        "attention.attention.query" => return HfKey::Qkv { block, part: "query", bias: kind },
-        "attention.attention.key" => return HfKey::Qkv { block, part: "key", bias: kind },
-        "attention.attention.value" => return HfKey::Qkv { block, part: "value", bias: kind },
+        "attention.attention.query" => {
+            return HfKey::Qkv {
+                block,
+                part: "query",
+                bias: kind,
+            }
+        }
+        "attention.attention.key" => {
+            return HfKey::Qkv {
+                block,
+                part: "key",
+                bias: kind,
+            }
+        }
+        "attention.attention.value" => {
+            return HfKey::Qkv {
+                block,
+                part: "value",
+                bias: kind,
+            }
+        }
         _ => return HfKey::Unknown,
     };
     HfKey::Direct(format!("blocks.{block}.{dino}.{kind}"))
@@ -296,15 +373,31 @@ impl Checked {
         let missing_names: Vec<String> = missing.iter().map(|k| self.source.file_name(k)).collect();
         let mut parts = Vec::new();
         if !missing.is_empty() {
-            parts.push(format!("{} missing ({})", missing.len(), list(&missing_names)));
+            parts.push(format!(
+                "{} missing ({})",
+                missing.len(),
+                list(&missing_names)
+            ));
         }
         if !unexpected.is_empty() {
-            parts.push(format!("{} unexpected ({})", unexpected.len(), list(&unexpected)));
+            parts.push(format!(
+                "{} unexpected ({})",
+                unexpected.len(),
+                list(&unexpected)
+            ));
         }
         if !mismatched.is_empty() {
-            parts.push(format!("{} shape mismatches ({})", mismatched.len(), list(&mismatched)));
+            parts.push(format!(
+                "{} shape mismatches ({})",
+                mismatched.len(),
+                list(&mismatched)
+            ));
         }
-        candle_core::bail!("{} does not fit this encoder: {}", self.source.description, parts.join("; "))
+        candle_core::bail!(
+            "{} does not fit this encoder: {}",
+            self.source.description,
+            parts.join("; ")
+        )
     }
 
     pub fn description(&self) -> &str {
@@ -318,7 +411,14 @@ impl Checked {
 }
 
 impl SimpleBackend for Checked {
-    fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Tensor> {
         match self.source.tensors.get(name) {
             None => {
                 self.missing.lock().unwrap().push(name.to_owned());

@@ -21,7 +21,10 @@ impl Linear {
 
 /// `Linear(in, out)` with a bias, keys `weight` and `bias`.
 pub fn linear(input: usize, output: usize, vb: VarBuilder) -> Result<Linear> {
-    Ok(Linear::new(vb.get((output, input), "weight")?, Some(vb.get(output, "bias")?)))
+    Ok(Linear::new(
+        vb.get((output, input), "weight")?,
+        Some(vb.get(output, "bias")?),
+    ))
 }
 
 /// `Linear(in, out, bias=False)`.
@@ -67,13 +70,19 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tenso
     let n = if transpose_b { b1 } else { b2 };
     let kb = if transpose_b { b2 } else { b1 };
     if bb != batch || kb != k {
-        candle_core::bail!("batched_matmul: {:?} · {:?} (transpose_b = {transpose_b})", a.dims(), b.dims());
+        candle_core::bail!(
+            "batched_matmul: {:?} · {:?} (transpose_b = {transpose_b})",
+            a.dims(),
+            b.dims()
+        );
     }
     let mut out = vec![0f32; batch * m * n];
     {
         let (as_, al) = a.storage_and_layout();
         let (bs, bl) = b.storage_and_layout();
-        let (Storage::Cpu(as_), Storage::Cpu(bs)) = (&*as_, &*bs) else { unreachable!("checked: CPU tensors") };
+        let (Storage::Cpu(as_), Storage::Cpu(bs)) = (&*as_, &*bs) else {
+            unreachable!("checked: CPU tensors")
+        };
         let av = &as_.as_slice::<f32>()?[al.start_offset()..];
         let bv = &bs.as_slice::<f32>()?[bl.start_offset()..];
         let (tb, ldb) = if transpose_b {
@@ -134,7 +143,16 @@ mod tests {
         let ours = Linear::new(w.clone(), Some(b.clone())).forward(&x).unwrap();
         let want = candle_nn::Linear::new(w, Some(b)).forward(&x).unwrap();
         assert_eq!(ours.dims(), &[2, 5, 3]);
-        let d = (ours - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d = (ours - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-5, "{d}");
     }
 
@@ -145,10 +163,25 @@ mod tests {
         let b = Tensor::randn(0f32, 1.0, (3, 6, 5), &d).unwrap();
         let bt = b.transpose(1, 2).unwrap().contiguous().unwrap();
         for (ours, want) in [
-            (batched_matmul(&a, &b, false).unwrap(), a.matmul(&b).unwrap()),
-            (batched_matmul(&a, &bt, true).unwrap(), a.matmul(&b).unwrap()),
+            (
+                batched_matmul(&a, &b, false).unwrap(),
+                a.matmul(&b).unwrap(),
+            ),
+            (
+                batched_matmul(&a, &bt, true).unwrap(),
+                a.matmul(&b).unwrap(),
+            ),
         ] {
-            let d = (ours - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let d = (ours - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(d < 1e-5, "{d}");
         }
     }

@@ -38,7 +38,12 @@ pub enum EncoderKind {
 }
 
 impl EncoderKind {
-    pub const ALL: [EncoderKind; 4] = [EncoderKind::Spot, EncoderKind::DinoCls, EncoderKind::Dino4x4, EncoderKind::DinoDense];
+    pub const ALL: [EncoderKind; 4] = [
+        EncoderKind::Spot,
+        EncoderKind::DinoCls,
+        EncoderKind::Dino4x4,
+        EncoderKind::DinoDense,
+    ];
 
     pub fn id(self) -> &'static str {
         match self {
@@ -118,18 +123,29 @@ impl Encoder {
                 path.display()
             );
         }
-        let spot_vit = if kind == EncoderKind::Spot { SpotVit::FineTuned } else { SpotVit::Original };
+        let spot_vit = if kind == EncoderKind::Spot {
+            SpotVit::FineTuned
+        } else {
+            SpotVit::Original
+        };
         let checked = Checked::new(checkpoint::Source::new(raw, path, spot_vit)?);
         let vb = checked.var_builder(device);
         let vit = vit::Vit::new(&vit::Config::vit_base_16(), vb.pp("vit"))?;
         let slots = match kind {
-            EncoderKind::Spot => {
-                Some(slot_attention::SlotAttentionEncoder::new(&slot_attention::Config::spot_coco(), vb.pp("slot_attn"))?)
-            }
+            EncoderKind::Spot => Some(slot_attention::SlotAttentionEncoder::new(
+                &slot_attention::Config::spot_coco(),
+                vb.pp("slot_attn"),
+            )?),
             _ => None,
         };
         checked.finish()?;
-        Ok(Encoder { kind, vit, slots, device: device.clone(), description: checked.description().to_owned() })
+        Ok(Encoder {
+            kind,
+            vit,
+            slots,
+            device: device.clone(),
+            description: checked.description().to_owned(),
+        })
     }
 
     pub fn kind(&self) -> EncoderKind {
@@ -153,19 +169,31 @@ impl Encoder {
             Some(sa) => {
                 let s = sa.forward(&vit::patch_tokens(&out.tokens)?)?;
                 let counts = slot_attention::patch_counts(&s.masks)?;
-                Ok(EncoderOutput { tokens: s.slots, masks: Some(s.masks), patch_counts: Some(counts), attention: None })
+                Ok(EncoderOutput {
+                    tokens: s.slots,
+                    masks: Some(s.masks),
+                    patch_counts: Some(counts),
+                    attention: None,
+                })
             }
             None => {
                 let normed = self.vit.final_norm(&out.tokens)?;
                 let tokens = match self.kind {
                     EncoderKind::DinoCls => vit::cls_token(&normed)?,
                     EncoderKind::DinoDense => vit::patch_tokens(&normed)?,
-                    EncoderKind::Dino4x4 => {
-                        vit::adaptive_avg_pool_grid(&vit::patch_tokens(&normed)?, self.vit.config().grid(), 4)?
-                    }
+                    EncoderKind::Dino4x4 => vit::adaptive_avg_pool_grid(
+                        &vit::patch_tokens(&normed)?,
+                        self.vit.config().grid(),
+                        4,
+                    )?,
                     EncoderKind::Spot => unreachable!(),
                 };
-                Ok(EncoderOutput { tokens: tokens.contiguous()?, masks: None, patch_counts: None, attention: out.cls_attention })
+                Ok(EncoderOutput {
+                    tokens: tokens.contiguous()?,
+                    masks: None,
+                    patch_counts: None,
+                    attention: out.cls_attention,
+                })
             }
         }
     }
@@ -175,7 +203,10 @@ impl Encoder {
 pub fn plain_error(e: candle_core::Error) -> candle_core::Error {
     match e {
         candle_core::Error::WithBacktrace { inner, .. } => plain_error(*inner),
-        candle_core::Error::Context { inner, context } => candle_core::Error::Context { inner: Box::new(plain_error(*inner)), context },
+        candle_core::Error::Context { inner, context } => candle_core::Error::Context {
+            inner: Box::new(plain_error(*inner)),
+            context,
+        },
         e => e,
     }
 }
@@ -187,7 +218,10 @@ pub fn preprocess(images: &[&[u8]], device: &Device) -> Result<Tensor> {
     let mut data = vec![0f32; images.len() * 3 * n];
     for (b, img) in images.iter().enumerate() {
         if img.len() != n * 3 {
-            bail!("image {b}: expected {IMAGE_SIZE}×{IMAGE_SIZE}×3 bytes, got {}", img.len());
+            bail!(
+                "image {b}: expected {IMAGE_SIZE}×{IMAGE_SIZE}×3 bytes, got {}",
+                img.len()
+            );
         }
         let out = &mut data[b * 3 * n..(b + 1) * 3 * n];
         for (p, px) in img.chunks_exact(3).enumerate() {

@@ -5,8 +5,8 @@
 //! masks taken before the `+eps` renormalisation over the patches, GRU update and a
 //! residual MLP. `../shared/docs/spot.md` §5 is the specification followed line by line.
 
-use candle_core::{bail, Module, Result, Tensor, D};
 use super::linear::{linear, linear_no_bias, Linear};
+use candle_core::{bail, Module, Result, Tensor, D};
 use candle_nn::{layer_norm, LayerNorm, LayerNormConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -46,7 +46,10 @@ struct Mlp {
 
 impl Mlp {
     fn new(input: usize, hidden: usize, output: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { l0: linear(input, hidden, vb.pp("0"))?, l2: linear(hidden, output, vb.pp("2"))? })
+        Ok(Self {
+            l0: linear(input, hidden, vb.pp("0"))?,
+            l2: linear(hidden, output, vb.pp("2"))?,
+        })
     }
 }
 
@@ -65,18 +68,31 @@ struct GruCell {
 
 impl GruCell {
     fn new(input: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
-        let ih = Linear::new(vb.get((3 * hidden, input), "weight_ih")?, Some(vb.get(3 * hidden, "bias_ih")?));
-        let hh = Linear::new(vb.get((3 * hidden, hidden), "weight_hh")?, Some(vb.get(3 * hidden, "bias_hh")?));
-        Ok(Self { ih, hh, size: hidden })
+        let ih = Linear::new(
+            vb.get((3 * hidden, input), "weight_ih")?,
+            Some(vb.get(3 * hidden, "bias_ih")?),
+        );
+        let hh = Linear::new(
+            vb.get((3 * hidden, hidden), "weight_hh")?,
+            Some(vb.get(3 * hidden, "bias_hh")?),
+        );
+        Ok(Self {
+            ih,
+            hh,
+            size: hidden,
+        })
     }
 
     fn forward(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
         let gi = self.ih.forward(x)?;
         let gh = self.hh.forward(h)?;
         let s = self.size;
-        let r = candle_nn::ops::sigmoid(&(gi.narrow(D::Minus1, 0, s)? + gh.narrow(D::Minus1, 0, s)?)?)?;
-        let z = candle_nn::ops::sigmoid(&(gi.narrow(D::Minus1, s, s)? + gh.narrow(D::Minus1, s, s)?)?)?;
-        let n = (gi.narrow(D::Minus1, 2 * s, s)? + (&r * gh.narrow(D::Minus1, 2 * s, s)?)?)?.tanh()?;
+        let r =
+            candle_nn::ops::sigmoid(&(gi.narrow(D::Minus1, 0, s)? + gh.narrow(D::Minus1, 0, s)?)?)?;
+        let z =
+            candle_nn::ops::sigmoid(&(gi.narrow(D::Minus1, s, s)? + gh.narrow(D::Minus1, s, s)?)?)?;
+        let n =
+            (gi.narrow(D::Minus1, 2 * s, s)? + (&r * gh.narrow(D::Minus1, 2 * s, s)?)?)?.tanh()?;
         // (1 − z) ⊙ n + z ⊙ h
         (&n - (&z * &n)?)? + (&z * h)?
     }
@@ -96,7 +112,10 @@ struct SlotAttention {
 
 impl SlotAttention {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let ln = LayerNormConfig { eps: cfg.layer_norm_eps, ..Default::default() };
+        let ln = LayerNormConfig {
+            eps: cfg.layer_norm_eps,
+            ..Default::default()
+        };
         let (d, s) = (cfg.input_size, cfg.slot_size);
         Ok(Self {
             norm_inputs: layer_norm(d, ln, vb.pp("norm_inputs"))?,
@@ -134,7 +153,10 @@ impl SlotAttention {
             let updates = w.t()?.matmul(&v)?; // [B, K, S]
             let h = self
                 .gru
-                .forward(&updates.reshape((b * k_slots, s))?, &prev.reshape((b * k_slots, s))?)?
+                .forward(
+                    &updates.reshape((b * k_slots, s))?,
+                    &prev.reshape((b * k_slots, s))?,
+                )?
                 .reshape((b, k_slots, s))?;
             slots = (&h + self.mlp.forward(&self.norm_mlp.forward(&h)?)?)?;
             masks = Some(attn);
@@ -162,7 +184,10 @@ pub struct Slots {
 
 impl SlotAttentionEncoder {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let ln = LayerNormConfig { eps: cfg.layer_norm_eps, ..Default::default() };
+        let ln = LayerNormConfig {
+            eps: cfg.layer_norm_eps,
+            ..Default::default()
+        };
         let d = cfg.input_size;
         Ok(Self {
             layer_norm: layer_norm(d, ln, vb.pp("layer_norm"))?,
@@ -181,10 +206,17 @@ impl SlotAttentionEncoder {
     pub fn forward(&self, features: &Tensor) -> Result<Slots> {
         let (b, _n, d) = features.dims3()?;
         if d != self.cfg.input_size {
-            bail!("slot attention expects {}-dim features, got {d}", self.cfg.input_size);
+            bail!(
+                "slot attention expects {}-dim features, got {d}",
+                self.cfg.input_size
+            );
         }
         let x = self.mlp.forward(&self.layer_norm.forward(features)?)?;
-        let init = self.slots_init.unsqueeze(0)?.broadcast_as((b, self.cfg.num_slots, self.cfg.slot_size))?.contiguous()?;
+        let init = self
+            .slots_init
+            .unsqueeze(0)?
+            .broadcast_as((b, self.cfg.num_slots, self.cfg.slot_size))?
+            .contiguous()?;
         let (slots, masks) = self.slot_attention.forward(&x, &init)?;
         Ok(Slots { slots, masks })
     }
@@ -196,5 +228,9 @@ pub fn patch_counts(masks: &Tensor) -> Result<Tensor> {
     let k = masks.dim(D::Minus1)?;
     let winners = masks.argmax(D::Minus1)?; // [B, N] u32
     let slots = Tensor::arange(0u32, k as u32, masks.device())?;
-    winners.unsqueeze(D::Minus1)?.broadcast_eq(&slots.reshape((1, 1, k))?)?.to_dtype(candle_core::DType::U32)?.sum(1)
+    winners
+        .unsqueeze(D::Minus1)?
+        .broadcast_eq(&slots.reshape((1, 1, k))?)?
+        .to_dtype(candle_core::DType::U32)?
+        .sum(1)
 }

@@ -4,8 +4,8 @@
 //! Exact-erf GELU and LayerNorm eps 1e-6, as in the original; candle's `gelu()` is the tanh
 //! approximation and would break parity.
 
-use candle_core::{bail, IndexOp, Module, Result, Tensor};
 use super::linear::{batched_matmul, linear, Linear};
+use candle_core::{bail, IndexOp, Module, Result, Tensor};
 use candle_nn::{layer_norm, Conv2d, Conv2dConfig, LayerNorm, LayerNormConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -49,7 +49,10 @@ struct PatchEmbed {
 
 impl PatchEmbed {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let conv = Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
+        let conv = Conv2dConfig {
+            stride: cfg.patch_size,
+            ..Default::default()
+        };
         let proj = candle_nn::conv2d(3, cfg.hidden_size, cfg.patch_size, conv, vb.pp("proj"))?;
         Ok(Self { proj })
     }
@@ -85,7 +88,11 @@ impl Attention {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.num_heads;
         // [B, N, 3, heads, hd] → [3, B, heads, N, hd]; feature index s*C + h*hd + d as in PyTorch.
-        let qkv = self.qkv.forward(x)?.reshape((b, n, 3, self.num_heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let qkv = self
+            .qkv
+            .forward(x)?
+            .reshape((b, n, 3, self.num_heads, hd))?
+            .permute((2, 0, 3, 1, 4))?;
         let bh = b * self.num_heads;
         let q = (qkv.i(0)?.reshape((bh, n, hd))? * self.scale)?;
         let k = qkv.i(1)?.reshape((bh, n, hd))?;
@@ -127,7 +134,10 @@ struct Block {
 
 impl Block {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let ln = LayerNormConfig { eps: cfg.layer_norm_eps, ..Default::default() };
+        let ln = LayerNormConfig {
+            eps: cfg.layer_norm_eps,
+            ..Default::default()
+        };
         Ok(Self {
             norm1: layer_norm(cfg.hidden_size, ln, vb.pp("norm1"))?,
             attn: Attention::new(cfg, vb.pp("attn"))?,
@@ -165,8 +175,13 @@ pub struct Vit {
 impl Vit {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let n = cfg.num_patches();
-        let blocks = (0..cfg.depth).map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")))).collect::<Result<_>>()?;
-        let ln = LayerNormConfig { eps: cfg.layer_norm_eps, ..Default::default() };
+        let blocks = (0..cfg.depth)
+            .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
+            .collect::<Result<_>>()?;
+        let ln = LayerNormConfig {
+            eps: cfg.layer_norm_eps,
+            ..Default::default()
+        };
         Ok(Self {
             patch_embed: PatchEmbed::new(cfg, vb.pp("patch_embed"))?,
             cls_token: vb.get((1, 1, cfg.hidden_size), "cls_token")?,
@@ -201,7 +216,10 @@ impl Vit {
                 cls_attention = Some(a.i((.., .., 0, 1..))?.contiguous()?);
             }
         }
-        Ok(VitOutput { tokens: t, cls_attention })
+        Ok(VitOutput {
+            tokens: t,
+            cls_attention,
+        })
     }
 
     /// The final LayerNorm (the DINO baselines' tokens; SPOT skips it).
@@ -229,7 +247,9 @@ pub fn adaptive_avg_pool_grid(tokens: &Tensor, grid: usize, out: usize) -> Resul
         bail!("expected {} patch tokens, got {n}", grid * grid);
     }
     let x = tokens.reshape((b, grid, grid, c))?;
-    let bins: Vec<(usize, usize)> = (0..out).map(|i| (i * grid / out, ((i + 1) * grid).div_ceil(out))).collect();
+    let bins: Vec<(usize, usize)> = (0..out)
+        .map(|i| (i * grid / out, ((i + 1) * grid).div_ceil(out)))
+        .collect();
     let mut cells = Vec::with_capacity(out * out);
     for &(r0, r1) in &bins {
         let rows = x.narrow(1, r0, r1 - r0)?;
@@ -250,7 +270,12 @@ mod tests {
         // One channel, value = row*14 + col: each bin's mean is the mean of its indices.
         let v: Vec<f32> = (0..196).map(|i| i as f32).collect();
         let t = Tensor::from_vec(v, (1, 196, 1), &Device::Cpu).unwrap();
-        let p = adaptive_avg_pool_grid(&t, 14, 4).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let p = adaptive_avg_pool_grid(&t, 14, 4)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let bins = [(0usize, 4usize), (3, 7), (7, 11), (10, 14)];
         for (i, (r0, r1)) in bins.iter().enumerate() {
             for (j, (c0, c1)) in bins.iter().enumerate() {
@@ -261,7 +286,11 @@ mod tests {
                     }
                 }
                 let want = s / ((r1 - r0) * (c1 - c0)) as f32;
-                assert!((p[i * 4 + j] - want).abs() < 1e-4, "bin ({i},{j}): {} vs {want}", p[i * 4 + j]);
+                assert!(
+                    (p[i * 4 + j] - want).abs() < 1e-4,
+                    "bin ({i},{j}): {} vs {want}",
+                    p[i * 4 + j]
+                );
             }
         }
     }

@@ -79,7 +79,15 @@ impl PolicyConfig {
 
     /// Small enough to train on two cores.
     pub fn tiny(goal: GoalMode) -> PolicyConfig {
-        PolicyConfig { token_dim: 64, n_layer: 2, n_head: 4, hidden: 64, gpt_output_dim: 64, mlp_hidden: 64, ..Self::paper(goal) }
+        PolicyConfig {
+            token_dim: 64,
+            n_layer: 2,
+            n_head: 4,
+            hidden: 64,
+            gpt_output_dim: 64,
+            mlp_hidden: 64,
+            ..Self::paper(goal)
+        }
     }
 
     /// Tokens per frame: the visual tokens, proprio, the goal token if any, the action token.

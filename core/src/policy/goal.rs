@@ -30,8 +30,16 @@ impl CalibrationError {
         k[1][2] += self.principal_offset_px[1] * cam.height as f64 / 224.0;
         let [rx, ry, rz] = self.rotation_deg.map(f64::to_radians);
         let q = small_rotation(rx, ry, rz);
-        let delta = Rigid { rotation: quat_to_mat(q), translation: self.translation_m };
-        Camera { width: cam.width, height: cam.height, intrinsics: k, world_to_camera: delta.compose(&cam.world_to_camera) }
+        let delta = Rigid {
+            rotation: quat_to_mat(q),
+            translation: self.translation_m,
+        };
+        Camera {
+            width: cam.width,
+            height: cam.height,
+            intrinsics: k,
+            world_to_camera: delta.compose(&cam.world_to_camera),
+        }
     }
 }
 
@@ -66,8 +74,20 @@ mod tests {
 
     fn cams() -> [Camera; 2] {
         [
-            Camera::look_at([0.3, 0.0, 0.6], [-0.1, 0.0, 0.1], std::f64::consts::FRAC_PI_2, 224, 224),
-            Camera::look_at([0.3, 0.35, 0.35], [0.0, 0.0, 0.1], std::f64::consts::FRAC_PI_2, 224, 224),
+            Camera::look_at(
+                [0.3, 0.0, 0.6],
+                [-0.1, 0.0, 0.1],
+                std::f64::consts::FRAC_PI_2,
+                224,
+                224,
+            ),
+            Camera::look_at(
+                [0.3, 0.35, 0.35],
+                [0.0, 0.0, 0.1],
+                std::f64::consts::FRAC_PI_2,
+                224,
+                224,
+            ),
         ]
     }
 
@@ -77,23 +97,38 @@ mod tests {
         let g = [0.05, -0.02, 0.2];
         let t = goal_2d([&b, &s], g);
         let pb = b.project(g).unwrap().pixel;
-        assert!((t[0] as f64 - pb[0] / 224.0).abs() < 1e-6 && (t[1] as f64 - pb[1] / 224.0).abs() < 1e-6);
+        assert!(
+            (t[0] as f64 - pb[0] / 224.0).abs() < 1e-6
+                && (t[1] as f64 - pb[1] / 224.0).abs() < 1e-6
+        );
     }
 
     #[test]
     fn the_committed_approximate_calibration_is_a_few_pixels_off() {
-        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/config/calibration_approx.toml")).unwrap();
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../assets/config/calibration_approx.toml"
+        ))
+        .unwrap();
         let approx: ApproxCalibration = toml::from_str(&text).unwrap();
         let [b, s] = cams();
         for (name, cam) in [("base_camera", &b), ("side_camera", &s)] {
             let off = approx[name].apply(cam);
             let mut worst: f64 = 0.0;
-            for g in [[0.0, 0.0, 0.02], [0.1, 0.1, 0.3], [-0.1, -0.1, 0.1], [0.08, -0.06, 0.25]] {
+            for g in [
+                [0.0, 0.0, 0.02],
+                [0.1, 0.1, 0.3],
+                [-0.1, -0.1, 0.1],
+                [0.08, -0.06, 0.25],
+            ] {
                 let (p, q) = (cam.project(g).unwrap().pixel, off.project(g).unwrap().pixel);
                 worst = worst.max(((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt());
             }
             // Off, but by a hand calibration's few pixels, not tens.
-            assert!(worst > 1.0 && worst < 15.0, "{name}: worst error {worst:.2} px");
+            assert!(
+                worst > 1.0 && worst < 15.0,
+                "{name}: worst error {worst:.2} px"
+            );
         }
     }
 }

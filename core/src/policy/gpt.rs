@@ -18,7 +18,10 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     pub fn new(size: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { weight: vb.get(size, "weight")?, bias: vb.get(size, "bias")? })
+        Ok(Self {
+            weight: vb.get(size, "weight")?,
+            bias: vb.get(size, "bias")?,
+        })
     }
 }
 
@@ -47,11 +50,20 @@ impl CausalSelfAttention {
         let (b, t, c) = x.dims3()?;
         let hs = c / self.n_head;
         let qkv = self.c_attn.forward(x)?;
-        let heads = |i: usize| qkv.narrow(2, i * c, c)?.reshape((b, t, self.n_head, hs))?.transpose(1, 2)?.contiguous();
+        let heads = |i: usize| {
+            qkv.narrow(2, i * c, c)?
+                .reshape((b, t, self.n_head, hs))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
         let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
         let att = (q.matmul(&k.t()?)? / (hs as f64).sqrt())?.broadcast_add(mask)?;
         let att = candle_nn::ops::softmax(&att, D::Minus1)?;
-        let att = if train { candle_nn::ops::dropout(&att, dropout)? } else { att };
+        let att = if train {
+            candle_nn::ops::dropout(&att, dropout)?
+        } else {
+            att
+        };
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, c))?;
         let y = self.c_proj.forward(&y)?;
         if train {
@@ -82,9 +94,17 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
-        let x = (x + self.attn.forward(&self.ln_1.forward(x)?, mask, train, dropout)?)?;
-        let h = self.proj.forward(&self.fc.forward(&self.ln_2.forward(&x)?)?.gelu_erf()?)?;
-        let h = if train { candle_nn::ops::dropout(&h, dropout)? } else { h };
+        let x = (x + self
+            .attn
+            .forward(&self.ln_1.forward(x)?, mask, train, dropout)?)?;
+        let h = self
+            .proj
+            .forward(&self.fc.forward(&self.ln_2.forward(&x)?)?.gelu_erf()?)?;
+        let h = if train {
+            candle_nn::ops::dropout(&h, dropout)?
+        } else {
+            h
+        };
         x + h
     }
 }
@@ -102,7 +122,9 @@ pub struct Gpt {
 impl Gpt {
     pub fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
         let t = vb.pp("transformer");
-        let blocks = (0..cfg.n_layer).map(|i| Block::new(cfg, t.pp(format!("h.{i}")))).collect::<Result<_>>()?;
+        let blocks = (0..cfg.n_layer)
+            .map(|i| Block::new(cfg, t.pp(format!("h.{i}"))))
+            .collect::<Result<_>>()?;
         Ok(Self {
             wte: linear(cfg.token_dim, cfg.hidden, t.pp("wte"))?,
             wpe: embedding(cfg.block_size(), cfg.hidden, t.pp("wpe"))?,
@@ -121,7 +143,10 @@ impl Gpt {
             candle_core::bail!("GPT block size is {}, got {t} tokens", self.block_size);
         }
         let pos = Tensor::arange(0u32, t as u32, x.device())?;
-        let mut h = self.wte.forward(x)?.broadcast_add(&self.wpe.forward(&pos)?)?;
+        let mut h = self
+            .wte
+            .forward(x)?
+            .broadcast_add(&self.wpe.forward(&pos)?)?;
         if train {
             h = candle_nn::ops::dropout(&h, self.dropout)?;
         }
@@ -134,7 +159,13 @@ impl Gpt {
 }
 
 /// Additive token-level lower-triangular mask `[t, t]`: 0 where visible, −∞ above the diagonal.
-pub fn causal_mask(t: usize, device: &candle_core::Device, dtype: candle_core::DType) -> Result<Tensor> {
-    let v: Vec<f32> = (0..t).flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY })).collect();
+pub fn causal_mask(
+    t: usize,
+    device: &candle_core::Device,
+    dtype: candle_core::DType,
+) -> Result<Tensor> {
+    let v: Vec<f32> = (0..t)
+        .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY }))
+        .collect();
     Tensor::from_vec(v, (t, t), device)?.to_dtype(dtype)
 }

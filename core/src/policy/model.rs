@@ -15,7 +15,11 @@ struct Mlp {
 
 impl Mlp {
     fn new(dims: &[usize], vb: VarBuilder) -> Result<Self> {
-        let layers = dims.windows(2).enumerate().map(|(i, w)| linear(w[0], w[1], vb.pp((2 * i).to_string()))).collect::<Result<_>>()?;
+        let layers = dims
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| linear(w[0], w[1], vb.pp((2 * i).to_string())))
+            .collect::<Result<_>>()?;
         Ok(Self { layers })
     }
 }
@@ -66,7 +70,10 @@ impl Policy {
             goal_mlp,
             action_token: vb.get((1, 1, d), "action_token")?,
             gpt: Gpt::new(cfg, vb.pp("gpt"))?,
-            action_head: Mlp::new(&[cfg.gpt_output_dim, h, h, cfg.chunk * cfg.action_dim], vb.pp("action_head"))?,
+            action_head: Mlp::new(
+                &[cfg.gpt_output_dim, h, h, cfg.chunk * cfg.action_dim],
+                vb.pp("action_head"),
+            )?,
             cfg: cfg.clone(),
         })
     }
@@ -81,7 +88,13 @@ impl Policy {
         let (b, t, v, dv) = x.visual.dims4()?;
         let c = &self.cfg;
         if t != c.frames || v != c.visual_tokens || dv != c.visual_dim {
-            bail!("visual input {:?}, expected [B, {}, {}, {}]", x.visual.dims(), c.frames, c.visual_tokens, c.visual_dim);
+            bail!(
+                "visual input {:?}, expected [B, {}, {}, {}]",
+                x.visual.dims(),
+                c.frames,
+                c.visual_tokens,
+                c.visual_dim
+            );
         }
         let mut parts = vec![self.visual_proj.forward(&x.visual)?];
         parts.push(self.proprio_mlp.forward(&x.proprio)?.unsqueeze(2)?);
@@ -91,7 +104,11 @@ impl Policy {
             (Some(_), None) => bail!("goal mode {:?} needs a goal input", c.goal),
             (None, Some(_)) => bail!("goal mode none takes no goal input"),
         }
-        parts.push(self.action_token.unsqueeze(0)?.broadcast_as((b, t, 1, c.token_dim))?);
+        parts.push(
+            self.action_token
+                .unsqueeze(0)?
+                .broadcast_as((b, t, 1, c.token_dim))?,
+        );
         let per_frame = Tensor::cat(&parts, 2)?; // [B, T, tokens_per_frame, D]
         per_frame.reshape((b, t * c.tokens_per_frame(), c.token_dim))
     }
@@ -101,14 +118,18 @@ impl Policy {
         let per_frame = self.action_token_outputs(x, train)?;
         let h = per_frame.narrow(1, self.cfg.frames - 1, 1)?.squeeze(1)?; // the current frame's
         let b = h.dim(0)?;
-        self.action_head.forward(&h)?.reshape((b, self.cfg.chunk, self.cfg.action_dim))
+        self.action_head
+            .forward(&h)?
+            .reshape((b, self.cfg.chunk, self.cfg.action_dim))
     }
 
     /// The GPT's output at every frame's action token, `[B, T, gpt_output_dim]`.
     pub fn action_token_outputs(&self, x: &PolicyInputs, train: bool) -> Result<Tensor> {
         let out = self.gpt.forward(&self.tokens(x)?, train)?;
         let n = self.cfg.tokens_per_frame();
-        let idx: Vec<u32> = (0..self.cfg.frames).map(|f| (f * n + n - 1) as u32).collect();
+        let idx: Vec<u32> = (0..self.cfg.frames)
+            .map(|f| (f * n + n - 1) as u32)
+            .collect();
         out.index_select(&Tensor::new(idx.as_slice(), out.device())?, 1)
     }
 }

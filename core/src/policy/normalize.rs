@@ -20,22 +20,39 @@ impl ZScore {
     pub fn fit(rows: &[&[f32]]) -> ZScore {
         let d = rows.first().map_or(0, |r| r.len());
         let n = rows.len().max(1) as f64;
-        let mean: Vec<f64> = (0..d).map(|j| rows.iter().map(|r| r[j] as f64).sum::<f64>() / n).collect();
+        let mean: Vec<f64> = (0..d)
+            .map(|j| rows.iter().map(|r| r[j] as f64).sum::<f64>() / n)
+            .collect();
         let std = (0..d)
             .map(|j| {
-                let v = rows.iter().map(|r| (r[j] as f64 - mean[j]).powi(2)).sum::<f64>() / n;
+                let v = rows
+                    .iter()
+                    .map(|r| (r[j] as f64 - mean[j]).powi(2))
+                    .sum::<f64>()
+                    / n;
                 (v.sqrt() as f32).max(MIN_STD)
             })
             .collect();
-        ZScore { mean: mean.into_iter().map(|m| m as f32).collect(), std }
+        ZScore {
+            mean: mean.into_iter().map(|m| m as f32).collect(),
+            std,
+        }
     }
 
     pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
-        x.iter().zip(&self.mean).zip(&self.std).map(|((v, m), s)| (v - m) / s).collect()
+        x.iter()
+            .zip(&self.mean)
+            .zip(&self.std)
+            .map(|((v, m), s)| (v - m) / s)
+            .collect()
     }
 
     pub fn denormalize(&self, x: &[f32]) -> Vec<f32> {
-        x.iter().zip(&self.mean).zip(&self.std).map(|((v, m), s)| v * s + m).collect()
+        x.iter()
+            .zip(&self.mean)
+            .zip(&self.std)
+            .map(|((v, m), s)| v * s + m)
+            .collect()
     }
 }
 
@@ -84,10 +101,23 @@ mod tests {
     #[test]
     fn gripper_is_a_hard_step_and_joints_are_denormalised() {
         let norm = Normalization {
-            action_joints: ZScore { mean: vec![1.0; 7], std: vec![2.0; 7] },
-            proprio: ZScore { mean: vec![0.0; 7], std: vec![1.0; 7] },
+            action_joints: ZScore {
+                mean: vec![1.0; 7],
+                std: vec![2.0; 7],
+            },
+            proprio: ZScore {
+                mean: vec![0.0; 7],
+                std: vec![1.0; 7],
+            },
         };
-        let raw = Tensor::new(&[[0.5f32, 0., 0., 0., 0., 0., -1., 0.3], [0.0, 0., 0., 0., 0., 0., 0., -2.0]], &Device::Cpu).unwrap();
+        let raw = Tensor::new(
+            &[
+                [0.5f32, 0., 0., 0., 0., 0., -1., 0.3],
+                [0.0, 0., 0., 0., 0., 0., 0., -2.0],
+            ],
+            &Device::Cpu,
+        )
+        .unwrap();
         let a = decode_chunk(&raw, &norm).unwrap();
         assert_eq!(a[0][0], 2.0);
         assert_eq!(a[0][6], -1.0);
