@@ -7,6 +7,7 @@ mod support;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use support::*;
@@ -16,7 +17,8 @@ fn fixtures() -> &'static Path {
     DIR.get_or_init(|| generate_reference("policy.py", "policy"))
 }
 
-fn check(goal: GoalMode, name: &str) {
+/// The reference policy for `name` and its recorded inputs and output.
+fn reference_policy(goal: GoalMode, name: &str) -> (Policy, HashMap<String, Tensor>) {
     let dir = fixtures();
     let dev = Device::Cpu;
     let weights = dir.join(format!("policy_{name}.safetensors"));
@@ -25,6 +27,11 @@ fn check(goal: GoalMode, name: &str) {
     let io =
         candle_core::safetensors::load(dir.join(format!("policy_{name}_io.safetensors")), &dev)
             .unwrap();
+    (policy, io)
+}
+
+fn check(goal: GoalMode, name: &str) {
+    let (policy, io) = reference_policy(goal, name);
     let inputs = PolicyInputs {
         visual: io["visual"].clone(),
         proprio: io["proprio"].clone(),
@@ -65,19 +72,7 @@ fn token_layout_is_frame_major_with_the_action_token_last() {
     let cfg = PolicyConfig::paper(GoalMode::TwoDExact);
     assert_eq!((cfg.tokens_per_frame(), cfg.block_size()), (17, 85));
     assert_eq!(PolicyConfig::paper(GoalMode::None).tokens_per_frame(), 16);
-    let dir = fixtures();
-    let dev = Device::Cpu;
-    let vb = unsafe {
-        VarBuilder::from_mmaped_safetensors(
-            &[dir.join("policy_2d-exact.safetensors")],
-            DType::F32,
-            &dev,
-        )
-        .unwrap()
-    };
-    let policy = Policy::new(&cfg, vb).unwrap();
-    let io =
-        candle_core::safetensors::load(dir.join("policy_2d-exact_io.safetensors"), &dev).unwrap();
+    let (policy, io) = reference_policy(GoalMode::TwoDExact, "2d-exact");
     let inputs = |visual: Tensor, goal: Option<Tensor>| PolicyInputs {
         visual,
         proprio: io["proprio"].clone(),
@@ -249,20 +244,7 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
 
 #[test]
 fn each_frames_action_token_sees_only_earlier_frames() {
-    let dir = fixtures();
-    let dev = Device::Cpu;
-    let cfg = PolicyConfig::paper(GoalMode::TwoDExact);
-    let vb = unsafe {
-        VarBuilder::from_mmaped_safetensors(
-            &[dir.join("policy_2d-exact.safetensors")],
-            DType::F32,
-            &dev,
-        )
-        .unwrap()
-    };
-    let policy = Policy::new(&cfg, vb).unwrap();
-    let io =
-        candle_core::safetensors::load(dir.join("policy_2d-exact_io.safetensors"), &dev).unwrap();
+    let (policy, io) = reference_policy(GoalMode::TwoDExact, "2d-exact");
     let with_visual = |v: Tensor| PolicyInputs {
         visual: v,
         proprio: io["proprio"].clone(),

@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use image::imageops::FilterType;
 use slotscope_core::encoders::{plain_error, preprocess, Encoder, IMAGE_SIZE};
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
@@ -46,27 +47,26 @@ pub fn load_image(path: &Path) -> Result<Vec<u8>> {
         .into_raw())
 }
 
+/// A camera frame as the encoders take it: 224² RGB, borrowed when the render already is
+/// (the default), else resized with a triangle filter.
+pub fn encoder_input(c: &slotscope_core::CameraFrame) -> Cow<'_, [u8]> {
+    let s = IMAGE_SIZE as u32;
+    if (c.width(), c.height()) == (s, s) {
+        return Cow::Borrowed(&c.rgb);
+    }
+    let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone())
+        .expect("rgb matches its size");
+    Cow::Owned(image::imageops::resize(&img, s, s, FilterType::Triangle).into_raw())
+}
+
 /// Encodes every camera of one observation as one batch and turns the outputs into what the
 /// recording shows. Renders that are not 224² are resized (triangle filter) for the encoder.
 pub fn encode_observation(
     encoder: &Encoder,
     obs: &slotscope_core::Observation,
 ) -> Result<Vec<crate::recording::CameraEncoding>> {
-    let s = IMAGE_SIZE as u32;
-    let images: Vec<Vec<u8>> = obs
-        .cameras
-        .iter()
-        .map(|c| {
-            if (c.width(), c.height()) == (s, s) {
-                c.rgb.clone()
-            } else {
-                let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone())
-                    .expect("rgb matches its size");
-                image::imageops::resize(&img, s, s, FilterType::Triangle).into_raw()
-            }
-        })
-        .collect();
-    let refs: Vec<&[u8]> = images.iter().map(|v| v.as_slice()).collect();
+    let images: Vec<Cow<[u8]>> = obs.cameras.iter().map(encoder_input).collect();
+    let refs: Vec<&[u8]> = images.iter().map(|v| v.as_ref()).collect();
     let out = encoder.encode(&preprocess(&refs, encoder.device())?)?;
     let grid = IMAGE_SIZE / 16;
     let winners = match &out.masks {

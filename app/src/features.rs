@@ -13,7 +13,7 @@ use candle_core::{Device, Tensor};
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use indicatif::{ProgressBar, ProgressStyle};
 use pyo3::prelude::*;
-use slotscope_core::encoders::{preprocess, IMAGE_SIZE};
+use slotscope_core::encoders::preprocess;
 use slotscope_core::policy::goal::{goal_2d, ApproxCalibration};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -93,8 +93,12 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         let mut obs = sim.reset(*seed)?;
         let mut cols: HashMap<&str, Vec<Tensor>> = HashMap::new();
         for a in actions {
-            let images: Vec<Vec<u8>> = obs.cameras.iter().map(|c| to_224(c)).collect();
-            let refs: Vec<&[u8]> = images.iter().map(|v| v.as_slice()).collect();
+            let images: Vec<_> = obs
+                .cameras
+                .iter()
+                .map(crate::encode::encoder_input)
+                .collect();
+            let refs: Vec<&[u8]> = images.iter().map(|v| v.as_ref()).collect();
             let tokens = encoder.encode(&preprocess(&refs, &Device::Cpu)?)?.tokens; // [cams, N, D]
             let (c, n, d) = tokens.dims3()?;
             cols.entry("tokens")
@@ -172,14 +176,4 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
-}
-
-fn to_224(c: &slotscope_core::CameraFrame) -> Vec<u8> {
-    let s = IMAGE_SIZE as u32;
-    if (c.width(), c.height()) == (s, s) {
-        return c.rgb.clone();
-    }
-    let img = image::RgbImage::from_raw(c.width(), c.height(), c.rgb.clone())
-        .expect("rgb matches its size");
-    image::imageops::resize(&img, s, s, image::imageops::FilterType::Triangle).into_raw()
 }
