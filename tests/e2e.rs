@@ -662,41 +662,13 @@ fn record_with_spot_logs_slot_masks_and_patch_counts() {
     }
 }
 
-/// Seeded encoder weights in the official formats, made once for this test binary.
-fn encoder_weights() -> &'static std::path::Path {
-    static DIR: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
-    DIR.get_or_init(|| generate_reference("encoders.py", "e2e-encoder-weights"))
-}
-
 #[test]
 fn features_cache_every_frame_of_every_demo_and_resume() {
-    let dir = scratch("features");
-    let (demos, feats) = (dir.join("demos"), dir.join("features"));
-    // Seed 2 is a short (50-step) PickCube demo.
-    let o = run(&[
-        "demos",
-        "--count",
-        "1",
-        "--seeds",
-        "2..2",
-        "--out",
-        demos.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
-    let weights = encoder_weights().join("dino_official.pth");
-    let args = [
-        "features",
-        "--demos",
-        demos.to_str().unwrap(),
-        "--encoder",
-        "dino-cls",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--out",
-        feats.to_str().unwrap(),
-    ];
-    let o = run(&args);
-    assert!(o.status.success(), "{}", text(&o));
+    let dir = trained_run();
+    let (feats, weights) = (
+        dir.join("features"),
+        encoder_weights().join("dino_official.pth"),
+    );
     let shard = candle_core::safetensors::load(
         feats.join("demo_00002.safetensors"),
         &candle_core::Device::Cpu,
@@ -732,31 +704,25 @@ fn features_cache_every_frame_of_every_demo_and_resume() {
         "the demo must replay successfully"
     );
     // A second run keeps the shard.
-    let o = run(&args);
+    let o = run(&[
+        "features",
+        "--demos",
+        dir.join("demos").to_str().unwrap(),
+        "--encoder",
+        "dino-cls",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        feats.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(
         out.contains("│ 1     ┆ 0       ┆ 1 "),
         "expected 1 demo, 0 written, 1 kept:\n{out}"
     );
-    // … and a short tiny training run on them gives a loadable checkpoint.
+    // … and the short tiny training run on them gave a loadable checkpoint.
     let run_dir = dir.join("run");
-    let o = run(&[
-        "train",
-        "--features",
-        feats.to_str().unwrap(),
-        "--config",
-        "tiny",
-        "--epochs",
-        "2",
-        "--save-every",
-        "1",
-        "--batch-size",
-        "16",
-        "--out",
-        run_dir.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
     let (_, cfg, _) =
         slotscope::train::load_checkpoint(&run_dir.join("ckpt_0002"), &candle_core::Device::Cpu)
             .unwrap();
@@ -764,5 +730,267 @@ fn features_cache_every_frame_of_every_demo_and_resume() {
     assert_eq!(
         std::fs::read_to_string(run_dir.join("seeds.json")).unwrap(),
         "[2]"
+    );
+}
+
+/// The report's per-episode rows, without what may differ between runs of the same seeds.
+fn episodes(report: &std::path::Path) -> Vec<serde_json::Value> {
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("report.json")).unwrap())
+            .unwrap();
+    r["blocks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|b| {
+            let name = b["name"].clone();
+            b["episodes"].as_array().unwrap().iter().map(move |e| {
+                let mut e = e.clone();
+                e["block"] = name.clone();
+                e
+            })
+        })
+        .collect()
+}
+
+#[test]
+fn eval_runs_held_out_episodes_and_shards_merge_to_the_same_report() {
+    let dir = scratch("eval");
+    let ckpt = trained_run().join("run/ckpt_0002");
+    let eval = |extra: &[&str], out: &str| {
+        let out = dir.join(out);
+        let mut args = vec![
+            "eval",
+            "--policy",
+            ckpt.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--max-steps",
+            "12",
+        ];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--out", out.to_str().unwrap()]);
+        let o = run(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        out
+    };
+    let full = eval(&[], "full");
+    let want = episodes(&full);
+    assert_eq!(want.len(), 2);
+    for (e, seed) in want.iter().zip([10000, 10001]) {
+        assert_eq!(e["seed"], seed);
+        assert_eq!(e["steps"], 12, "a 2-epoch policy does not succeed: {e}");
+        assert_eq!(e["success"], false);
+        for key in [
+            "label",
+            "min_tcp_to_goal",
+            "first_grasp_step",
+            "deciding_step",
+        ] {
+            assert!(e.get(key).is_some(), "{key} missing: {e}");
+        }
+    }
+    let md = std::fs::read_to_string(full.join("report.md")).unwrap();
+    assert!(
+        md.contains("| run 1 |") && md.contains("0/2 = 0.0 %"),
+        "{md}"
+    );
+    // Both failures are in the .rrd, each with its taxonomy label.
+    let recs = recordings(&full.join("failures.rrd"));
+    assert_eq!(recs.len(), 2);
+    for store in &recs {
+        let tax = rows::<rerun::components::Text>(
+            store,
+            "episode/taxonomy",
+            rerun::TextLog::descriptor_text().component,
+        );
+        assert_eq!(tax.len(), 1, "{tax:?}");
+        let label = tax[0].1[0].as_str().to_owned();
+        assert!(
+            ["Idle", "No-Grasp", "Drop", "Near-Miss", "Unknown"]
+                .iter()
+                .any(|l| label.starts_with(l)),
+            "{label}"
+        );
+    }
+
+    // Shards and merge give the unsharded report's rows; so do two workers.
+    let s0 = eval(&["--shard", "0/2"], "s0");
+    let s1 = eval(&["--shard", "1/2"], "s1");
+    assert_eq!(episodes(&s0).len(), 1);
+    let merged = dir.join("merged");
+    let o = run(&[
+        "merge",
+        s0.to_str().unwrap(),
+        s1.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(episodes(&merged), want);
+    assert_eq!(recordings(&merged.join("failures.rrd")).len(), 2);
+    let o = run(&[
+        "merge",
+        s0.to_str().unwrap(),
+        s0.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success(), "a shard merged twice must be refused");
+    let workers = eval(&["--workers", "2"], "workers");
+    assert_eq!(episodes(&workers), want);
+    assert_eq!(recordings(&workers.join("failures.rrd")).len(), 2);
+}
+
+#[test]
+fn eval_sweep_picks_a_checkpoint_and_runs_disjoint_stability_blocks() {
+    let dir = scratch("eval-sweep");
+    let run_dir = trained_run().join("run");
+    let out = dir.join("sweep");
+    let o = run(&[
+        "eval",
+        "--sweep",
+        run_dir.to_str().unwrap(),
+        "--sweep-episodes",
+        "1",
+        "--runs",
+        "2",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "10",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let rows = episodes(&out);
+    let blocks: Vec<(String, u64)> = rows
+        .iter()
+        .map(|e| {
+            (
+                e["block"].as_str().unwrap().to_owned(),
+                e["seed"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        blocks,
+        [
+            ("sweep".to_owned(), 10000),
+            ("sweep".to_owned(), 10000),
+            ("run 1".to_owned(), 10001),
+            ("run 2".to_owned(), 10002)
+        ]
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    // Equal (zero) success rates: the later checkpoint wins the tie.
+    assert!(
+        r["best_checkpoint"]
+            .as_str()
+            .unwrap()
+            .ends_with("ckpt_0002"),
+        "{}",
+        r["best_checkpoint"]
+    );
+    assert_eq!(r["stability"]["success_rates"].as_array().unwrap().len(), 2);
+}
+
+#[test]
+fn eval_refuses_training_seeds() {
+    let dir = scratch("eval-seeds");
+    let trained = trained_run().join("run");
+    // A run folder whose seeds.json claims a held-out seed was trained on.
+    let fake = dir.join("run");
+    std::fs::create_dir_all(fake.join("ckpt_0002")).unwrap();
+    for f in ["model.safetensors", "config.json", "normalization.json"] {
+        std::fs::copy(
+            trained.join("ckpt_0002").join(f),
+            fake.join("ckpt_0002").join(f),
+        )
+        .unwrap();
+    }
+    std::fs::copy(trained.join("run.json"), fake.join("run.json")).unwrap();
+    std::fs::write(fake.join("seeds.json"), "[2, 10001]").unwrap();
+    let ckpt = fake.join("ckpt_0002");
+    let out = dir.join("out");
+    for (first, want) in [
+        ("10000", "seed 10001 was a training seed"),
+        ("5", "evaluation seeds start at 10000"),
+    ] {
+        let o = run(&[
+            "eval",
+            "--policy",
+            ckpt.to_str().unwrap(),
+            "--episodes",
+            "3",
+            "--first-seed",
+            first,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{err}");
+        assert_eq!(err.lines().count(), 1, "one line: {err}");
+        assert!(!out.exists(), "refused before writing anything");
+    }
+}
+
+#[test]
+fn record_rolls_out_a_trained_policy() {
+    let dir = scratch("record-policy");
+    let ckpt = trained_run().join("run/ckpt_0002");
+    let (out, traces) = (dir.join("p.rrd"), dir.join("t.jsonl"));
+    let o = run(&[
+        "record",
+        "--policy",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--max-steps",
+        "6",
+        "--replan-every",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+        "--traces",
+        traces.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let recs = recordings(&out);
+    assert_eq!(recs.len(), 1);
+    let actions = rows::<rerun::components::Scalar>(
+        &recs[0],
+        "policy/action/j1",
+        rerun::Scalars::descriptor_scalars().component,
+    );
+    assert_eq!(actions.len(), 6, "one policy action per step");
+    // The policy's CLS attention is logged every step (the debugger view).
+    assert!(entities(&recs[0]).contains("world/cameras/base/cls_attention"));
+    let trace: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(&traces)
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(trace["actions"].as_array().unwrap().len(), 6);
+    // A wrong encoder for the checkpoint is refused with the fix.
+    let o = run(&[
+        "record",
+        "--policy",
+        ckpt.to_str().unwrap(),
+        "--encoder",
+        "spot",
+        "--out",
+        dir.join("x.rrd").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("pass --encoder dino-cls"),
+        "{}",
+        text(&o)
     );
 }

@@ -26,6 +26,10 @@ pub enum Command {
     Features(FeaturesArgs),
     /// Behaviour cloning of the policy on cached features.
     Train(TrainArgs),
+    /// The paper's held-out evaluation of a checkpoint (or a sweep of a run's checkpoints).
+    Eval(EvalArgs),
+    /// Join the reports of `eval --shard` runs into one.
+    Merge(MergeArgs),
     /// Classify recorded episode traces (JSON lines) with the failure taxonomy.
     Taxonomy(TaxonomyArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
@@ -47,11 +51,31 @@ pub enum BenchCommand {
     Policy(BenchPolicyArgs),
 }
 
-/// Where actions come from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+/// Where actions come from: `expert` (ManiSkill's motion-planning solution for each seed)
+/// or a trained checkpoint folder (`runs/NAME/ckpt_0200`).
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum PolicySource {
-    /// ManiSkill's motion-planning solution for each seed.
     Expert,
+    Checkpoint(PathBuf),
+}
+
+fn parse_policy(s: &str) -> Result<PolicySource, String> {
+    Ok(match s {
+        "expert" => PolicySource::Expert,
+        path => PolicySource::Checkpoint(PathBuf::from(path)),
+    })
+}
+
+/// How a trained policy is run in closed loop (`record --policy CKPT` and `eval`).
+#[derive(Args, Debug, Clone)]
+pub struct ControlArgs {
+    /// Actions of each predicted chunk executed before the next prediction (1 = re-plan every
+    /// step; at most the chunk length, 10). The window's frames are encoded either way.
+    #[arg(long, default_value_t = 10)]
+    pub replan_every: usize,
+    /// The approximate calibration for `2d-approx` (default: assets/config/calibration_approx.toml).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -70,24 +94,34 @@ pub struct SimArgs {
 pub struct RecordArgs {
     #[command(flatten)]
     pub sim: SimArgs,
-    #[arg(long, value_enum, default_value = "expert")]
+    /// `expert`, or a checkpoint folder of `slotscope train` (its encoder and goal mode come
+    /// from the run folder's run.json).
+    #[arg(long, default_value = "expert", value_parser = parse_policy)]
     pub policy: PolicySource,
+    /// With --policy CKPT: the goal mode it must have been trained with (checked).
+    #[arg(long, value_enum)]
+    pub goal: Option<GoalArg>,
+    #[command(flatten)]
+    pub control: ControlArgs,
     /// Number of episodes; seeds are --seed, --seed+1, …
     #[arg(long, default_value_t = 3)]
     pub episodes: u32,
     /// First seed (evaluation seeds start at 10000; training uses 0–9999).
     #[arg(long, default_value_t = 10000)]
     pub seed: u64,
-    /// Stop an episode after this many control steps (motion-planner demos take 50–107).
+    /// Stop an episode after this many control steps (motion-planner demos take 50–107;
+    /// ManiSkill's own limit, 50, would cut most of them). A policy also stops at success.
     #[arg(long, default_value_t = 200)]
     pub max_steps: u32,
     #[arg(long, default_value = "recordings/demo.rrd")]
     pub out: PathBuf,
     /// Also run this encoder on every frame and log its slots (SPOT) or CLS attention (DINO).
-    #[arg(long, value_enum, requires = "weights")]
+    /// With --policy CKPT: the run's encoder (default), checked.
+    #[arg(long, value_enum)]
     pub encoder: Option<EncoderArg>,
-    /// The encoder's checkpoint (see `slotscope encode --help`).
-    #[arg(long, requires = "encoder")]
+    /// The encoder's checkpoint (see `slotscope encode --help`); with --policy CKPT the
+    /// default is the one the run's features were made with.
+    #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Also write each episode's trace (JSON lines, the `taxonomy` command's input).
     #[arg(long)]
@@ -254,6 +288,68 @@ pub struct TrainArgs {
     pub out: PathBuf,
 }
 
+#[derive(Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// One checkpoint folder (`runs/NAME/ckpt_0200`).
+    #[arg(long, conflicts_with = "sweep", required_unless_present_any = ["sweep", "plan"])]
+    pub policy: Option<PathBuf>,
+    /// Every ckpt_* of a run folder against --sweep-episodes seeds; the best then gets the
+    /// --runs stability runs on the seed blocks after them.
+    #[arg(long)]
+    pub sweep: Option<PathBuf>,
+    #[arg(long, default_value_t = 200)]
+    pub sweep_episodes: u64,
+    /// Independent runs of the (best) checkpoint on disjoint seed blocks; mean ± std reported.
+    /// Default: 1 with --policy, 3 with --sweep.
+    #[arg(long)]
+    pub runs: Option<u64>,
+    /// Episodes per run.
+    #[arg(long, default_value_t = 300)]
+    pub episodes: u64,
+    /// The first evaluation seed (held-out seeds start at 10000; training seeds are refused).
+    #[arg(long, default_value_t = 10000)]
+    pub first_seed: u64,
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    /// The run's encoder (default, from run.json), checked.
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderArg>,
+    /// The encoder's checkpoint (default: the one the run's features were made with).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// The goal mode the checkpoint must have been trained with (checked).
+    #[arg(long, value_enum)]
+    pub goal: Option<GoalArg>,
+    #[command(flatten)]
+    pub control: ControlArgs,
+    #[arg(long, default_value_t = 200)]
+    pub max_steps: u32,
+    /// Run only shard I of N (`I/N`, I from 0) of every seed block; join with `slotscope merge`.
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Run N shards as child processes on this machine (one simulator each) and merge them.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Report folder: report.md, report.json, episodes.jsonl, failures.rrd.
+    #[arg(long, default_value = "recordings/eval")]
+    pub out: PathBuf,
+    /// Failure-taxonomy thresholds (default: assets/config/taxonomy.toml).
+    #[arg(long)]
+    pub taxonomy_config: Option<PathBuf>,
+    /// Internal (`--workers`): run the blocks of this plan file.
+    #[arg(long, hide = true)]
+    pub plan: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct MergeArgs {
+    /// `eval --shard` report folders.
+    #[arg(required = true)]
+    pub shards: Vec<PathBuf>,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
 #[derive(Args, Debug)]
 pub struct TaxonomyArgs {
     /// Episode traces, one JSON object per line (`record --traces` writes them).
@@ -298,6 +394,8 @@ pub fn main() -> ExitCode {
         Command::Record(args) => crate::record::run(&args),
         Command::Encode(args) => crate::encode::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Taxonomy(args) => crate::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Eval(args) => crate::eval::run(&args),
+        Command::Merge(args) => crate::eval::merge(&args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => crate::demos::run(&args),
         Command::Features(args) => crate::features::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => crate::train::run(&args).map(|()| ExitCode::SUCCESS),

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// Held-out evaluation seeds start here; demonstrations come from below it.
-pub const FIRST_EVAL_SEED: u64 = 10_000;
+pub use slotscope_core::evaluation::FIRST_EVAL_SEED;
 
 /// `"a..b"`: seeds a through b, both included (the paper's "seeds 0–9,999" is `0..9999`).
 pub fn parse_seeds(s: &str) -> Result<std::ops::RangeInclusive<u64>> {

@@ -59,15 +59,21 @@ pub fn encoder_input(c: &slotscope_core::CameraFrame) -> Cow<'_, [u8]> {
     Cow::Owned(image::imageops::resize(&img, s, s, FilterType::Triangle).into_raw())
 }
 
-/// Encodes every camera of one observation as one batch and turns the outputs into what the
-/// recording shows. Renders that are not 224² are resized (triangle filter) for the encoder.
-pub fn encode_observation(
-    encoder: &Encoder,
-    obs: &slotscope_core::Observation,
-) -> Result<Vec<crate::recording::CameraEncoding>> {
+/// One observation through the encoder: what the policy takes and what the recording shows.
+pub struct Encoded {
+    /// Both cameras' visual tokens `[cameras · tokens_per_image, token_dim]`, camera-major.
+    pub tokens: Tensor,
+    pub cameras: Vec<crate::recording::CameraEncoding>,
+}
+
+/// Encodes every camera of one observation as one batch. Renders that are not 224² are
+/// resized (triangle filter) for the encoder.
+pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) -> Result<Encoded> {
     let images: Vec<Cow<[u8]>> = obs.cameras.iter().map(encoder_input).collect();
     let refs: Vec<&[u8]> = images.iter().map(|v| v.as_ref()).collect();
     let out = encoder.encode(&preprocess(&refs, encoder.device())?)?;
+    let (c, n, d) = out.tokens.dims3()?;
+    let tokens = out.tokens.reshape((c * n, d))?;
     let grid = IMAGE_SIZE / 16;
     let winners = match &out.masks {
         Some(m) => Some(
@@ -85,14 +91,15 @@ pub fn encode_observation(
         Some(a) => Some(a.mean(1)?.to_device(&Device::Cpu)?.to_vec2::<f32>()?),
         None => None,
     };
-    Ok((0..obs.cameras.len())
+    let cameras = (0..obs.cameras.len())
         .map(|i| crate::recording::CameraEncoding {
             grid,
             winners: winners.as_ref().map(|w| w[i].clone()),
             patch_counts: counts.as_ref().map(|c| c[i].clone()),
             cls_attention: attention.as_ref().map(|a| a[i].clone()),
         })
-        .collect())
+        .collect();
+    Ok(Encoded { tokens, cameras })
 }
 
 /// Loads an encoder with a one-line error.

@@ -13,8 +13,7 @@ use candle_core::{Device, Tensor};
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use indicatif::{ProgressBar, ProgressStyle};
 use pyo3::prelude::*;
-use slotscope_core::encoders::preprocess;
-use slotscope_core::policy::goal::{goal_2d, ApproxCalibration};
+use slotscope_core::policy::goal::{ApproxCalibration, GoalInputs};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -93,37 +92,18 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         let mut obs = sim.reset(*seed)?;
         let mut cols: HashMap<&str, Vec<Tensor>> = HashMap::new();
         for a in actions {
-            let images: Vec<_> = obs
-                .cameras
-                .iter()
-                .map(crate::encode::encoder_input)
-                .collect();
-            let refs: Vec<&[u8]> = images.iter().map(|v| v.as_ref()).collect();
-            let tokens = encoder.encode(&preprocess(&refs, &Device::Cpu)?)?.tokens; // [cams, N, D]
-            let (c, n, d) = tokens.dims3()?;
-            cols.entry("tokens")
-                .or_default()
-                .push(tokens.reshape((1, c * n, d))?);
-            let [b, s] = [&obs.cameras[0].camera, &obs.cameras[1].camera];
-            let goal = obs.goal.map(f64::from);
-            let approx =
-                |i: usize, cam: &slotscope_core::Camera| -> Result<slotscope_core::Camera> {
-                    let name = &obs.cameras[i].name;
-                    Ok(calibration
-                        .get(name)
-                        .with_context(|| format!("calibration has no [{name}]"))?
-                        .apply(cam))
-                };
-            let (ab, as_) = (approx(0, b)?, approx(1, s)?);
+            let tokens = crate::encode::encode_observation(&encoder, &obs)?.tokens; // [V, D]
+            cols.entry("tokens").or_default().push(tokens.unsqueeze(0)?);
+            let goal = GoalInputs::of(&obs, &calibration).map_err(anyhow::Error::msg)?;
             let row = |v: &[f32]| Tensor::from_slice(v, (1, v.len()), &Device::Cpu);
             cols.entry("proprio").or_default().push(row(&obs.qpos)?);
             cols.entry("goal_2d_exact")
                 .or_default()
-                .push(row(&goal_2d([b, s], goal))?);
+                .push(row(&goal.exact_2d)?);
             cols.entry("goal_2d_approx")
                 .or_default()
-                .push(row(&goal_2d([&ab, &as_], goal))?);
-            cols.entry("goal_3d").or_default().push(row(&obs.goal)?);
+                .push(row(&goal.approx_2d)?);
+            cols.entry("goal_3d").or_default().push(row(&goal.world)?);
             cols.entry("actions").or_default().push(row(a)?);
             obs = sim.step(a)?;
             bar.inc(1);

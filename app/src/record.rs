@@ -2,12 +2,15 @@
 
 use crate::cli::{PolicySource, RecordArgs, EXIT_INTERRUPTED};
 use crate::recording::{EpisodeLog, Outcome, RrdFile};
+use crate::rollout::{
+    check_run_matches, policy_encoder, run_episode, Actor, Agent, CheckpointInfo, End, Loop,
+};
 use crate::sim::{self, Sim, SimConfig};
 use crate::summary::{episodes_table, EpisodeRow};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use slotscope_core::taxonomy::{classify, EpisodeTrace, Label, Thresholds};
-use slotscope_core::{Action, EpisodeInfo};
+use slotscope_core::EpisodeInfo;
 use std::io::Write;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -15,18 +18,51 @@ use std::sync::Arc;
 use std::time::Instant;
 
 pub fn run(args: &RecordArgs) -> Result<ExitCode> {
-    // Fail on the output paths and the config before paying for the simulator.
+    // Fail on the output paths, the config and the checkpoint before paying for the simulator.
     let file = RrdFile::create(&args.out)?;
     let thresholds = crate::taxonomy::load_thresholds(
         args.taxonomy_config
             .as_deref()
             .unwrap_or(&crate::taxonomy::default_config()),
     )?;
-    let encoder = match (&args.encoder, &args.weights) {
-        (Some(kind), Some(w)) => Some(crate::encode::load_encoder(
-            (*kind).into(),
+    let ckpt = match &args.policy {
+        PolicySource::Expert => None,
+        PolicySource::Checkpoint(dir) => Some(CheckpointInfo::open(dir)?),
+    };
+    let encoder_choice = match (&ckpt, args.encoder, &args.weights) {
+        (Some(c), e, w) => {
+            check_run_matches(
+                c,
+                args.goal.map(Into::into),
+                args.sim.env,
+                args.control.replan_every,
+            )?;
+            Some(policy_encoder(c, e.map(Into::into), w.as_deref())?)
+        }
+        (None, Some(kind), Some(w)) => Some((kind.into(), w.clone())),
+        (None, Some(_), None) => bail!("--encoder needs --weights (the encoder's checkpoint)"),
+        (None, None, Some(_)) => bail!("--weights needs --encoder"),
+        (None, None, None) => None,
+    };
+    let encoder = match &encoder_choice {
+        Some((kind, w)) => Some(crate::encode::load_encoder(
+            *kind,
             w,
             &candle_core::Device::Cpu,
+        )?),
+        None => None,
+    };
+    let mut agent = match (&ckpt, &encoder) {
+        (Some(c), Some(enc)) => Some(Agent::load(
+            c,
+            enc,
+            args.control.replan_every,
+            crate::features::load_calibration(
+                args.control
+                    .calibration
+                    .as_deref()
+                    .unwrap_or(&crate::features::default_calibration()),
+            )?,
         )?),
         _ => None,
     };
@@ -78,7 +114,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             thresholds: &thresholds,
             encoder: encoder.as_ref(),
         };
-        let (row, trace) = record_episode(&mut sim, &ctx, seed, i as u64)?;
+        let (row, trace) = record_episode(&mut sim, &ctx, agent.as_mut(), seed, i as u64)?;
         if let Some(w) = traces.as_mut() {
             serde_json::to_writer(&mut *w, &trace)?;
             w.write_all(b"\n")?;
@@ -124,6 +160,7 @@ struct EpisodeContext<'a> {
 fn record_episode(
     sim: &mut Sim,
     ctx: &EpisodeContext,
+    agent: Option<&mut Agent>,
     seed: u64,
     index: u64,
 ) -> Result<(EpisodeRow, EpisodeTrace)> {
@@ -136,89 +173,62 @@ fn record_episode(
         thresholds,
         encoder,
     } = *ctx;
-    let log_frame = |log: &mut EpisodeLog,
-                     step: u32,
-                     obs: &slotscope_core::Observation,
-                     action: Option<&Action>|
-     -> Result<()> {
-        log.log_step(step, obs, action)?;
-        if let Some(enc) = encoder {
-            for (cam, e) in obs
-                .cameras
-                .iter()
-                .zip(crate::encode::encode_observation(enc, obs)?)
-            {
-                log.log_encoding(step, cam, &e)?;
-            }
+    let (actor, policy_name) = match agent {
+        Some(a) => {
+            let name = format!("policy {}", a.name);
+            (Some(Actor::Policy(a)), name)
         }
-        Ok(())
-    };
-    let mut trace = EpisodeTrace::new(seed);
-    let actions: Option<Vec<Action>> = match args.policy {
-        PolicySource::Expert => sim::plan_expert(args.sim.env, seed)?,
+        None => (
+            sim::plan_expert(args.sim.env, seed)?.map(Actor::Plan),
+            "expert".to_owned(),
+        ),
     };
     let info = EpisodeInfo {
         env_id: args.sim.env.to_string(),
         seed,
-        policy: "expert".into(),
+        policy: policy_name,
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
         with_slots: encoder
             .is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
     };
-    let mut log = EpisodeLog::begin(file, &info, index, run_id)?;
-    let mut obs = sim.reset(seed)?;
-    let Some(actions) = actions else {
-        log_frame(&mut log, 0, &obs, None)?;
+    let mut log = EpisodeLog::begin(file.handle(), &info, index, run_id)?;
+    let Some(actor) = actor else {
+        let obs = sim.reset(seed)?;
+        log.log_step(0, &obs, None)?;
         let outcome = Outcome::Failure {
             steps: 0,
             reason: "the motion planner found no solution".into(),
         };
         log.end(0, &outcome, None)?;
-        return Ok((
-            EpisodeRow {
-                seed,
-                steps: 0,
-                success: false,
-                note: outcome.text(),
-            },
-            trace,
-        ));
+        let row = EpisodeRow {
+            seed,
+            steps: 0,
+            success: false,
+            note: outcome.text(),
+        };
+        return Ok((row, EpisodeTrace::new(seed)));
     };
-    let limit = (actions.len() as u32).min(args.max_steps);
-    let mut step = 0u32;
-    while step < limit {
-        if interrupted.load(Ordering::SeqCst) {
-            let outcome = Outcome::Interrupted { steps: step };
-            log_frame(&mut log, step, &obs, None)?;
-            log.end(step, &outcome, None)?;
-            return Ok((
-                EpisodeRow {
-                    seed,
-                    steps: step,
-                    success: false,
-                    note: outcome.text(),
-                },
-                trace,
-            ));
-        }
-        let action = &actions[step as usize];
-        log_frame(&mut log, step, &obs, Some(action))?;
-        obs = sim.step(action)?;
-        trace.push(action, &obs);
-        step += 1;
-        bar.set_message(format!("seed {seed}: step {step}/{limit}"));
-    }
-    log_frame(&mut log, step, &obs, None)?;
+    let lp = Loop {
+        encoder,
+        encode_every_step: true,
+        max_steps: args.max_steps,
+        interrupted,
+    };
+    let done = run_episode(sim, actor, seed, &lp, Some(&mut log), |step| {
+        bar.set_message(format!("seed {seed}: step {step}"))
+    })?;
+    let step = done.steps;
     let verdict = if step > 0 {
-        Some(classify(&trace, thresholds)?)
+        Some(classify(&done.trace, thresholds)?)
     } else {
         None
     };
-    let outcome = match &verdict {
-        Some(c) if c.label == Label::Success => Outcome::Success { steps: step },
-        Some(c) => {
-            let cut = if step < actions.len() as u32 {
+    let outcome = match (&verdict, done.end) {
+        (_, End::Interrupted) => Outcome::Interrupted { steps: step },
+        (Some(c), _) if c.label == Label::Success => Outcome::Success { steps: step },
+        (Some(c), end) => {
+            let cut = if end == End::StepLimit {
                 format!(", stopped at --max-steps {}", args.max_steps)
             } else {
                 String::new()
@@ -228,24 +238,23 @@ fn record_episode(
                 reason: format!("{}{cut}", crate::taxonomy::describe(c)),
             }
         }
-        None => Outcome::Failure {
+        (None, _) => Outcome::Failure {
             steps: 0,
             reason: "no steps".into(),
         },
     };
-    log.end(
-        step,
-        &outcome,
-        verdict.as_ref().filter(|c| c.label != Label::Success),
-    )?;
+    let label = verdict
+        .as_ref()
+        .filter(|c| c.label != Label::Success && done.end != End::Interrupted);
+    log.end(step, &outcome, label)?;
     file.flush()?;
     Ok((
         EpisodeRow {
             seed,
             steps: step,
-            success: obs.success,
+            success: done.success,
             note: outcome.text(),
         },
-        trace,
+        done.trace,
     ))
 }

@@ -141,13 +141,18 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     // The demo seeds this run trains on, for the evaluation's overlap check.
     let manifest = args.features.join("features.json");
-    let seeds: Vec<u64> = match std::fs::read_to_string(&manifest) {
-        Ok(text) => serde_json::from_str::<serde_json::Value>(&text)?["demos"]
-            .as_array()
-            .map(|a| a.iter().filter_map(|d| d["seed"].as_u64()).collect())
-            .unwrap_or_default(),
-        Err(_) => Vec::new(),
-    };
+    let manifest_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&manifest).with_context(|| {
+            format!(
+                "cannot read {} (written by `slotscope features`; re-run it on the demos)",
+                manifest.display()
+            )
+        })?)
+        .with_context(|| format!("bad {}", manifest.display()))?;
+    let seeds: Vec<u64> = manifest_json["demos"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|d| d["seed"].as_u64()).collect())
+        .unwrap_or_default();
     if let Some(s) = seeds.iter().find(|&&s| s >= crate::demos::FIRST_EVAL_SEED) {
         bail!(
             "{} holds demo seed {s}: training uses seeds 0–9999 only (evaluation starts at 10000)",
@@ -155,6 +160,19 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         );
     }
     std::fs::write(args.out.join("seeds.json"), serde_json::to_string(&seeds)?)?;
+    // Where the tokens came from, so rollouts use the same encoder and env.
+    let text = |k: &str| manifest_json[k].as_str().unwrap_or_default().to_owned();
+    let run_info = crate::rollout::RunInfo {
+        env: text("env"),
+        encoder: text("encoder"),
+        encoder_weights: std::path::absolute(text("weights"))?,
+        features: std::path::absolute(&args.features)?,
+        goal,
+    };
+    std::fs::write(
+        args.out.join("run.json"),
+        serde_json::to_string_pretty(&run_info)?,
+    )?;
 
     let dev = Device::Cpu;
     let varmap = VarMap::new();

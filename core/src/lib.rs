@@ -5,6 +5,7 @@
 //! segmentation statistics. The policy and the failure taxonomy join here as they land.
 
 pub mod encoders;
+pub mod evaluation;
 pub mod geometry;
 pub mod observation;
 pub mod policy;

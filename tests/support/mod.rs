@@ -103,3 +103,70 @@ pub fn generate_reference(script: &str, name: &str) -> PathBuf {
     assert!(o.status.success(), "{script} failed: {}", text(&o));
     dir
 }
+
+/// This test binary's file name, so fixtures of two binaries running at once stay apart.
+fn test_binary() -> String {
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
+        .unwrap_or_default()
+}
+
+/// Seeded encoder weights in the official formats, made once per test binary.
+pub fn encoder_weights() -> &'static Path {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        generate_reference("encoders.py", &format!("encoder-weights-{}", test_binary()))
+    })
+}
+
+/// `demos → features (dino-cls, generated weights) → train (tiny, 2 epochs)` once per test
+/// binary, in `{scratch}/{demos, features, run}`: the real three-command path to a checkpoint.
+pub fn trained_run() -> &'static Path {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch(&format!("trained-run-{}", test_binary()));
+        let (demos, feats, run_dir) = (dir.join("demos"), dir.join("features"), dir.join("run"));
+        // Seed 2 is a short (50-step) PickCube demo.
+        let o = run(&[
+            "demos",
+            "--count",
+            "1",
+            "--seeds",
+            "2..2",
+            "--out",
+            demos.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        let weights = encoder_weights().join("dino_official.pth");
+        let o = run(&[
+            "features",
+            "--demos",
+            demos.to_str().unwrap(),
+            "--encoder",
+            "dino-cls",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--out",
+            feats.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        let o = run(&[
+            "train",
+            "--features",
+            feats.to_str().unwrap(),
+            "--config",
+            "tiny",
+            "--epochs",
+            "2",
+            "--save-every",
+            "1",
+            "--batch-size",
+            "16",
+            "--out",
+            run_dir.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        dir
+    })
+}

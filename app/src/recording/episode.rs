@@ -1,6 +1,6 @@
 //! What one episode logs: the layout in the README's "Recording layout" table.
 
-use super::{RrdFile, APP_ID};
+use super::APP_ID;
 use anyhow::Result;
 use image::codecs::jpeg::JpegEncoder;
 use rerun::{
@@ -66,9 +66,10 @@ pub struct EpisodeLog {
 }
 
 impl EpisodeLog {
-    /// Opens a recording for one episode and logs what never changes in it.
+    /// Opens a recording for one episode (into `RrdFile::handle` or a [`super::Deferred`])
+    /// and logs what never changes in it.
     pub fn begin(
-        file: &RrdFile,
+        sink: Box<dyn rerun::sink::LogSink>,
         info: &EpisodeInfo,
         episode_index: u64,
         run_id: &str,
@@ -80,7 +81,7 @@ impl EpisodeLog {
                 "{} seed {} ({})",
                 info.env_id, info.seed, info.policy
             ))
-            .set_sinks(vec![file.handle()])?;
+            .set_sinks(vec![sink])?;
         // Reproducible files: no wall-clock timeline.
         rec.set_log_time_enabled(false);
         super::blueprint::send(&rec, info.with_slots)?;

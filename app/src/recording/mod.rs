@@ -10,7 +10,7 @@ mod episode;
 mod sink;
 
 pub use episode::{CameraEncoding, EpisodeLog, Outcome};
-pub use sink::RrdFile;
+pub use sink::{Deferred, RrdFile};
 
 /// The Rerun application id of every slotscope recording.
 pub const APP_ID: &str = "slotscope";

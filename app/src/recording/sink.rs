@@ -41,8 +41,26 @@ impl RrdFile {
     }
 
     /// A sink for one more recording stream into this file.
-    pub(crate) fn handle(&self) -> Box<dyn LogSink> {
+    pub fn handle(&self) -> Box<dyn LogSink> {
         Box::new(SharedFileSink(self.sink.clone()))
+    }
+
+    /// Copies every recording of another `.rrd` file into this one (shard merges).
+    pub fn append_rrd(&self, path: &Path) -> Result<()> {
+        use rerun::external::re_log_encoding::DecoderApp;
+        let f =
+            std::fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
+        for msg in DecoderApp::decode_lazy(std::io::BufReader::new(f)) {
+            let msg = msg.with_context(|| format!("{}: not a readable .rrd", path.display()))?;
+            self.sink.send(msg);
+        }
+        Ok(())
+    }
+
+    /// Writes what a [`Deferred`] episode holds (after its `EpisodeLog::end`).
+    pub fn commit(&self, deferred: &Deferred) {
+        let msgs = std::mem::take(&mut *deferred.0.lock().unwrap());
+        self.sink.send_all(msgs);
     }
 
     /// Waits until everything sent so far is on disk.
@@ -66,5 +84,26 @@ impl LogSink for SharedFileSink {
 
     fn defers_finalization_to_shutdown(&self) -> bool {
         true
+    }
+}
+
+/// One episode's messages, held until the caller knows whether the file should have it
+/// (`eval` keeps only the failed episodes): [`RrdFile::commit`] writes it, dropping discards.
+#[derive(Clone, Default)]
+pub struct Deferred(Arc<std::sync::Mutex<Vec<rerun::log::LogMsg>>>);
+
+impl Deferred {
+    pub fn handle(&self) -> Box<dyn LogSink> {
+        Box::new(self.clone())
+    }
+}
+
+impl LogSink for Deferred {
+    fn send(&self, msg: rerun::log::LogMsg) {
+        self.0.lock().unwrap().push(msg);
+    }
+
+    fn flush_blocking(&self, _timeout: Duration) -> Result<(), SinkFlushError> {
+        Ok(())
     }
 }

@@ -20,6 +20,16 @@ pub enum GoalMode {
 }
 
 impl GoalMode {
+    /// The command-line and config name.
+    pub fn id(self) -> &'static str {
+        match self {
+            GoalMode::None => "none",
+            GoalMode::TwoDApprox => "2d-approx",
+            GoalMode::TwoDExact => "2d-exact",
+            GoalMode::ThreeDOracle => "3d-oracle",
+        }
+    }
+
     /// Width of the goal input (0 without a goal token).
     pub fn input_dim(self) -> usize {
         match self {
@@ -27,6 +37,16 @@ impl GoalMode {
             GoalMode::TwoDApprox | GoalMode::TwoDExact => 4,
             GoalMode::ThreeDOracle => 3,
         }
+    }
+}
+
+impl std::fmt::Display for GoalMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.id())?;
+        if *self == GoalMode::ThreeDOracle {
+            f.write_str(" (privileged)")?;
+        }
+        Ok(())
     }
 }
 

@@ -68,6 +68,56 @@ pub fn goal_2d(cameras: [&Camera; 2], goal: [f64; 3]) -> [f32; 4] {
     out
 }
 
+/// All three goal inputs of one observation; [`GoalInputs::for_mode`] picks the policy's.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GoalInputs {
+    /// `2d-exact`: the simulator's cameras.
+    pub exact_2d: [f32; 4],
+    /// `2d-approx`: the cameras as the approximate calibration believes them.
+    pub approx_2d: [f32; 4],
+    /// `3d-oracle`: world coordinates (privileged).
+    pub world: [f32; 3],
+}
+
+impl GoalInputs {
+    /// From the observation's first two cameras (base, then side). Fails when the
+    /// calibration has no entry for one of them.
+    pub fn of(obs: &crate::Observation, calibration: &ApproxCalibration) -> Result<Self, String> {
+        let [b, s] = match obs.cameras.as_slice() {
+            [b, s, ..] => [b, s],
+            _ => {
+                return Err(format!(
+                    "the goal token needs two cameras, the observation has {}",
+                    obs.cameras.len()
+                ))
+            }
+        };
+        let approx = |f: &crate::CameraFrame| {
+            calibration
+                .get(&f.name)
+                .map(|e| e.apply(&f.camera))
+                .ok_or_else(|| format!("the approximate calibration has no [{}]", f.name))
+        };
+        let goal = obs.goal.map(f64::from);
+        Ok(GoalInputs {
+            exact_2d: goal_2d([&b.camera, &s.camera], goal),
+            approx_2d: goal_2d([&approx(b)?, &approx(s)?], goal),
+            world: obs.goal,
+        })
+    }
+
+    /// The goal token's input for `mode`; `None` without a goal token.
+    pub fn for_mode(&self, mode: super::GoalMode) -> Option<Vec<f32>> {
+        use super::GoalMode as G;
+        match mode {
+            G::None => None,
+            G::TwoDApprox => Some(self.approx_2d.to_vec()),
+            G::TwoDExact => Some(self.exact_2d.to_vec()),
+            G::ThreeDOracle => Some(self.world.to_vec()),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

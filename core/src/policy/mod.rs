@@ -5,6 +5,7 @@ pub mod goal;
 pub mod gpt;
 pub mod model;
 pub mod normalize;
+pub mod rollout;
 
 pub use config::{GoalMode, PolicyConfig};
 pub use model::{Policy, PolicyInputs};

@@ -55,6 +55,7 @@ pub struct Policy {
     gpt: Gpt,
     action_head: Mlp,
     cfg: PolicyConfig,
+    device: candle_core::Device,
 }
 
 impl Policy {
@@ -75,11 +76,16 @@ impl Policy {
                 vb.pp("action_head"),
             )?,
             cfg: cfg.clone(),
+            device: vb.device().clone(),
         })
     }
 
     pub fn config(&self) -> &PolicyConfig {
         &self.cfg
+    }
+
+    pub fn device(&self) -> &candle_core::Device {
+        &self.device
     }
 
     /// The token sequence `[B, T·tokens_per_frame, token_dim]`, frame-major:

@@ -1,0 +1,149 @@
+//! `--workers N`: the plan's N shards as child processes of this binary (one simulator and
+//! one encoder each, the cores split between them), their progress read from their
+//! `episodes.jsonl`, their reports merged and their failures copied into this run's file.
+
+use super::run::{EpisodeLine, Executor};
+use super::{merge_reports, BlockReport, Plan, Report};
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+struct Worker {
+    child: Child,
+    dir: PathBuf,
+    log: PathBuf,
+    status: Option<std::process::ExitStatus>,
+}
+
+/// (episodes done, successes, counted) from a worker's episodes.jsonl so far.
+fn progress(dir: &Path) -> (u64, usize, usize) {
+    let Ok(f) = std::fs::File::open(dir.join("episodes.jsonl")) else {
+        return (0, 0, 0);
+    };
+    let (mut n, mut ok, mut counted) = (0, 0, 0);
+    for line in std::io::BufReader::new(f).lines().map_while(Result::ok) {
+        if let Ok(e) = serde_json::from_str::<EpisodeLine>(&line) {
+            n += 1;
+            if !e.result.trivial {
+                counted += 1;
+                ok += usize::from(e.result.success);
+            }
+        }
+    }
+    (n, ok, counted)
+}
+
+pub fn run(
+    plan: &Plan,
+    n: usize,
+    out: &Path,
+    exec: &mut Executor,
+) -> Result<(Vec<BlockReport>, bool)> {
+    let phase = std::fs::read_dir(out)
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with("plan-"))
+                .count()
+        })
+        .unwrap_or(0);
+    let plan_path = out.join(format!("plan-{phase}.json"));
+    std::fs::write(&plan_path, serde_json::to_string_pretty(plan)?)?;
+    let exe = std::env::current_exe().context("locating this binary for the workers")?;
+    // Split the cores: n processes of 2 threads each on 2 cores would only fight.
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    let threads = (cores / n).max(1).to_string();
+    let mut workers = Vec::new();
+    for i in 0..n {
+        let dir = out.join("workers").join(format!("{phase}-{i}"));
+        std::fs::create_dir_all(&dir)?;
+        let log = dir.join("log.txt");
+        let mut cmd = Command::new(&exe);
+        cmd.arg("eval")
+            .arg("--plan")
+            .arg(&plan_path)
+            .arg("--shard")
+            .arg(format!("{i}/{n}"))
+            .arg("--out")
+            .arg(&dir)
+            .stdin(Stdio::null())
+            .stdout(std::fs::File::create(&log)?)
+            .stderr(std::fs::File::options().append(true).open(&log)?);
+        for var in ["RAYON_NUM_THREADS", "OPENBLAS_NUM_THREADS"] {
+            if std::env::var_os(var).is_none() {
+                cmd.env(var, &threads);
+            }
+        }
+        let child = cmd
+            .spawn()
+            .with_context(|| format!("starting worker {i} ({})", exe.display()))?;
+        workers.push(Worker {
+            child,
+            dir,
+            log,
+            status: None,
+        });
+    }
+    let total: usize = plan.blocks.iter().map(|b| b.seeds.len()).sum();
+    let bar = ProgressBar::new(total as u64).with_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
+        )
+        .unwrap(),
+    );
+    bar.enable_steady_tick(Duration::from_millis(200));
+    loop {
+        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+            w.status = w.child.try_wait()?;
+        }
+        let (mut done, mut ok, mut counted) = (0, 0, 0);
+        for w in &workers {
+            let (d, o, c) = progress(&w.dir);
+            done += d;
+            ok += o;
+            counted += c;
+        }
+        bar.set_position(done);
+        bar.set_message(format!(
+            "{n} workers · success {ok}/{counted}{}",
+            if counted > 0 {
+                format!(" ({:.0} %)", 100.0 * ok as f64 / counted as f64)
+            } else {
+                String::new()
+            }
+        ));
+        if workers.iter().all(|w| w.status.is_some()) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    bar.finish_and_clear();
+    let interrupted = exec.interrupted().load(Ordering::SeqCst);
+    for (i, w) in workers.iter().enumerate() {
+        let st = w.status.expect("finished");
+        if !st.success() && !interrupted {
+            let log = std::fs::read_to_string(&w.log).unwrap_or_default();
+            let tail: Vec<&str> = log.lines().rev().take(15).collect();
+            let tail: Vec<&str> = tail.into_iter().rev().collect();
+            bail!(
+                "worker {i} failed ({st}); its log {}:\n{}\nthe other workers' reports are kept in {}",
+                w.log.display(),
+                tail.join("\n"),
+                out.join("workers").display()
+            );
+        }
+    }
+    let parts: Vec<Report> = workers
+        .iter()
+        .map(|w| Report::read(&w.dir))
+        .collect::<Result<_>>()?;
+    for w in &workers {
+        exec.file().append_rrd(&w.dir.join("failures.rrd"))?;
+    }
+    let merged = merge_reports(parts)?;
+    exec.append_lines(&merged.blocks)?;
+    Ok((merged.blocks, interrupted))
+}

@@ -1,0 +1,217 @@
+//! The paper's evaluation arithmetic: held-out seed blocks, trivial-success discard,
+//! success rates, the sweep's best checkpoint and the stability runs' mean ± std.
+//! Pure: the episodes themselves are run by the app.
+
+use crate::taxonomy::{Classification, Label};
+use serde::{Deserialize, Serialize};
+
+/// Evaluation seeds start here; training uses 0 … 9999.
+pub const FIRST_EVAL_SEED: u64 = 10_000;
+/// Episodes that end (in success) in fewer steps than this are discarded as trivial: the
+/// initial placement already satisfied the task.
+pub const TRIVIAL_STEPS: u32 = 10;
+
+/// One evaluated episode, as the JSON report stores it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub seed: u64,
+    pub steps: u32,
+    pub success: bool,
+    /// A success in fewer than [`TRIVIAL_STEPS`] steps: not counted in the success rate.
+    pub trivial: bool,
+    /// The taxonomy label (`Success` for successes).
+    pub label: Label,
+    /// The step of the deciding event (the drop, the closest approach, the success).
+    pub deciding_step: Option<usize>,
+    pub min_tcp_to_goal: f64,
+    pub first_grasp_step: Option<usize>,
+    /// Why the episode stopped: `success`, `step-limit`.
+    pub end: String,
+}
+
+impl EpisodeResult {
+    pub fn new(seed: u64, steps: u32, success: bool, c: &Classification, end: &str) -> Self {
+        EpisodeResult {
+            seed,
+            steps,
+            success,
+            trivial: success && steps < TRIVIAL_STEPS,
+            label: c.label,
+            deciding_step: c.deciding_step,
+            min_tcp_to_goal: c.min_tcp_to_goal,
+            first_grasp_step: c.first_grasp_step,
+            end: end.to_owned(),
+        }
+    }
+}
+
+/// The success rate of one block of episodes, trivial successes left out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BlockSummary {
+    pub episodes: usize,
+    pub trivial: usize,
+    /// Episodes that count: `episodes - trivial`.
+    pub counted: usize,
+    pub successes: usize,
+    /// `successes / counted` (0 when nothing counts).
+    pub success_rate: f64,
+    /// Failed episodes per taxonomy label, in the taxonomy's priority order.
+    pub failures: Vec<(Label, usize)>,
+}
+
+impl BlockSummary {
+    pub fn of(episodes: &[EpisodeResult]) -> BlockSummary {
+        let trivial = episodes.iter().filter(|e| e.trivial).count();
+        let counted = episodes.len() - trivial;
+        let successes = episodes.iter().filter(|e| e.success && !e.trivial).count();
+        let failures = Label::ALL
+            .iter()
+            .filter(|l| **l != Label::Success)
+            .map(|l| {
+                (
+                    *l,
+                    episodes
+                        .iter()
+                        .filter(|e| !e.success && e.label == *l)
+                        .count(),
+                )
+            })
+            .collect();
+        BlockSummary {
+            episodes: episodes.len(),
+            trivial,
+            counted,
+            successes,
+            success_rate: if counted == 0 {
+                0.0
+            } else {
+                successes as f64 / counted as f64
+            },
+            failures,
+        }
+    }
+}
+
+/// Mean and (population, as numpy's default) standard deviation of the runs' success rates.
+pub fn mean_std(rates: &[f64]) -> (f64, f64) {
+    if rates.is_empty() {
+        return (0.0, 0.0);
+    }
+    let n = rates.len() as f64;
+    let mean = rates.iter().sum::<f64>() / n;
+    let var = rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt())
+}
+
+/// The index of the best success rate; ties go to the later (longer-trained) checkpoint.
+pub fn best(rates: &[f64]) -> Option<usize> {
+    rates
+        .iter()
+        .enumerate()
+        .fold(None, |acc: Option<(usize, f64)>, (i, &r)| match acc {
+            Some((_, b)) if b > r => acc,
+            _ => Some((i, r)),
+        })
+        .map(|(i, _)| i)
+}
+
+/// `count` consecutive seeds from `first`, refusing any below [`FIRST_EVAL_SEED`] or seen
+/// in training.
+pub fn held_out_block(first: u64, count: u64, training: &[u64]) -> Result<Vec<u64>, String> {
+    if first < FIRST_EVAL_SEED {
+        return Err(format!(
+            "evaluation seeds start at {FIRST_EVAL_SEED} (0–9999 are training seeds): got first seed {first}"
+        ));
+    }
+    let seeds: Vec<u64> = (first..first + count).collect();
+    if let Some(s) = seeds.iter().find(|s| training.contains(s)) {
+        return Err(format!(
+            "seed {s} was a training seed of this run (seeds.json): evaluation refuses seeds the policy saw"
+        ));
+    }
+    Ok(seeds)
+}
+
+/// Shard `i` of `n` of `items`: contiguous, sizes differing by at most one.
+pub fn shard<T: Clone>(items: &[T], i: usize, n: usize) -> Vec<T> {
+    let (len, n) = (items.len(), n.max(1));
+    let start = i * len / n;
+    let end = (i + 1) * len / n;
+    items[start.min(len)..end.min(len)].to_vec()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ep(seed: u64, steps: u32, success: bool, label: Label) -> EpisodeResult {
+        EpisodeResult {
+            seed,
+            steps,
+            success,
+            trivial: success && steps < TRIVIAL_STEPS,
+            label,
+            deciding_step: None,
+            min_tcp_to_goal: 0.2,
+            first_grasp_step: None,
+            end: String::new(),
+        }
+    }
+
+    #[test]
+    fn trivial_successes_are_discarded_and_counted() {
+        let eps = [
+            ep(10000, 4, true, Label::Success),  // trivial
+            ep(10001, 9, true, Label::Success),  // trivial (fewer than 10)
+            ep(10002, 10, true, Label::Success), // counts
+            ep(10003, 200, false, Label::NoGrasp),
+            ep(10004, 3, false, Label::Idle), // short but failed: counts
+        ];
+        let s = BlockSummary::of(&eps);
+        assert_eq!(
+            (s.episodes, s.trivial, s.counted, s.successes),
+            (5, 2, 3, 1)
+        );
+        assert!((s.success_rate - 1.0 / 3.0).abs() < 1e-12);
+        let count = |l| s.failures.iter().find(|(x, _)| *x == l).unwrap().1;
+        assert_eq!(
+            (
+                count(Label::NoGrasp),
+                count(Label::Idle),
+                count(Label::Drop)
+            ),
+            (1, 1, 0)
+        );
+    }
+
+    #[test]
+    fn stability_is_mean_and_population_std() {
+        let (m, s) = mean_std(&[0.3, 0.32, 0.34]);
+        assert!((m - 0.32).abs() < 1e-12 && (s - (0.0008f64 / 3.0).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn best_prefers_the_later_checkpoint_on_ties() {
+        assert_eq!(best(&[0.1, 0.4, 0.4, 0.2]), Some(2));
+        assert_eq!(best(&[]), None);
+    }
+
+    #[test]
+    fn training_and_low_seeds_are_refused() {
+        assert!(held_out_block(9_999, 2, &[]).is_err());
+        let e = held_out_block(10_000, 5, &[3, 10_003]).unwrap_err();
+        assert!(e.contains("10003"), "{e}");
+        assert_eq!(
+            held_out_block(10_000, 3, &[1, 2]).unwrap(),
+            vec![10_000, 10_001, 10_002]
+        );
+    }
+
+    #[test]
+    fn shards_partition_the_seeds() {
+        let seeds: Vec<u64> = (0..7).collect();
+        let parts: Vec<Vec<u64>> = (0..3).map(|i| shard(&seeds, i, 3)).collect();
+        assert_eq!(parts.concat(), seeds);
+        assert!(parts.iter().all(|p| p.len() == 2 || p.len() == 3));
+    }
+}
