@@ -108,11 +108,13 @@ fn token_layout_is_frame_major_with_the_action_token_last() {
 
 #[test]
 fn every_parameter_gets_a_gradient() {
-    // Fused LayerNorm / softmax kernels in candle have no backward; the policy must not use them.
+    // Fused LayerNorm / softmax kernels in candle have no backward; the training path
+    // (`train = true`, here without dropout) must not use them.
     let dev = Device::Cpu;
     let varmap = candle_nn::VarMap::new();
     let mut cfg = PolicyConfig::tiny(GoalMode::TwoDExact);
     cfg.visual_dim = 8;
+    cfg.dropout = 0.0;
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
     let x = PolicyInputs {
         visual: Tensor::randn(0f32, 1.0, (2, 5, 14, 8), &dev).unwrap(),
@@ -121,7 +123,7 @@ fn every_parameter_gets_a_gradient() {
     };
     let target = Tensor::randn(0f32, 1.0, (2, 10, 8), &dev).unwrap();
     let loss = slotscope::train::bc_loss(
-        &policy.forward(&x, false).unwrap(),
+        &policy.forward(&x, true).unwrap(),
         &(target.abs().unwrap().clamp(0f32, 1f32).unwrap()),
     )
     .unwrap();
@@ -182,6 +184,12 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         candle_core::safetensors::save(&m, feats.join(format!("demo_{demo:05}.safetensors")))
             .unwrap();
     }
+    // What `slotscope features` writes beside the shards.
+    std::fs::write(
+        feats.join("features.json"),
+        r#"{"env": "PickCube-v1", "encoder": "synthetic", "weights": "", "demos": [{"seed": 0}, {"seed": 1}, {"seed": 2}, {"seed": 3}]}"#,
+    )
+    .unwrap();
     let out = dir.join("run");
     let o = run(&[
         "train",
@@ -240,6 +248,68 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
     assert_eq!(actions.len(), 10);
     // Early in the episode (phase 0.1) the demos keep the gripper open.
     assert_eq!(actions[0][7], 1.0, "{actions:?}");
+
+    // The same command again would overwrite the run: refused, with the fix.
+    let mut args = vec![
+        "train",
+        "--features",
+        feats.to_str().unwrap(),
+        "--config",
+        "tiny",
+        "--epochs",
+        "34",
+        "--save-every",
+        "2",
+        "--batch-size",
+        "16",
+        "--lr",
+        "3e-3",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let o = run(&args);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("pass --resume"),
+        "{}",
+        text(&o)
+    );
+    // --resume continues from epoch 30's weights and AdamW moments up to 34.
+    args.push("--resume");
+    let o = run(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("resuming"),
+        "{}",
+        text(&o)
+    );
+    let curve = std::fs::read_to_string(out.join("loss.csv")).unwrap();
+    assert_eq!(
+        curve.lines().count(),
+        35,
+        "epochs 1–30 kept, 31–34 added:\n{curve}"
+    );
+    let resumed: Vec<f64> = curve
+        .lines()
+        .skip(31)
+        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
+        .collect();
+    // Continuing, not restarting: the loss stays near where epoch 30 left it.
+    assert!(
+        resumed.iter().all(|l| *l < losses[0] / 5.0),
+        "resumed losses {resumed:?} vs the first epoch's {}",
+        losses[0]
+    );
+    assert!(out.join("ckpt_0034/optimizer.safetensors").is_file());
+    let trainer: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("ckpt_0034/trainer.json")).unwrap())
+            .unwrap();
+    assert_eq!(trainer["epoch"], 34);
+    assert_eq!(
+        trainer["optimizer_steps"],
+        34 * 8,
+        "120 samples / 16 = 8 steps per epoch"
+    );
 }
 
 #[test]

@@ -283,9 +283,14 @@ pub struct TrainArgs {
     /// Seeds the initialisation and the sample order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Run folder: ckpt_<epoch>/{model.safetensors, config.json, normalization.json}.
+    /// Run folder: ckpt_<epoch>/{model.safetensors, config.json, normalization.json,
+    /// optimizer.safetensors, trainer.json}, loss.csv, seeds.json, run.json.
     #[arg(long)]
     pub out: PathBuf,
+    /// Continue the run in --out from its latest checkpoint (weights, AdamW moments, epoch)
+    /// up to --epochs.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(Args, Debug, Clone)]

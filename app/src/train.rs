@@ -18,8 +18,9 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_distr::Distribution;
 use slotscope_core::policy::normalize::{Normalization, ZScore};
+use slotscope_core::policy::optim::AdamW;
 use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 struct Demo {
@@ -139,6 +140,13 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let latest = latest_checkpoint(&args.out)?;
+    if latest.is_some() && !args.resume {
+        bail!(
+            "{} already holds checkpoints: pass --resume to continue that run, or choose another --out",
+            args.out.display()
+        );
+    }
     // The demo seeds this run trains on, for the evaluation's overlap check.
     let manifest = args.features.join("features.json");
     let manifest_json: serde_json::Value =
@@ -165,7 +173,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let run_info = crate::rollout::RunInfo {
         env: text("env"),
         encoder: text("encoder"),
-        encoder_weights: std::path::absolute(text("weights"))?,
+        encoder_weights: match text("weights") {
+            w if w.is_empty() => PathBuf::new(),
+            w => std::path::absolute(w)?,
+        },
         features: std::path::absolute(&args.features)?,
         goal,
     };
@@ -178,20 +189,50 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let varmap = VarMap::new();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
     init_weights(&varmap, &cfg, args.seed)?;
-    let mut opt = candle_nn::AdamW::new(
-        varmap.all_vars(),
+    let mut opt = AdamW::new(
+        &varmap.data().lock().unwrap(),
         candle_nn::ParamsAdamW {
             lr: args.lr,
             weight_decay: args.weight_decay,
             ..Default::default()
         },
     )?;
+    let mut history: Vec<(u32, f64)> = Vec::new();
+    let mut first_epoch = 1;
+    if let Some((epoch, dir)) = latest.filter(|_| args.resume) {
+        let state = resume(&dir, &varmap, &mut opt, &cfg, &norm)
+            .with_context(|| format!("cannot resume from {}", dir.display()))?;
+        if state.epoch >= args.epochs {
+            bail!(
+                "{} is at epoch {}: pass --epochs above it to train further",
+                args.out.display(),
+                state.epoch
+            );
+        }
+        if (state.batch_size, state.seed) != (args.batch_size, args.seed) {
+            bail!(
+                "{} was trained with --batch-size {} --seed {}: resume with the same",
+                args.out.display(),
+                state.batch_size,
+                state.seed
+            );
+        }
+        history = read_loss_curve(&args.out.join("loss.csv"))?
+            .into_iter()
+            .filter(|(e, _)| *e <= epoch)
+            .collect();
+        first_epoch = epoch + 1;
+        eprintln!(
+            "resuming {} at epoch {first_epoch} ({} optimizer steps so far)",
+            args.out.display(),
+            opt.steps()
+        );
+    }
     let samples: Vec<(usize, usize)> = demos
         .iter()
         .enumerate()
         .flat_map(|(i, dm)| (0..dm.actions.len()).map(move |t| (i, t)))
         .collect();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed);
     let steps_per_epoch = samples.len().div_ceil(args.batch_size);
     let bar = ProgressBar::new((args.epochs as usize * steps_per_epoch) as u64).with_style(
         ProgressStyle::with_template(
@@ -199,9 +240,11 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         )
         .unwrap(),
     );
+    bar.set_position(((first_epoch - 1) as usize * steps_per_epoch) as u64);
     let start = Instant::now();
-    let mut history = Vec::new();
-    for epoch in 1..=args.epochs {
+    for epoch in first_epoch..=args.epochs {
+        // One RNG per epoch, so a resumed run shuffles exactly as an uninterrupted one.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed ^ ((epoch as u64) << 32));
         let mut order = samples.clone();
         order.shuffle(&mut rng);
         let (mut sum, mut count) = (0.0f64, 0usize);
@@ -222,11 +265,17 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             .collect();
         std::fs::write(args.out.join("loss.csv"), curve)?;
         if epoch % args.save_every == 0 || epoch == args.epochs {
-            save_checkpoint(
-                &args.out.join(format!("ckpt_{epoch:04}")),
-                &varmap,
-                &cfg,
-                &norm,
+            let dir = args.out.join(format!("ckpt_{epoch:04}"));
+            save_checkpoint(&dir, &varmap, &cfg, &norm)?;
+            save_trainer_state(
+                &dir,
+                &opt,
+                &TrainerState {
+                    epoch,
+                    optimizer_steps: opt.steps(),
+                    batch_size: args.batch_size,
+                    seed: args.seed,
+                },
             )?;
         }
     }
@@ -234,15 +283,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let mut t = Table::new();
     t.load_preset(UTF8_FULL_CONDENSED)
         .set_header(["epoch", "mean loss"]);
+    let trained = args.epochs + 1 - first_epoch;
     for (e, l) in &history {
         t.add_row([e.to_string(), format!("{l:.5}")]);
     }
     println!("{t}");
     println!(
-        "{} demos, {} samples, {} epochs in {:.1} s; checkpoints in {}",
+        "{} demos, {} samples, {trained} epochs in {:.1} s; checkpoints in {}",
         demos.len(),
         samples.len(),
-        args.epochs,
         start.elapsed().as_secs_f64(),
         args.out.display()
     );
@@ -339,4 +388,84 @@ pub fn load_checkpoint(
         VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, device)?
     };
     Ok((Policy::new(&cfg, vb)?, cfg, norm))
+}
+
+/// What a checkpoint needs besides the weights to continue training (`trainer.json`).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct TrainerState {
+    epoch: u32,
+    optimizer_steps: usize,
+    batch_size: usize,
+    seed: u64,
+}
+
+fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<()> {
+    let (moments, _) = opt.state();
+    candle_core::safetensors::save(&moments, dir.join("optimizer.safetensors"))?;
+    std::fs::write(
+        dir.join("trainer.json"),
+        serde_json::to_string_pretty(state)?,
+    )?;
+    Ok(())
+}
+
+/// The newest `ckpt_<epoch>` of a run folder with its trainer state.
+fn latest_checkpoint(run: &Path) -> Result<Option<(u32, PathBuf)>> {
+    let mut best = None;
+    for e in std::fs::read_dir(run)?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(epoch) = name
+            .strip_prefix("ckpt_")
+            .and_then(|n| n.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if e.path().join("trainer.json").is_file() && best.as_ref().is_none_or(|(b, _)| epoch > *b)
+        {
+            best = Some((epoch, e.path()));
+        }
+    }
+    Ok(best)
+}
+
+/// Loads a checkpoint's weights and optimizer state into this run (same config and
+/// normalisation required).
+fn resume(
+    dir: &Path,
+    varmap: &VarMap,
+    opt: &mut AdamW,
+    cfg: &PolicyConfig,
+    norm: &Normalization,
+) -> Result<TrainerState> {
+    let saved_cfg: PolicyConfig =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json"))?)?;
+    let saved_norm: Normalization =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("normalization.json"))?)?;
+    if &saved_cfg != cfg || &saved_norm != norm {
+        bail!("it was trained with another --config, --goal or features folder");
+    }
+    let state: TrainerState =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("trainer.json"))?)?;
+    let weights = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)?;
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        let w = weights
+            .get(name)
+            .with_context(|| format!("model.safetensors has no {name}"))?;
+        var.set(w)?;
+    }
+    let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), &Device::Cpu)?;
+    opt.load_state(&moments, state.optimizer_steps)?;
+    Ok(state)
+}
+
+fn read_loss_curve(path: &Path) -> Result<Vec<(u32, f64)>> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    Ok(text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let (e, v) = l.split_once(',')?;
+            Some((e.parse().ok()?, v.parse().ok()?))
+        })
+        .collect())
 }

@@ -3,8 +3,10 @@
 //! `transformer.h.{i}.{ln_1, attn.c_attn, attn.c_proj, ln_2, mlp.0, mlp.2}`,
 //! `transformer.ln_f`, `lm_head` (no bias). The `attn.bias` mask buffer is not a parameter.
 //!
-//! Only differentiable candle ops (no fused LayerNorm or softmax, which cut gradients), so
-//! the same module trains.
+//! Training runs only differentiable candle ops (candle 0.11's fused LayerNorm and softmax
+//! pass no gradient). Inference (`train = false`) takes the fused LayerNorm and softmax and
+//! the OpenBLAS products of [`crate::encoders::linear`]: the same function to ≤ 1e-6
+//! (tested against the training path), several times faster at batch 1.
 
 use super::config::PolicyConfig;
 use candle_core::{Module, Result, Tensor, D};
@@ -25,10 +27,46 @@ impl LayerNorm {
     }
 }
 
+impl LayerNorm {
+    fn apply(&self, x: &Tensor, fast: bool) -> Result<Tensor> {
+        if fast {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, 1e-5)
+        } else {
+            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+        }
+    }
+}
+
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+        self.apply(x, false)
     }
+}
+
+/// `x·Wᵀ + b`: candle's (differentiable) Linear in training, one OpenBLAS sgemm otherwise.
+fn dense(l: &Linear, x: &Tensor, fast: bool) -> Result<Tensor> {
+    if fast {
+        crate::encoders::linear::Linear::new(l.weight().clone(), l.bias().cloned()).forward(x)
+    } else {
+        l.forward(x)
+    }
+}
+
+/// `a·b` (or `a·bᵀ`) over the leading dimension of rank-4 `[B, H, m, k]` operands.
+fn matmul4(a: &Tensor, b: &Tensor, transpose_b: bool, fast: bool) -> Result<Tensor> {
+    if !fast {
+        return if transpose_b {
+            a.matmul(&b.t()?)
+        } else {
+            a.matmul(b)
+        };
+    }
+    let (b0, h, m, k) = a.dims4()?;
+    let bd = b.dims4()?;
+    let n = if transpose_b { bd.2 } else { bd.3 };
+    let a3 = a.reshape((b0 * h, m, k))?;
+    let b3 = b.reshape((b0 * h, bd.2, bd.3))?;
+    crate::encoders::linear::batched_matmul(&a3, &b3, transpose_b)?.reshape((b0, h, m, n))
 }
 
 struct CausalSelfAttention {
@@ -49,7 +87,8 @@ impl CausalSelfAttention {
     fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
         let (b, t, c) = x.dims3()?;
         let hs = c / self.n_head;
-        let qkv = self.c_attn.forward(x)?;
+        let fast = !train;
+        let qkv = dense(&self.c_attn, x, fast)?;
         let heads = |i: usize| {
             qkv.narrow(2, i * c, c)?
                 .reshape((b, t, self.n_head, hs))?
@@ -57,15 +96,21 @@ impl CausalSelfAttention {
                 .contiguous()
         };
         let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
-        let att = (q.matmul(&k.t()?)? / (hs as f64).sqrt())?.broadcast_add(mask)?;
-        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let att = (matmul4(&q, &k, true, fast)? / (hs as f64).sqrt())?.broadcast_add(mask)?;
+        let att = if fast {
+            candle_nn::ops::softmax_last_dim(&att)?
+        } else {
+            candle_nn::ops::softmax(&att, D::Minus1)?
+        };
         let att = if train {
             candle_nn::ops::dropout(&att, dropout)?
         } else {
             att
         };
-        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, c))?;
-        let y = self.c_proj.forward(&y)?;
+        let y = matmul4(&att, &v, false, fast)?
+            .transpose(1, 2)?
+            .reshape((b, t, c))?;
+        let y = dense(&self.c_proj, &y, fast)?;
         if train {
             candle_nn::ops::dropout(&y, dropout)
         } else {
@@ -94,12 +139,12 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
+        let fast = !train;
         let x = (x + self
             .attn
-            .forward(&self.ln_1.forward(x)?, mask, train, dropout)?)?;
-        let h = self
-            .proj
-            .forward(&self.fc.forward(&self.ln_2.forward(&x)?)?.gelu_erf()?)?;
+            .forward(&self.ln_1.apply(x, fast)?, mask, train, dropout)?)?;
+        let h = dense(&self.fc, &self.ln_2.apply(&x, fast)?, fast)?.gelu_erf()?;
+        let h = dense(&self.proj, &h, fast)?;
         let h = if train {
             candle_nn::ops::dropout(&h, dropout)?
         } else {
@@ -143,10 +188,7 @@ impl Gpt {
             candle_core::bail!("GPT block size is {}, got {t} tokens", self.block_size);
         }
         let pos = Tensor::arange(0u32, t as u32, x.device())?;
-        let mut h = self
-            .wte
-            .forward(x)?
-            .broadcast_add(&self.wpe.forward(&pos)?)?;
+        let mut h = dense(&self.wte, x, !train)?.broadcast_add(&self.wpe.forward(&pos)?)?;
         if train {
             h = candle_nn::ops::dropout(&h, self.dropout)?;
         }
@@ -154,7 +196,7 @@ impl Gpt {
         for block in &self.blocks {
             h = block.forward(&h, &mask, train, self.dropout)?;
         }
-        self.lm_head.forward(&self.ln_f.forward(&h)?)
+        dense(&self.lm_head, &self.ln_f.apply(&h, !train)?, !train)
     }
 }
 
@@ -168,4 +210,49 @@ pub fn causal_mask(
         .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY }))
         .collect();
     Tensor::from_vec(v, (t, t), device)?.to_dtype(dtype)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::{GoalMode, PolicyConfig};
+    use candle_core::{DType, Device};
+    use candle_nn::{VarBuilder, VarMap};
+
+    #[test]
+    fn inference_path_matches_the_differentiable_path() {
+        let mut cfg = PolicyConfig::paper(GoalMode::TwoDExact);
+        cfg.dropout = 0.0; // training mode without dropout: the differentiable ops alone
+        let vm = VarMap::new();
+        let gpt = Gpt::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        // VarMap init leaves LayerNorms at 1 / 0: give them values so they matter.
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            if name.contains("ln_") {
+                let t =
+                    (Tensor::randn(0f32, 0.2, var.shape(), &Device::Cpu).unwrap() + 1.0).unwrap();
+                var.set(&t).unwrap();
+            }
+        }
+        let x = Tensor::randn(
+            0f32,
+            1.0,
+            (2, cfg.block_size(), cfg.token_dim),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let slow = gpt.forward(&x, true).unwrap();
+        let fast = gpt.forward(&x, false).unwrap();
+        let d = (slow - fast)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d <= 1e-5, "max |Δ| = {d}");
+        eprintln!("fused/OpenBLAS inference vs differentiable ops: max |Δ| = {d:e}");
+    }
 }

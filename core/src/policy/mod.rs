@@ -5,6 +5,7 @@ pub mod goal;
 pub mod gpt;
 pub mod model;
 pub mod normalize;
+pub mod optim;
 pub mod rollout;
 
 pub use config::{GoalMode, PolicyConfig};
