@@ -620,12 +620,48 @@ fn record_with_spot_logs_slot_masks_and_patch_counts() {
         "spot",
         "--weights",
         weights.to_str().unwrap(),
+        "--compare",
+        "dino-cls",
         "--out",
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", text(&o));
     let recs = recordings(&out);
     let store = &recs[0];
+    // --compare: the other encoder's view of the same frames under its own root.
+    let have = entities(store);
+    for e in [
+        "compare/dino-cls/cameras/base/rgb",
+        "compare/dino-cls/cameras/base/cls_attention",
+        "compare/dino-cls/cameras/side/cls_attention",
+        "slots/base/binding",
+        "slots/base/binding/cube",
+        "slots/side/binding/robot",
+    ] {
+        assert!(have.contains(e), "missing {e}; have {have:?}");
+    }
+    // The binding table: one row per slot, and the 7 per-slot IoUs of each object in [0, 1].
+    let doc = rows::<rerun::components::Text>(
+        store,
+        "slots/base/binding",
+        rerun::TextDocument::descriptor_text().component,
+    );
+    assert_eq!(doc.len(), 3, "one table per frame");
+    assert!(
+        doc[0].1[0].as_str().contains("| slot 6 |"),
+        "{}",
+        doc[0].1[0].as_str()
+    );
+    let ious = rows::<rerun::components::Scalar>(
+        store,
+        "slots/base/binding/robot",
+        rerun::Scalars::descriptor_scalars().component,
+    );
+    assert_eq!(ious[0].1.len(), 7);
+    assert!(ious
+        .iter()
+        .flat_map(|(_, v)| v)
+        .all(|s| (0.0..=1.0).contains(&s.0 .0)));
     for cam in ["base", "side"] {
         let masks = rows::<ImageBuffer>(
             store,
@@ -992,5 +1028,162 @@ fn record_rolls_out_a_trained_policy() {
         String::from_utf8_lossy(&o.stderr).contains("pass --encoder dino-cls"),
         "{}",
         text(&o)
+    );
+}
+
+#[test]
+fn segmentation_pooled_to_patches_puts_the_cube_where_it_is() {
+    let mut sim = Sim::new(SimConfig::new(EnvId::PickCube)).unwrap();
+    let obs = sim.reset(10000).unwrap();
+    let cube = sim.segmentation().ids_of(slotscope_core::ObjectClass::Cube);
+    for cam in &obs.cameras {
+        let labels = slotscope_core::binding::pool_segmentation(
+            &cam.segmentation,
+            cam.width(),
+            cam.height(),
+            14,
+            sim.segmentation(),
+        );
+        let m = mask_stats(&cam.segmentation, cam.width(), &cube).expect("the cube is in view");
+        let patch = (m.centroid[1] as usize / 16) * 14 + m.centroid[0] as usize / 16;
+        assert_eq!(
+            labels[patch],
+            slotscope_core::ObjectClass::Cube,
+            "{}: the patch under the cube's centroid",
+            cam.name
+        );
+        // The ~80-pixel cube owns a few patches, not zero (plain majority would give it none).
+        let n = labels
+            .iter()
+            .filter(|l| **l == slotscope_core::ObjectClass::Cube)
+            .count();
+        assert!(
+            (1..=4).contains(&n),
+            "{}: {n} cube patches for {} px",
+            cam.name,
+            m.pixels
+        );
+    }
+}
+
+#[test]
+fn replay_reproduces_recorded_and_maniskill_episodes_exactly() {
+    let dir = scratch("replay");
+    let rec = dir.join("rec.rrd");
+    let o = run(&[
+        "record",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "12",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let h5 = dir.join("rec.h5");
+    assert!(
+        h5.is_file() && dir.join("rec.json").is_file(),
+        "record writes the trajectory"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("rec.json")).unwrap()).unwrap();
+    assert_eq!(meta["env_info"]["env_id"], "PickCube-v1");
+    assert_eq!(meta["episodes"][0]["episode_seed"], 10000);
+    let label = meta["episodes"][0]["slotscope"]["label"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    assert!(
+        ["Idle", "No-Grasp"].contains(&label.as_str()),
+        "12 planner steps never grasp: {label}"
+    );
+
+    let weights = encoder_weights().join("checkpoint.pt.tar");
+    let out = dir.join("replay.rrd");
+    let o = run(&[
+        "replay",
+        h5.to_str().unwrap(),
+        "--failed-only",
+        "--encoder",
+        "spot",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("states identical to the recording at all 13 steps"),
+        "{table}"
+    );
+    let recs = recordings(&out);
+    assert_eq!(recs.len(), 1);
+    let have = entities(&recs[0]);
+    for e in LAYOUT.iter().copied().chain([
+        "episode/events",
+        "episode/taxonomy",
+        "world/cameras/base/slots",
+        "world/cameras/base/goal_approx",
+        "world/cameras/base/goal_marker",
+        "episode/goal_error_px/base",
+        "slots/side/binding",
+        "slots/side/patch_counts",
+    ]) {
+        assert!(have.contains(e), "missing {e}; have {have:?}");
+    }
+    // The goal projects onto the marker's centroid (the sphere is fully visible at step 0).
+    let err = rows::<rerun::components::Scalar>(
+        &recs[0],
+        "episode/goal_error_px/base",
+        rerun::Scalars::descriptor_scalars().component,
+    );
+    assert!(err[0].1[0].0 .0 < 3.0, "goal error {} px", err[0].1[0].0 .0);
+    let events = rows::<rerun::components::Text>(
+        &recs[0],
+        "episode/events",
+        rerun::TextLog::descriptor_text().component,
+    );
+    let texts: Vec<&str> = events.iter().map(|(_, t)| t[0].as_str()).collect();
+    assert!(
+        texts
+            .iter()
+            .any(|t| t.starts_with("replay: states identical")),
+        "{texts:?}"
+    );
+    assert!(
+        texts.iter().any(|t| t.starts_with("closest approach")),
+        "{texts:?}"
+    );
+
+    // ManiSkill's own demo files (here `slotscope demos` output, written by RecordEpisode).
+    let demo = trained_run().join("demos/part-00002.h5");
+    let o = run(&[
+        "replay",
+        demo.to_str().unwrap(),
+        "--out",
+        dir.join("demo.rrd").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("success after 50 steps; states identical to the recording at all 51 steps"),
+        "{table}"
+    );
+
+    // A filter that matches nothing: one line with the count.
+    let o = run(&[
+        "replay",
+        h5.to_str().unwrap(),
+        "--label",
+        "drop",
+        "--out",
+        dir.join("x.rrd").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no episode of") && err.contains("it has 1"),
+        "{err}"
     );
 }

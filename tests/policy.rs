@@ -200,13 +200,15 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         "--config",
         "tiny",
         "--epochs",
-        "30",
+        "40",
         "--save-every",
         "10",
         "--batch-size",
         "16",
         "--lr",
         "3e-3",
+        "--dropout",
+        "0",
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -223,20 +225,20 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
             (cells.len() == 2).then(|| cells[1].parse().ok()).flatten()
         })
         .collect();
-    assert_eq!(losses.len(), 30, "{table}");
-    let best_late = losses[25..].iter().copied().fold(f64::INFINITY, f64::min);
+    assert_eq!(losses.len(), 40, "{table}");
+    let best_late = losses[35..].iter().copied().fold(f64::INFINITY, f64::min);
     assert!(
         best_late * 10.0 < losses[0],
         "the loss did not fall 10×: {} → {best_late}",
         losses[0]
     );
     let curve = std::fs::read_to_string(out.join("loss.csv")).unwrap();
-    assert_eq!(curve.lines().count(), 31, "header + one line per epoch");
-    for e in [10, 20, 30] {
+    assert_eq!(curve.lines().count(), 41, "header + one line per epoch");
+    for e in [10, 20, 30, 40] {
         assert!(out.join(format!("ckpt_{e:04}/model.safetensors")).is_file());
     }
     let (policy, cfg, norm) =
-        slotscope::train::load_checkpoint(&out.join("ckpt_0030"), &dev).unwrap();
+        slotscope::train::load_checkpoint(&out.join("ckpt_0040"), &dev).unwrap();
     assert_eq!((cfg.visual_tokens, cfg.visual_dim), (2, 8));
     let x = PolicyInputs {
         visual: Tensor::full(0.1f32, (1, 5, 2, 8), &dev).unwrap(),
@@ -257,13 +259,15 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         "--config",
         "tiny",
         "--epochs",
-        "34",
+        "44",
         "--save-every",
         "2",
         "--batch-size",
         "16",
         "--lr",
         "3e-3",
+        "--dropout",
+        "0",
         "--out",
         out.to_str().unwrap(),
     ];
@@ -274,7 +278,7 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         "{}",
         text(&o)
     );
-    // --resume continues from epoch 30's weights and AdamW moments up to 34.
+    // --resume continues from epoch 40's weights and AdamW moments up to 44.
     args.push("--resume");
     let o = run(&args);
     assert!(o.status.success(), "{}", text(&o));
@@ -286,28 +290,41 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
     let curve = std::fs::read_to_string(out.join("loss.csv")).unwrap();
     assert_eq!(
         curve.lines().count(),
-        35,
-        "epochs 1–30 kept, 31–34 added:\n{curve}"
+        45,
+        "epochs 1–40 kept, 41–44 added:\n{curve}"
     );
-    let resumed: Vec<f64> = curve
-        .lines()
-        .skip(31)
-        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
-        .collect();
-    // Continuing, not restarting: the loss stays near where epoch 30 left it.
-    assert!(
-        resumed.iter().all(|l| *l < losses[0] / 5.0),
-        "resumed losses {resumed:?} vs the first epoch's {}",
-        losses[0]
+    // Without dropout the run is deterministic: the resumed run ends exactly where an
+    // uninterrupted 44-epoch run ends.
+    let straight = dir.join("straight");
+    let mut args2 = args.clone();
+    args2.pop();
+    let n = args2.len();
+    args2[n - 1] = straight.to_str().unwrap();
+    let o = run(&args2);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(
+        std::fs::read_to_string(straight.join("loss.csv")).unwrap(),
+        curve,
+        "the resumed loss curve equals the uninterrupted one"
     );
-    assert!(out.join("ckpt_0034/optimizer.safetensors").is_file());
+    let a = candle_core::safetensors::load(out.join("ckpt_0044/model.safetensors"), &dev).unwrap();
+    let b =
+        candle_core::safetensors::load(straight.join("ckpt_0044/model.safetensors"), &dev).unwrap();
+    for (k, v) in &a {
+        assert_eq!(
+            v.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b[k].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            "{k} differs after resuming"
+        );
+    }
+    assert!(out.join("ckpt_0044/optimizer.safetensors").is_file());
     let trainer: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("ckpt_0034/trainer.json")).unwrap())
+        serde_json::from_str(&std::fs::read_to_string(out.join("ckpt_0044/trainer.json")).unwrap())
             .unwrap();
-    assert_eq!(trainer["epoch"], 34);
+    assert_eq!(trainer["epoch"], 44);
     assert_eq!(
         trainer["optimizer_steps"],
-        34 * 8,
+        44 * 8,
         "120 samples / 16 = 8 steps per epoch"
     );
 }

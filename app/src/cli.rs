@@ -30,6 +30,8 @@ pub enum Command {
     Eval(EvalArgs),
     /// Join the reports of `eval --shard` runs into one.
     Merge(MergeArgs),
+    /// Re-simulate recorded episodes (ManiSkill trajectory files), check their states, log them again.
+    Replay(ReplayArgs),
     /// Classify recorded episode traces (JSON lines) with the failure taxonomy.
     Taxonomy(TaxonomyArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
@@ -126,6 +128,10 @@ pub struct RecordArgs {
     /// Also write each episode's trace (JSON lines, the `taxonomy` command's input).
     #[arg(long)]
     pub traces: Option<PathBuf>,
+    /// More encoders on the same frames, each under `compare/{encoder}/…` (e.g.
+    /// `--compare spot,dino-cls`); their weights come from --weights.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub compare: Vec<EncoderArg>,
     /// Failure-taxonomy thresholds (default: assets/config/taxonomy.toml).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
@@ -283,6 +289,10 @@ pub struct TrainArgs {
     /// Seeds the initialisation and the sample order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Dropout in training (default: the config's, 0.1). With 0 a run is fully
+    /// deterministic, so a resumed run is bit-identical to an uninterrupted one.
+    #[arg(long)]
+    pub dropout: Option<f64>,
     /// Run folder: ckpt_<epoch>/{model.safetensors, config.json, normalization.json,
     /// optimizer.safetensors, trainer.json}, loss.csv, seeds.json, run.json.
     #[arg(long)]
@@ -347,6 +357,43 @@ pub struct EvalArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct ReplayArgs {
+    /// A trajectory file: `record`/`eval` write them beside their recordings; ManiSkill's own
+    /// demo files (`slotscope demos`, `replay_trajectory` inputs) work too.
+    pub file: PathBuf,
+    /// Only this episode id (`traj_<id>`).
+    #[arg(long)]
+    pub episode: Option<u64>,
+    /// Only the episodes that failed.
+    #[arg(long)]
+    pub failed_only: bool,
+    /// Only episodes with this taxonomy label (idle, no-grasp, drop, near-miss, unknown).
+    #[arg(long)]
+    pub label: Option<String>,
+    /// Re-encode every frame with this encoder (slots, binding, attention).
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderArg>,
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// More encoders on the same frames, under `compare/{encoder}/…`.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub compare: Vec<EncoderArg>,
+    #[arg(
+        long,
+        default_value = "recordings/replay.rrd",
+        conflicts_with = "spawn"
+    )]
+    pub out: PathBuf,
+    /// Stream into a Rerun viewer started from the venv instead of writing --out.
+    #[arg(long)]
+    pub spawn: bool,
+    #[arg(long, default_value_t = 224)]
+    pub resolution: u32,
+    #[arg(long)]
+    pub taxonomy_config: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
 pub struct MergeArgs {
     /// `eval --shard` report folders.
     #[arg(required = true)]
@@ -400,6 +447,7 @@ pub fn main() -> ExitCode {
         Command::Encode(args) => crate::encode::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Taxonomy(args) => crate::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => crate::eval::run(&args),
+        Command::Replay(args) => crate::replay::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Merge(args) => crate::eval::merge(&args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => crate::demos::run(&args),
         Command::Features(args) => crate::features::run(&args).map(|()| ExitCode::SUCCESS),

@@ -102,6 +102,24 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
     Ok(Encoded { tokens, cameras })
 }
 
+/// The `--compare` encoders, all from one `--weights` file (a SPOT checkpoint serves the
+/// DINO baselines too).
+pub fn load_compare(
+    kinds: &[crate::cli::EncoderArg],
+    weights: Option<&Path>,
+) -> Result<Vec<Encoder>> {
+    if kinds.is_empty() {
+        return Ok(Vec::new());
+    }
+    let Some(w) = weights else {
+        bail!("--compare needs --weights (a SPOT checkpoint.pt.tar serves every encoder)");
+    };
+    kinds
+        .iter()
+        .map(|k| load_encoder((*k).into(), w, &Device::Cpu))
+        .collect()
+}
+
 /// Loads an encoder with a one-line error.
 pub fn load_encoder(
     kind: slotscope_core::encoders::EncoderKind,

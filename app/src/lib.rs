@@ -12,6 +12,7 @@ pub mod features;
 pub mod python;
 pub mod record;
 pub mod recording;
+pub mod replay;
 pub mod rollout;
 pub mod sim;
 pub mod summary;

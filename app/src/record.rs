@@ -5,6 +5,7 @@ use crate::recording::{EpisodeLog, Outcome, RrdFile};
 use crate::rollout::{
     check_run_matches, policy_encoder, run_episode, Actor, Agent, CheckpointInfo, End, Loop,
 };
+use crate::sim::trajectory::TrajectoryWriter;
 use crate::sim::{self, Sim, SimConfig};
 use crate::summary::{episodes_table, EpisodeRow};
 use anyhow::{bail, Context, Result};
@@ -41,7 +42,10 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         }
         (None, Some(kind), Some(w)) => Some((kind.into(), w.clone())),
         (None, Some(_), None) => bail!("--encoder needs --weights (the encoder's checkpoint)"),
-        (None, None, Some(_)) => bail!("--weights needs --encoder"),
+        (None, None, Some(_)) if args.compare.is_empty() => {
+            bail!("--weights needs --encoder (or --compare)")
+        }
+        (None, None, Some(_)) => None,
         (None, None, None) => None,
     };
     let encoder = match &encoder_choice {
@@ -52,17 +56,24 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         )?),
         None => None,
     };
+    let compare = crate::encode::load_compare(
+        &args.compare,
+        args.weights
+            .as_deref()
+            .or(encoder_choice.as_ref().map(|c| c.1.as_path())),
+    )?;
+    let calibration = crate::features::load_calibration(
+        args.control
+            .calibration
+            .as_deref()
+            .unwrap_or(&crate::features::default_calibration()),
+    )?;
     let mut agent = match (&ckpt, &encoder) {
         (Some(c), Some(enc)) => Some(Agent::load(
             c,
             enc,
             args.control.replan_every,
-            crate::features::load_calibration(
-                args.control
-                    .calibration
-                    .as_deref()
-                    .unwrap_or(&crate::features::default_calibration()),
-            )?,
+            calibration.clone(),
         )?),
         _ => None,
     };
@@ -93,6 +104,13 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     config.show_goal = !args.sim.hide_goal;
     config.max_episode_steps = args.max_steps.max(1);
     let mut sim = Sim::new(config)?;
+    // Every episode also in ManiSkill's trajectory format, for `slotscope replay`.
+    let trajectories = TrajectoryWriter::create(
+        &args.out.with_extension(""),
+        args.sim.env,
+        args.max_steps,
+        "slotscope record",
+    )?;
 
     let run_id = format!(
         "{:x}",
@@ -113,6 +131,9 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             interrupted: &interrupted,
             thresholds: &thresholds,
             encoder: encoder.as_ref(),
+            trajectories: &trajectories,
+            calibration: &calibration,
+            compare: &compare,
         };
         let (row, trace) = record_episode(&mut sim, &ctx, agent.as_mut(), seed, i as u64)?;
         if let Some(w) = traces.as_mut() {
@@ -134,7 +155,11 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     file.flush()?;
     drop(file); // the footer is written here
     println!("{}", episodes_table(&rows, wall));
-    println!("recording: {}", args.out.display());
+    println!(
+        "recording: {} (trajectories for `slotscope replay`: {})",
+        args.out.display(),
+        args.out.with_extension("h5").display()
+    );
     if interrupted.load(Ordering::SeqCst) {
         eprintln!(
             "interrupted: the {} finished episode(s) above are in {}",
@@ -155,6 +180,9 @@ struct EpisodeContext<'a> {
     interrupted: &'a AtomicBool,
     thresholds: &'a Thresholds,
     encoder: Option<&'a slotscope_core::encoders::Encoder>,
+    trajectories: &'a TrajectoryWriter,
+    calibration: &'a slotscope_core::policy::goal::ApproxCalibration,
+    compare: &'a [slotscope_core::encoders::Encoder],
 }
 
 fn record_episode(
@@ -172,6 +200,8 @@ fn record_episode(
         interrupted,
         thresholds,
         encoder,
+        trajectories,
+        ..
     } = *ctx;
     let (actor, policy_name) = match agent {
         Some(a) => {
@@ -186,13 +216,19 @@ fn record_episode(
     let info = EpisodeInfo {
         env_id: args.sim.env.to_string(),
         seed,
-        policy: policy_name,
+        policy: policy_name.clone(),
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
         with_slots: encoder
             .is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
+        compare: ctx
+            .compare
+            .iter()
+            .map(|e| e.kind().id().to_owned())
+            .collect(),
     };
-    let mut log = EpisodeLog::begin(file.handle(), &info, index, run_id)?;
+    let mut log = EpisodeLog::begin(file.handle(), &info, index, run_id)?
+        .with_calibration(ctx.calibration.clone());
     let Some(actor) = actor else {
         let obs = sim.reset(seed)?;
         log.log_step(0, &obs, None)?;
@@ -200,7 +236,7 @@ fn record_episode(
             steps: 0,
             reason: "the motion planner found no solution".into(),
         };
-        log.end(0, &outcome, None)?;
+        log.end(0, &outcome, None, None)?;
         let row = EpisodeRow {
             seed,
             steps: 0,
@@ -211,12 +247,14 @@ fn record_episode(
     };
     let lp = Loop {
         encoder,
+        compare: ctx.compare,
         encode_every_step: true,
         max_steps: args.max_steps,
         interrupted,
     };
-    let done = run_episode(sim, actor, seed, &lp, Some(&mut log), |step| {
-        bar.set_message(format!("seed {seed}: step {step}"))
+    let done = run_episode(sim, actor, seed, &lp, Some(&mut log), |step, _| {
+        bar.set_message(format!("seed {seed}: step {step}"));
+        Ok(())
     })?;
     let step = done.steps;
     let verdict = if step > 0 {
@@ -246,8 +284,20 @@ fn record_episode(
     let label = verdict
         .as_ref()
         .filter(|c| c.label != Label::Success && done.end != End::Interrupted);
-    log.end(step, &outcome, label)?;
+    log.end(step, &outcome, verdict.as_ref(), label)?;
     file.flush()?;
+    if done.end != End::Interrupted {
+        trajectories.add(
+            sim,
+            seed,
+            &serde_json::json!({
+                "policy": policy_name,
+                "label": verdict.as_ref().map(|c| c.label.name()),
+                "deciding_step": verdict.as_ref().and_then(|c| c.deciding_step),
+                "outcome": outcome.text(),
+            }),
+        )?;
+    }
     Ok((
         EpisodeRow {
             seed,

@@ -163,26 +163,30 @@ pub struct Finished {
 /// What the loop needs besides the actor.
 pub struct Loop<'a> {
     pub encoder: Option<&'a Encoder>,
+    /// `--compare`: more encoders run on every logged frame, under `compare/{id}/…`.
+    pub compare: &'a [Encoder],
     /// Encode (and log) every step for the debugger; otherwise only the frames the policy needs.
     pub encode_every_step: bool,
     pub max_steps: u32,
     pub interrupted: &'a AtomicBool,
 }
 
-/// Runs one episode from `sim.reset(seed)`. `progress(step)` is called after every step.
+/// Runs one episode from `sim.reset(seed)`. `after(step, sim)` runs after the reset
+/// (step 0) and after every step (e.g. to compare the state with a recorded one).
 pub fn run_episode(
     sim: &mut Sim,
     mut actor: Actor,
     seed: u64,
     cfg: &Loop,
     mut log: Option<&mut EpisodeLog>,
-    mut progress: impl FnMut(u32),
+    mut after: impl FnMut(u32, &Sim) -> Result<()>,
 ) -> Result<Finished> {
     let mut trace = EpisodeTrace::new(seed);
     if let Actor::Policy(agent) = &mut actor {
         agent.controller.reset();
     }
     let mut obs = sim.reset(seed)?;
+    after(0, sim)?;
     let mut step = 0u32;
     let end = loop {
         let needs = match &actor {
@@ -237,6 +241,14 @@ pub fn run_episode(
                     l.log_encoding(step, cam, ce)?;
                 }
             }
+            if cfg.encode_every_step {
+                for enc in cfg.compare {
+                    let e = encode_observation(enc, &obs)?;
+                    for (cam, ce) in obs.cameras.iter().zip(&e.cameras) {
+                        l.log_compare(enc.kind().id(), step, cam, ce)?;
+                    }
+                }
+            }
         }
         if let Some(end) = stop {
             break end;
@@ -245,7 +257,7 @@ pub fn run_episode(
         obs = sim.step(&action)?;
         trace.push(&action, &obs);
         step += 1;
-        progress(step);
+        after(step, sim)?;
     };
     Ok(Finished {
         success: obs.success,

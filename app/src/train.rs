@@ -126,6 +126,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     };
     cfg.visual_tokens = v;
     cfg.visual_dim = d;
+    if let Some(p) = args.dropout {
+        if !(0.0..1.0).contains(&p) {
+            bail!("--dropout {p}: must be in [0, 1)");
+        }
+        cfg.dropout = p;
+    }
     let all_actions: Vec<&[f32]> = demos
         .iter()
         .flat_map(|dm| dm.actions.iter().map(|a| &a[..7]))

@@ -4,6 +4,7 @@
 //! in candle), geometry (camera projection for the 2D goal token), observation types and
 //! segmentation statistics. The policy and the failure taxonomy join here as they land.
 
+pub mod binding;
 pub mod encoders;
 pub mod evaluation;
 pub mod geometry;

@@ -95,4 +95,6 @@ pub struct EpisodeInfo {
     pub cameras: Vec<String>,
     /// Whether an encoder's slots are logged with the episode.
     pub with_slots: bool,
+    /// Encoders logged side by side under `compare/{id}/…` (`--compare`).
+    pub compare: Vec<String>,
 }

@@ -25,6 +25,13 @@ def _classify(name: str, is_link: bool) -> str:
     }.get(name, "other")
 
 
+def _numpy_tree(d):
+    """A state dict with every tensor copied to numpy (the simulator reuses its buffers)."""
+    if isinstance(d, dict):
+        return {k: _numpy_tree(v) for k, v in d.items()}
+    return d.cpu().numpy().copy() if hasattr(d, "cpu") else np.array(d, copy=True)
+
+
 class Session:
     """A two-camera env on physx_cpu with CPU rendering and absolute joint-position control."""
 
@@ -61,11 +68,18 @@ class Session:
     # -- episode ---------------------------------------------------------------------------
     def reset(self, seed: int) -> dict:
         obs, info = self.env.reset(seed=int(seed))
+        # The episode so far, for `trajectory.TrajectoryWriter`: env states (reset + every
+        # step), actions, success flags.
+        self.states = [_numpy_tree(self.base.get_state_dict())]
+        self.actions, self.successes = [], []
         return self._pack(obs, info)
 
     def step(self, action) -> dict:
         a = np.asarray(action, dtype=np.float32).reshape(8)
         obs, _reward, _terminated, _truncated, info = self.env.step(a)
+        self.states.append(_numpy_tree(self.base.get_state_dict()))
+        self.actions.append(a)
+        self.successes.append(bool(info["success"][0]))
         return self._pack(obs, info)
 
     def state(self) -> np.ndarray:

@@ -190,7 +190,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     report.write(&args.out)?;
     println!("{}", summary_table(&report));
     println!(
-        "report: {} (report.md, report.json, episodes.jsonl, failures.rrd)",
+        "report: {} (report.md, report.json, episodes.jsonl, failures.rrd, episodes.h5/.json)",
         args.out.display()
     );
     if sharded_sweep {
@@ -259,6 +259,15 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     }
     file.flush()?;
     drop(file);
+    let parts: Vec<PathBuf> = args
+        .shards
+        .iter()
+        .map(|d| d.join("episodes.h5"))
+        .filter(|p| p.is_file())
+        .collect();
+    if !parts.is_empty() {
+        crate::sim::trajectory::merge(&parts, &args.out.join("episodes"))?;
+    }
     report.write(&args.out)?;
     println!("{}", summary_table(&report));
     if report.missing_seeds > 0 {

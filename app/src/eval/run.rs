@@ -7,6 +7,7 @@ use super::{parse_shard, BlockReport, Plan, Report, Settings};
 use crate::cli::{EvalArgs, EXIT_INTERRUPTED};
 use crate::recording::{Deferred, EpisodeLog, Outcome, RrdFile};
 use crate::rollout::{run_episode, Actor, Agent, CheckpointInfo, End, Loop};
+use crate::sim::trajectory::TrajectoryWriter;
 use crate::sim::{EnvId, Sim, SimConfig};
 use anyhow::{Context, Result};
 use clap::ValueEnum;
@@ -40,6 +41,11 @@ pub struct Executor {
     sim: Option<Sim>,
     encoder: Option<Encoder>,
     agents: HashMap<PathBuf, Agent>,
+    /// Every episode in ManiSkill's trajectory format (`episodes.h5`).
+    trajectories: Option<TrajectoryWriter>,
+    /// `--workers`: their trajectory files, merged into `episodes.h5` at the end.
+    pub worker_trajectories: Vec<PathBuf>,
+    out: PathBuf,
     interrupted: Arc<AtomicBool>,
     run_id: String,
     episodes_logged: u64,
@@ -71,6 +77,9 @@ impl Executor {
             sim: None,
             encoder: None,
             agents: HashMap::new(),
+            trajectories: None,
+            worker_trajectories: Vec::new(),
+            out: out.to_owned(),
             interrupted,
             run_id: format!(
                 "{:x}",
@@ -108,9 +117,14 @@ impl Executor {
         Ok(self.jsonl.flush()?)
     }
 
-    /// Writes the footer of failures.rrd.
+    /// Writes the footer of failures.rrd and joins the workers' trajectory files.
     pub fn finish(self) -> Result<()> {
-        self.file.flush()
+        self.file.flush()?;
+        drop(self.trajectories);
+        if !self.worker_trajectories.is_empty() {
+            crate::sim::trajectory::merge(&self.worker_trajectories, &self.out.join("episodes"))?;
+        }
+        Ok(())
     }
 
     fn load(&mut self) -> Result<()> {
@@ -128,6 +142,12 @@ impl Executor {
             cfg.resolution = s.resolution;
             cfg.max_episode_steps = s.max_steps.max(1);
             self.sim = Some(Sim::new(cfg)?);
+            self.trajectories = Some(TrajectoryWriter::create(
+                &self.out.join("episodes"),
+                env,
+                s.max_steps,
+                "slotscope eval",
+            )?);
         }
         Ok(())
     }
@@ -247,11 +267,16 @@ impl Executor {
             segmentation: sim.segmentation().clone(),
             cameras: sim.camera_names().to_vec(),
             with_slots: encoder.kind() == EncoderKind::Spot,
+            compare: Vec::new(),
         };
         let deferred = Deferred::default();
-        let mut log = EpisodeLog::begin(deferred.handle(), &info, index, &run_id)?;
+        let mut log = EpisodeLog::begin(deferred.handle(), &info, index, &run_id)?
+            .with_calibration(crate::features::load_calibration(
+                &self.settings.calibration,
+            )?);
         let lp = Loop {
             encoder: Some(encoder),
+            compare: &[],
             encode_every_step: false,
             max_steps,
             interrupted: &interrupted,
@@ -262,7 +287,10 @@ impl Executor {
             seed,
             &lp,
             Some(&mut log),
-            |step| bar.set_message(format!("seed {seed}: step {step}")),
+            |step, _| {
+                bar.set_message(format!("seed {seed}: step {step}"));
+                Ok(())
+            },
         )?;
         if done.end == End::Interrupted {
             return Ok(None);
@@ -273,6 +301,16 @@ impl Executor {
             _ => "step-limit",
         };
         let result = EpisodeResult::new(seed, done.steps, done.success, &c, end);
+        self.trajectories.as_ref().expect("loaded").add(
+            self.sim.as_ref().expect("loaded"),
+            seed,
+            &serde_json::json!({
+                "policy": ckpt,
+                "label": c.label.name(),
+                "deciding_step": c.deciding_step,
+                "trivial": result.trivial,
+            }),
+        )?;
         if !result.success {
             let outcome = Outcome::Failure {
                 steps: done.steps,
@@ -284,6 +322,7 @@ impl Executor {
             log.end(
                 done.steps,
                 &outcome,
+                Some(&c),
                 (c.label != Label::Success).then_some(&c),
             )?;
             self.file.commit(&deferred);

@@ -142,6 +142,7 @@ pub fn run(
         .collect::<Result<_>>()?;
     for w in &workers {
         exec.file().append_rrd(&w.dir.join("failures.rrd"))?;
+        exec.worker_trajectories.push(w.dir.join("episodes.h5"));
     }
     let merged = merge_reports(parts)?;
     exec.append_lines(&merged.blocks)?;

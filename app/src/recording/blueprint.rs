@@ -7,7 +7,11 @@ use rerun::blueprint::{
 };
 use rerun::RecordingStream;
 
-pub fn send(rec: &RecordingStream, with_slots: bool) -> rerun::RecordingStreamResult<()> {
+pub fn send(
+    rec: &RecordingStream,
+    with_slots: bool,
+    compare: &[String],
+) -> rerun::RecordingStreamResult<()> {
     let top = Horizontal::new([
         Spatial2DView::new("base camera")
             .with_origin("world/cameras/base")
@@ -50,7 +54,23 @@ pub fn send(rec: &RecordingStream, with_slots: bool) -> rerun::RecordingStreamRe
         );
     }
     let plots = Horizontal::new(plots);
-    Blueprint::new(Vertical::new([top.into(), plots.into()]).with_row_shares([3.0, 2.0]))
+    let mut rows: Vec<rerun::blueprint::ContainerLike> = vec![top.into()];
+    let mut shares = vec![3.0];
+    // `--compare`: one row per encoder, both cameras, the same frames side by side.
+    for enc in compare {
+        rows.push(
+            Horizontal::new(["base", "side"].map(|cam| {
+                Spatial2DView::new(format!("{enc}: {cam}"))
+                    .with_origin(format!("compare/{enc}/cameras/{cam}"))
+                    .into()
+            }))
+            .into(),
+        );
+        shares.push(2.0);
+    }
+    rows.push(plots.into());
+    shares.push(2.0);
+    Blueprint::new(Vertical::new(rows).with_row_shares(shares))
         .with_time_panel(TimePanel::new().with_timeline("step"))
         .send(
             rec,

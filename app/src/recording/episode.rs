@@ -8,8 +8,14 @@ use rerun::{
     Points3D, Quaternion, RecordingStream, RecordingStreamBuilder, Rgba32, Scalars,
     SegmentationImage, SeriesLines, TextLog, TextLogLevel, Transform3D, ViewCoordinates,
 };
+use slotscope_core::binding::{
+    pool_segmentation, BindingTable, BindingWatch, BINDING_LOSS_IOU, OBJECTS,
+};
+use slotscope_core::mask_stats;
+use slotscope_core::policy::goal::ApproxCalibration;
 use slotscope_core::taxonomy::Classification;
 use slotscope_core::{Action, CameraFrame, EpisodeInfo, ObjectClass, Observation};
+use std::collections::HashMap;
 
 /// JPEG quality for camera frames: small files, artefacts well below a patch (16 px).
 const JPEG_QUALITY: u8 = 90;
@@ -63,6 +69,11 @@ impl Outcome {
 pub struct EpisodeLog {
     rec: RecordingStream,
     tcp_trail: Vec<[f32; 3]>,
+    segmentation: slotscope_core::SegmentationMap,
+    /// The approximate calibration, to show where the `2d-approx` goal token points.
+    calibration: Option<ApproxCalibration>,
+    /// Per camera: the cube's slot binding over the episode.
+    binding: HashMap<String, BindingWatch>,
 }
 
 impl EpisodeLog {
@@ -84,7 +95,7 @@ impl EpisodeLog {
             .set_sinks(vec![sink])?;
         // Reproducible files: no wall-clock timeline.
         rec.set_log_time_enabled(false);
-        super::blueprint::send(&rec, info.with_slots)?;
+        super::blueprint::send(&rec, info.with_slots, &info.compare)?;
         rec.log_static("world", &ViewCoordinates::RIGHT_HAND_Z_UP())?;
         let classes: Vec<(u16, String, Rgba32)> = std::iter::once((
             0u16,
@@ -127,6 +138,16 @@ impl EpisodeLog {
                 ),
             )?;
         }
+        for enc in &info.compare {
+            for cam in &info.cameras {
+                rec.log_static(
+                    format!("compare/{enc}/cameras/{}/slots", camera_entity(cam)),
+                    &AnnotationContext::new(
+                        slot_classes.iter().map(|(id, l, c)| (*id, l.as_str(), *c)),
+                    ),
+                )?;
+            }
+        }
         rec.log_static("policy/action", &SeriesLines::new().with_names(JOINTS))?;
         rec.log_static(
             "episode/info",
@@ -136,10 +157,41 @@ impl EpisodeLog {
             )),
         )?;
         rec.set_time_sequence("episode", episode_index as i64);
+        let slot_roots = std::iter::once("slots".to_owned())
+            .chain(info.compare.iter().map(|e| format!("compare/{e}/slots")));
+        for root in slot_roots {
+            for cam in &info.cameras {
+                for o in OBJECTS {
+                    rec.log_static(
+                        format!("{root}/{}/binding/{}", camera_entity(cam), o.name()),
+                        &SeriesLines::new().with_names((0..7).map(|k| format!("slot {k}"))),
+                    )?;
+                }
+            }
+        }
         Ok(EpisodeLog {
             rec,
             tcp_trail: Vec::new(),
+            segmentation: info.segmentation.clone(),
+            calibration: None,
+            binding: HashMap::new(),
         })
+    }
+
+    /// Also show where the `2d-approx` goal token points (`world/cameras/{cam}/goal_approx`).
+    pub fn with_calibration(mut self, calibration: ApproxCalibration) -> Self {
+        self.calibration = Some(calibration);
+        self
+    }
+
+    /// A line in `episode/events` at `step`.
+    pub fn event(&self, step: u32, text: impl Into<String>) -> Result<()> {
+        self.rec.set_time_sequence("step", step as i64);
+        self.rec.log(
+            "episode/events",
+            &TextLog::new(text.into()).with_level(TextLogLevel::INFO),
+        )?;
+        Ok(())
     }
 
     /// Logs the observation at `step` and the action that will be taken from it, if any.
@@ -193,16 +245,49 @@ impl EpisodeLog {
     }
 
     /// The encoder's view of one camera at `step`: per-patch slot winners over the image,
-    /// the patch counts, or the DINO CLS→patch attention.
-    pub fn log_encoding(&self, step: u32, cam: &CameraFrame, enc: &CameraEncoding) -> Result<()> {
-        let rec = &self.rec;
-        rec.set_time_sequence("step", step as i64);
-        let root = format!("world/cameras/{}", camera_entity(&cam.name));
-        let name = camera_entity(&cam.name);
+    /// the patch counts and the slot binding, or the DINO CLS→patch attention.
+    pub fn log_encoding(
+        &mut self,
+        step: u32,
+        cam: &CameraFrame,
+        enc: &CameraEncoding,
+    ) -> Result<()> {
+        self.log_encoding_at("world/cameras", "slots", step, cam, enc)
+    }
+
+    /// Another encoder's view of the same frame under `compare/{encoder}/…`, with the camera
+    /// image, so the viewer shows encoders side by side (`--compare`).
+    pub fn log_compare(
+        &mut self,
+        encoder: &str,
+        step: u32,
+        cam: &CameraFrame,
+        enc: &CameraEncoding,
+    ) -> Result<()> {
+        let cams = format!("compare/{encoder}/cameras");
+        self.rec.set_time_sequence("step", step as i64);
+        self.rec.log(
+            format!("{cams}/{}/rgb", camera_entity(&cam.name)),
+            &EncodedImage::from_file_contents(jpeg(cam)?).with_media_type(MediaType::JPEG),
+        )?;
+        self.log_encoding_at(&cams, &format!("compare/{encoder}/slots"), step, cam, enc)
+    }
+
+    fn log_encoding_at(
+        &mut self,
+        cams: &str,
+        slots: &str,
+        step: u32,
+        cam: &CameraFrame,
+        enc: &CameraEncoding,
+    ) -> Result<()> {
+        self.rec.set_time_sequence("step", step as i64);
+        let name = camera_entity(&cam.name).to_owned();
+        let root = format!("{cams}/{name}");
         if let Some(winners) = &enc.winners {
             let (w, h) = (cam.width(), cam.height());
             let mask = slotscope_core::slots::upsample_patch_winners(winners, enc.grid, w, h);
-            rec.log(
+            self.rec.log(
                 format!("{root}/slots"),
                 &SegmentationImage::new(
                     mask,
@@ -210,10 +295,11 @@ impl EpisodeLog {
                 )
                 .with_opacity(0.45),
             )?;
+            self.log_binding(&format!("{slots}/{name}"), step, cam, winners, enc.grid)?;
         }
         if let Some(counts) = &enc.patch_counts {
-            rec.log(
-                format!("slots/{name}/patch_counts"),
+            self.rec.log(
+                format!("{slots}/{name}/patch_counts"),
                 &rerun::BarChart::new(counts.as_slice()),
             )?;
         }
@@ -223,7 +309,81 @@ impl EpisodeLog {
                 vec![enc.grid as u64, enc.grid as u64],
                 rerun::datatypes::TensorBuffer::F32(att.clone().into()),
             ));
-            rec.log(format!("{root}/cls_attention"), &t)?;
+            self.rec.log(format!("{root}/cls_attention"), &t)?;
+        }
+        Ok(())
+    }
+
+    /// Slot ↔ object IoU on the patch grid: a table, a series per object, and the
+    /// binding-loss event when the cube's slot gives way under occlusion.
+    fn log_binding(
+        &mut self,
+        root: &str,
+        step: u32,
+        cam: &CameraFrame,
+        winners: &[u32],
+        grid: usize,
+    ) -> Result<()> {
+        let name = camera_entity(&cam.name).to_owned();
+        let labels = pool_segmentation(
+            &cam.segmentation,
+            cam.width(),
+            cam.height(),
+            grid,
+            &self.segmentation,
+        );
+        let table = BindingTable::new(winners, &labels, SLOT_COLORS.len());
+        let mut md = format!(
+            "**{name} camera, step {step}** — slot → object by IoU on the {grid}×{grid} patch grid\n\n\
+             | slot | patches | binds to | IoU |\n|---|---|---|---|\n"
+        );
+        for k in 0..SLOT_COLORS.len() {
+            let patches = winners.iter().filter(|&&w| w as usize == k).count();
+            let (obj, iou) = table
+                .bound_object(k)
+                .map_or(("—".to_owned(), 0.0), |(o, i)| (o.name().to_owned(), i));
+            md += &format!("| slot {k} | {patches} | {obj} | {iou:.2} |\n");
+        }
+        md += "\n| object | patches | best slot | IoU |\n|---|---|---|---|\n";
+        for (o, class) in OBJECTS.iter().enumerate() {
+            let best = table
+                .best_slot(*class)
+                .map_or("not in view".to_owned(), |(k, i)| {
+                    format!("slot {k} | {i:.2}")
+                });
+            md += &format!(
+                "| {} | {} | {best} |\n",
+                class.name(),
+                table.object_patches[o]
+            );
+            self.rec.log(
+                format!("{root}/binding/{}", class.name()),
+                &Scalars::new(table.iou.iter().map(|row| row[o])),
+            )?;
+        }
+        self.rec.log(
+            format!("{root}/binding"),
+            &rerun::TextDocument::from_markdown(md),
+        )?;
+        let cube_ids = self.segmentation.ids_of(ObjectClass::Cube);
+        let cube_pixels =
+            mask_stats(&cam.segmentation, cam.width(), &cube_ids).map_or(0, |m| m.pixels);
+        let best = table.best_slot(ObjectClass::Cube);
+        if self
+            .binding
+            .entry(root.to_owned())
+            .or_default()
+            .update(cube_pixels, best.map(|b| b.1))
+        {
+            self.event(
+                step,
+                format!(
+                    "binding lost ({root}): the cube's best slot IoU is {:.2} (< {BINDING_LOSS_IOU}) while it is {} px, under {:.0} % of its most visible",
+                    best.map_or(0.0, |b| b.1),
+                    cube_pixels,
+                    100.0 * slotscope_core::binding::OCCLUDED_SHARE
+                ),
+            )?;
         }
         Ok(())
     }
@@ -251,16 +411,9 @@ impl EpisodeLog {
                 ],
             )?;
         }
-        let mut jpeg = Vec::with_capacity(cam.rgb.len() / 8);
-        JpegEncoder::new_with_quality(&mut jpeg, JPEG_QUALITY).encode(
-            &cam.rgb,
-            c.width,
-            c.height,
-            image::ExtendedColorType::Rgb8,
-        )?;
         rec.log(
             format!("{root}/rgb"),
-            &EncodedImage::from_file_contents(jpeg).with_media_type(MediaType::JPEG),
+            &EncodedImage::from_file_contents(jpeg(cam)?).with_media_type(MediaType::JPEG),
         )?;
         let seg_bytes: Vec<u8> = cam
             .segmentation
@@ -286,17 +439,72 @@ impl EpisodeLog {
             )?,
             None => rec.log(format!("{root}/goal"), &rerun::Clear::flat())?,
         }
+        if let Some(approx) = self.calibration.as_ref().and_then(|c| c.get(&cam.name)) {
+            match approx.apply(c).project(goal) {
+                Some(p) => rec.log(
+                    format!("{root}/goal_approx"),
+                    &Points2D::new([[p.pixel[0] as f32, p.pixel[1] as f32]])
+                        .with_radii([3.0])
+                        .with_colors([Rgba32::from_rgb(0xff, 0xa5, 0x00)])
+                        .with_labels(["goal (approx. calibration)"]),
+                )?,
+                None => rec.log(format!("{root}/goal_approx"), &rerun::Clear::flat())?,
+            }
+        }
+        // Where the marker really is: the centroid of the goal's pixels, and the error of the
+        // exact projection against it.
+        let goal_ids = self.segmentation.ids_of(ObjectClass::Goal);
+        let marker = mask_stats(&cam.segmentation, c.width, &goal_ids);
+        match (marker, c.project(goal)) {
+            (Some(m), Some(p)) => {
+                rec.log(
+                    format!("{root}/goal_marker"),
+                    &Points2D::new([[m.centroid[0] as f32, m.centroid[1] as f32]])
+                        .with_radii([2.0])
+                        .with_colors([Rgba32::WHITE])
+                        .with_labels(["goal marker (segmentation centroid)"]),
+                )?;
+                let err = ((m.centroid[0] - p.pixel[0]).powi(2)
+                    + (m.centroid[1] - p.pixel[1]).powi(2))
+                .sqrt();
+                rec.log(
+                    format!("episode/goal_error_px/{}", camera_entity(&cam.name)),
+                    &Scalars::single(err),
+                )?;
+            }
+            _ => rec.log(format!("{root}/goal_marker"), &rerun::Clear::flat())?,
+        }
         Ok(())
     }
 
     /// Logs the outcome (and, for a failure, its taxonomy label at the deciding step) and
     /// closes the recording (its data is then in the file's queue).
+    /// `evidence` (any episode's classification) places the first-grasp, closest-approach
+    /// and drop events; `taxonomy` (failed episodes only) the label.
     pub fn end(
         self,
         step: u32,
         outcome: &Outcome,
+        evidence: Option<&Classification>,
         taxonomy: Option<&Classification>,
     ) -> Result<()> {
+        if let Some(c) = evidence {
+            if let Some(g) = c.first_grasp_step {
+                self.event(g as u32, format!("first grasp at step {g}"))?;
+            }
+            self.event(
+                c.closest_step as u32,
+                format!(
+                    "closest approach: TCP {:.3} m from the goal at step {}",
+                    c.min_tcp_to_goal, c.closest_step
+                ),
+            )?;
+            if c.label == slotscope_core::taxonomy::Label::Drop {
+                if let Some(d) = c.deciding_step {
+                    self.event(d as u32, format!("drop: released at step {d}"))?;
+                }
+            }
+        }
         if let Some(c) = taxonomy {
             self.rec
                 .set_time_sequence("step", c.deciding_step.unwrap_or(0) as i64);
@@ -319,6 +527,17 @@ impl EpisodeLog {
         self.rec.flush_blocking()?;
         Ok(())
     }
+}
+
+fn jpeg(cam: &CameraFrame) -> Result<Vec<u8>> {
+    let mut out = Vec::with_capacity(cam.rgb.len() / 8);
+    JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY).encode(
+        &cam.rgb,
+        cam.width(),
+        cam.height(),
+        image::ExtendedColorType::Rgb8,
+    )?;
+    Ok(out)
 }
 
 fn class_color(c: ObjectClass) -> Rgba32 {

@@ -5,6 +5,7 @@
 //! [`slotscope_core::Observation`].
 
 mod convert;
+pub mod trajectory;
 
 use crate::python::{self, PyResultExt};
 use anyhow::{bail, Result};
