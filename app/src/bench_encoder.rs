@@ -22,7 +22,7 @@ fn python() -> PathBuf {
 }
 
 /// The fixture folder with a checkpoint and the two benchmark images.
-fn fixtures(weights: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
+pub fn fixtures(weights: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
     let dir = std::env::temp_dir().join("slotscope-bench-encoder");
     let ckpt = dir.join("checkpoint.pt.tar");
     if !dir.join("a.png").is_file() || (weights.is_none() && !ckpt.is_file()) {

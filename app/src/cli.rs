@@ -51,6 +51,8 @@ pub enum BenchCommand {
     Encoder(BenchEncoderArgs),
     /// One policy step (85 tokens → chunk) and one training step, candle vs PyTorch in the same run.
     Policy(BenchPolicyArgs),
+    /// The debugger's own cost: an episode with and without logging, and .rrd bytes per step.
+    Record(BenchRecordArgs),
 }
 
 /// Where actions come from: `expert` (ManiSkill's motion-planning solution for each seed)
@@ -412,6 +414,19 @@ pub struct TaxonomyArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct BenchRecordArgs {
+    /// Control steps of the expert episode timed.
+    #[arg(long, default_value_t = 40)]
+    pub steps: u32,
+    /// Runs of each variant (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: u32,
+    /// A SPOT checkpoint for the masks (default: seeded weights from tests/reference/encoders.py).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
 pub struct BenchPolicyArgs {
     #[arg(long, default_value_t = 20)]
     pub iters: u32,
@@ -461,6 +476,9 @@ pub fn main() -> ExitCode {
         Command::Bench {
             what: BenchCommand::Encoder(args),
         } => crate::bench_encoder::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Bench {
+            what: BenchCommand::Record(args),
+        } => crate::bench_record::run(&args).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod bench_encoder;
 pub mod bench_policy;
+pub mod bench_record;
 pub mod cli;
 pub mod demos;
 pub mod encode;

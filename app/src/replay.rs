@@ -156,7 +156,11 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
                 .is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
             compare: compare.iter().map(|e| e.kind().id().to_owned()).collect(),
         };
-        let mut log = EpisodeLog::begin(target.sink()?, &info, i as u64, &run_id)?
+        let batching = match target {
+            Target::File(_) => crate::recording::FILE_BATCHING,
+            Target::Viewer(_) => rerun::log::ChunkBatcherConfig::LOW_LATENCY,
+        };
+        let mut log = EpisodeLog::begin_with(target.sink()?, &info, i as u64, &run_id, batching)?
             .with_calibration(calibration.clone());
         let lp = Loop {
             encoder: encoder.as_ref(),

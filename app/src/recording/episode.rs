@@ -18,7 +18,14 @@ use slotscope_core::{Action, CameraFrame, EpisodeInfo, ObjectClass, Observation}
 use std::collections::HashMap;
 
 /// JPEG quality for camera frames: small files, artefacts well below a patch (16 px).
-const JPEG_QUALITY: u8 = 90;
+const JPEG_QUALITY: u8 = 80;
+/// Files: chunks of many steps (every chunk carries its own Arrow schema, so one chunk per
+/// entity per step would be most of the file); `end()` flushes each episode regardless.
+pub const FILE_BATCHING: rerun::log::ChunkBatcherConfig = rerun::log::ChunkBatcherConfig {
+    flush_tick: std::time::Duration::from_secs(10),
+    flush_num_bytes: 8 * 1024 * 1024,
+    ..rerun::log::ChunkBatcherConfig::DEFAULT
+};
 /// SPOT's own palette (slot k = colour k).
 const SLOT_COLORS: [[u8; 3]; 7] = [
     [0xe6, 0x19, 0x4b],
@@ -85,7 +92,19 @@ impl EpisodeLog {
         episode_index: u64,
         run_id: &str,
     ) -> Result<EpisodeLog> {
+        Self::begin_with(sink, info, episode_index, run_id, FILE_BATCHING)
+    }
+
+    /// [`EpisodeLog::begin`] with another batching (a live viewer wants low latency).
+    pub fn begin_with(
+        sink: Box<dyn rerun::sink::LogSink>,
+        info: &EpisodeInfo,
+        episode_index: u64,
+        run_id: &str,
+        batching: rerun::log::ChunkBatcherConfig,
+    ) -> Result<EpisodeLog> {
         let rec = RecordingStreamBuilder::new(APP_ID)
+            .batcher_config(batching)
             .recording_id(format!("{}-seed{}-{run_id}", info.env_id, info.seed))
             .send_properties(true)
             .recording_name(format!(
@@ -415,16 +434,24 @@ impl EpisodeLog {
             format!("{root}/rgb"),
             &EncodedImage::from_file_contents(jpeg(cam)?).with_media_type(MediaType::JPEG),
         )?;
-        let seg_bytes: Vec<u8> = cam
-            .segmentation
-            .iter()
-            .flat_map(|v| v.to_le_bytes())
-            .collect();
+        // One byte per pixel whenever every id fits (they do in both tasks: < 40 ids), half
+        // the file size of u16; u16 otherwise.
+        let (seg_bytes, dtype) = if cam.segmentation.iter().all(|&v| v <= u8::MAX as u16) {
+            let b: Vec<u8> = cam.segmentation.iter().map(|&v| v as u8).collect();
+            (b, ChannelDatatype::U8)
+        } else {
+            let b: Vec<u8> = cam
+                .segmentation
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect();
+            (b, ChannelDatatype::U16)
+        };
         rec.log(
             format!("{root}/segmentation"),
             &SegmentationImage::new(
                 seg_bytes,
-                ImageFormat::segmentation([c.width, c.height], ChannelDatatype::U16),
+                ImageFormat::segmentation([c.width, c.height], dtype),
             )
             .with_opacity(0.5),
         )?;

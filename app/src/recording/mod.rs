@@ -9,7 +9,7 @@ mod blueprint;
 mod episode;
 mod sink;
 
-pub use episode::{CameraEncoding, EpisodeLog, Outcome};
+pub use episode::{CameraEncoding, EpisodeLog, Outcome, FILE_BATCHING};
 pub use sink::{Deferred, RrdFile};
 
 /// The Rerun application id of every slotscope recording.
