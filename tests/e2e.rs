@@ -141,19 +141,21 @@ fn record_logs_the_layout_and_the_projected_goal_lands_on_the_marker() {
         let width = fmts[0].1[0].width;
         assert_eq!(width, 224);
         // Compare where the marker is fully in view: at least 90% of its largest area.
+        // One byte per id when they fit (they do here), else little-endian u16.
+        let bytes_per_id = (segs[0].1[0].0 .0.len() / (224 * 224)) as usize;
+        assert_eq!(bytes_per_id, 1, "{cam}: u8 segmentation ids");
         let frames: Vec<(i64, Vec<u16>)> = segs
             .iter()
             .map(|(t, b)| {
-                (
-                    *t,
-                    b[0].0
-                         .0
-                        .iter()
-                        .as_slice()
+                let raw = b[0].0 .0.iter().as_slice();
+                let ids = match bytes_per_id {
+                    1 => raw.iter().map(|&v| v as u16).collect(),
+                    _ => raw
                         .chunks_exact(2)
                         .map(|c| u16::from_le_bytes([c[0], c[1]]))
                         .collect(),
-                )
+                };
+                (*t, ids)
             })
             .collect();
         let areas: Vec<usize> = frames
