@@ -49,6 +49,7 @@ fn episode(
         &lp,
         Some(&mut log),
         |_, _| Ok(()),
+        &mut crate::rollout::no_frames,
     )?;
     log.end(
         done.steps,

@@ -36,6 +36,8 @@ pub enum Command {
     Taxonomy(TaxonomyArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
     Encode(EncodeArgs),
+    /// The desktop debugger: drive episodes, scrub them, inspect slots and the goal projection.
+    Gui(GuiArgs),
     /// Measure throughput.
     Bench {
         #[command(subcommand)]
@@ -134,6 +136,9 @@ pub struct RecordArgs {
     /// `--compare spot,dino-cls`); their weights come from --weights.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub compare: Vec<EncoderArg>,
+    /// With SPOT: also each slot's soft mask as its own overlay (`world/cameras/{cam}/slots/k`).
+    #[arg(long)]
+    pub soft_masks: bool,
     /// Failure-taxonomy thresholds (default: assets/config/taxonomy.toml).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
@@ -358,6 +363,31 @@ pub struct EvalArgs {
     pub plan: Option<PathBuf>,
 }
 
+#[derive(Args, Debug, Clone)]
+pub struct GuiArgs {
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    /// A checkpoint folder (default: the expert).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderArg>,
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, default_value_t = 10000)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 3)]
+    pub episodes: u32,
+    #[arg(long, default_value_t = 200)]
+    pub max_steps: u32,
+    /// Start the run at once.
+    #[arg(long)]
+    pub autorun: bool,
+    /// Start the run, save a PNG of the window when the first episode ends, and quit.
+    #[arg(long)]
+    pub screenshot: Option<PathBuf>,
+}
+
 #[derive(Args, Debug)]
 pub struct ReplayArgs {
     /// A trajectory file: `record`/`eval` write them beside their recordings; ManiSkill's own
@@ -380,6 +410,9 @@ pub struct ReplayArgs {
     /// More encoders on the same frames, under `compare/{encoder}/…`.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub compare: Vec<EncoderArg>,
+    /// With SPOT: also each slot's soft mask as its own overlay (`world/cameras/{cam}/slots/k`).
+    #[arg(long)]
+    pub soft_masks: bool,
     #[arg(
         long,
         default_value = "recordings/replay.rrd",
@@ -463,6 +496,7 @@ pub fn main() -> ExitCode {
         Command::Taxonomy(args) => crate::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => crate::eval::run(&args),
         Command::Replay(args) => crate::replay::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Gui(args) => crate::gui::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Merge(args) => crate::eval::merge(&args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => crate::demos::run(&args),
         Command::Features(args) => crate::features::run(&args).map(|()| ExitCode::SUCCESS),

@@ -83,6 +83,16 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
         ),
         None => None,
     };
+    // Slot-major soft masks [B][slot][patch], for the optional per-slot overlays.
+    let soft = match &out.masks {
+        Some(m) => Some(
+            m.transpose(1, 2)?
+                .contiguous()?
+                .to_device(&Device::Cpu)?
+                .to_vec3::<f32>()?,
+        ),
+        None => None,
+    };
     let counts = match &out.patch_counts {
         Some(c) => Some(c.to_device(&Device::Cpu)?.to_vec2::<u32>()?),
         None => None,
@@ -95,6 +105,7 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
         .map(|i| crate::recording::CameraEncoding {
             grid,
             winners: winners.as_ref().map(|w| w[i].clone()),
+            soft_masks: soft.as_ref().map(|m| m[i].clone()),
             patch_counts: counts.as_ref().map(|c| c[i].clone()),
             cls_attention: attention.as_ref().map(|a| a[i].clone()),
         })

@@ -10,6 +10,7 @@ pub mod demos;
 pub mod encode;
 pub mod eval;
 pub mod features;
+pub mod gui;
 pub mod python;
 pub mod record;
 pub mod recording;

@@ -228,7 +228,8 @@ fn record_episode(
             .collect(),
     };
     let mut log = EpisodeLog::begin(file.handle(), &info, index, run_id)?
-        .with_calibration(ctx.calibration.clone());
+        .with_calibration(ctx.calibration.clone())
+        .with_soft_masks(args.soft_masks);
     let Some(actor) = actor else {
         let obs = sim.reset(seed)?;
         log.log_step(0, &obs, None)?;
@@ -252,10 +253,18 @@ fn record_episode(
         max_steps: args.max_steps,
         interrupted,
     };
-    let done = run_episode(sim, actor, seed, &lp, Some(&mut log), |step, _| {
-        bar.set_message(format!("seed {seed}: step {step}"));
-        Ok(())
-    })?;
+    let done = run_episode(
+        sim,
+        actor,
+        seed,
+        &lp,
+        Some(&mut log),
+        |step, _| {
+            bar.set_message(format!("seed {seed}: step {step}"));
+            Ok(())
+        },
+        &mut crate::rollout::no_frames,
+    )?;
     let step = done.steps;
     let verdict = if step > 0 {
         Some(classify(&done.trace, thresholds)?)

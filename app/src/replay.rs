@@ -161,7 +161,8 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             Target::Viewer(_) => rerun::log::ChunkBatcherConfig::LOW_LATENCY,
         };
         let mut log = EpisodeLog::begin_with(target.sink()?, &info, i as u64, &run_id, batching)?
-            .with_calibration(calibration.clone());
+            .with_calibration(calibration.clone())
+            .with_soft_masks(args.soft_masks);
         let lp = Loop {
             encoder: encoder.as_ref(),
             compare: &compare,
@@ -189,6 +190,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
                 }
                 Ok(())
             },
+            &mut crate::rollout::no_frames,
         )?;
         let check = match (has_states, first) {
             (false, _) => "no recorded states to check".to_owned(),

@@ -171,8 +171,23 @@ pub struct Loop<'a> {
     pub interrupted: &'a AtomicBool,
 }
 
+/// What one step shows: its observation, the encoding when one was computed, and the action
+/// taken from it (none on the last frame).
+pub struct FrameInfo<'a> {
+    pub step: u32,
+    pub obs: &'a slotscope_core::Observation,
+    pub encoded: Option<&'a Encoded>,
+    pub action: Option<&'a Action>,
+}
+
+/// A no-op `on_frame` for [`run_episode`].
+pub fn no_frames(_: &FrameInfo) -> Result<()> {
+    Ok(())
+}
+
 /// Runs one episode from `sim.reset(seed)`. `after(step, sim)` runs after the reset
-/// (step 0) and after every step (e.g. to compare the state with a recorded one).
+/// (step 0) and after every step (e.g. to compare the state with a recorded one);
+/// `on_frame` sees every frame as it is logged (the desktop app draws from it).
 pub fn run_episode(
     sim: &mut Sim,
     mut actor: Actor,
@@ -180,6 +195,7 @@ pub fn run_episode(
     cfg: &Loop,
     mut log: Option<&mut EpisodeLog>,
     mut after: impl FnMut(u32, &Sim) -> Result<()>,
+    on_frame: &mut dyn FnMut(&FrameInfo) -> Result<()>,
 ) -> Result<Finished> {
     let mut trace = EpisodeTrace::new(seed);
     if let Actor::Policy(agent) = &mut actor {
@@ -250,6 +266,12 @@ pub fn run_episode(
                 }
             }
         }
+        on_frame(&FrameInfo {
+            step,
+            obs: &obs,
+            encoded: encoded.as_ref(),
+            action: action.as_ref(),
+        })?;
         if let Some(end) = stop {
             break end;
         }

@@ -291,6 +291,7 @@ impl Executor {
                 bar.set_message(format!("seed {seed}: step {step}"));
                 Ok(())
             },
+            &mut crate::rollout::no_frames,
         )?;
         if done.end == End::Interrupted {
             return Ok(None);

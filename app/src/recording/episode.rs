@@ -48,6 +48,8 @@ pub struct CameraEncoding {
     pub grid: usize,
     /// Per-patch winning slot (row-major), SPOT only.
     pub winners: Option<Vec<u32>>,
+    /// Per slot, its soft mask over the patches (slot attention, sums to 1 per patch), SPOT only.
+    pub soft_masks: Option<Vec<Vec<f32>>>,
     /// Patches won per slot, SPOT only.
     pub patch_counts: Option<Vec<u32>>,
     /// CLS→patch attention averaged over heads, DINO only.
@@ -81,6 +83,8 @@ pub struct EpisodeLog {
     calibration: Option<ApproxCalibration>,
     /// Per camera: the cube's slot binding over the episode.
     binding: HashMap<String, BindingWatch>,
+    /// Also log each slot's soft mask (`world/cameras/{cam}/slots/{k}`).
+    soft_masks: bool,
 }
 
 impl EpisodeLog {
@@ -194,12 +198,20 @@ impl EpisodeLog {
             segmentation: info.segmentation.clone(),
             calibration: None,
             binding: HashMap::new(),
+            soft_masks: false,
         })
     }
 
     /// Also show where the `2d-approx` goal token points (`world/cameras/{cam}/goal_approx`).
     pub fn with_calibration(mut self, calibration: ApproxCalibration) -> Self {
         self.calibration = Some(calibration);
+        self
+    }
+
+    /// Also log every slot's soft mask as its own toggleable overlay (7 more images per
+    /// camera and step: off by default).
+    pub fn with_soft_masks(mut self, on: bool) -> Self {
+        self.soft_masks = on;
         self
     }
 
@@ -315,6 +327,25 @@ impl EpisodeLog {
                 .with_opacity(0.45),
             )?;
             self.log_binding(&format!("{slots}/{name}"), step, cam, winners, enc.grid)?;
+        }
+        if let (true, Some(soft)) = (self.soft_masks, &enc.soft_masks) {
+            let (w, h) = (cam.width() as usize, cam.height() as usize);
+            for (k, m) in soft.iter().enumerate() {
+                // The slot's colour, its mask as alpha, each patch a block (nearest).
+                let c = SLOT_COLORS[k % SLOT_COLORS.len()];
+                let mut rgba = Vec::with_capacity(w * h * 4);
+                for y in 0..h {
+                    let row = y * enc.grid / h;
+                    for x in 0..w {
+                        let a = m[row * enc.grid + x * enc.grid / w].clamp(0.0, 1.0);
+                        rgba.extend_from_slice(&[c[0], c[1], c[2], (a * 255.0).round() as u8]);
+                    }
+                }
+                self.rec.log(
+                    format!("{root}/slots/{k}"),
+                    &rerun::Image::from_rgba32(rgba, [w as u32, h as u32]),
+                )?;
+            }
         }
         if let Some(counts) = &enc.patch_counts {
             self.rec.log(
