@@ -117,6 +117,23 @@ impl GuiApp {
                 ui.label("re-plan every");
                 ui.add(egui::DragValue::new(&mut s.replan_every).range(1..=10));
             });
+            use slotscope_core::policy::GoalMode;
+            egui::ComboBox::from_label("goal")
+                .selected_text(
+                    s.goal
+                        .map_or("the checkpoint's".to_owned(), |g| g.to_string()),
+                )
+                .show_ui(ui, |ui| {
+                    ui.selectable_value(&mut s.goal, None, "the checkpoint's");
+                    for g in [
+                        GoalMode::None,
+                        GoalMode::TwoDApprox,
+                        GoalMode::TwoDExact,
+                        GoalMode::ThreeDOracle,
+                    ] {
+                        ui.selectable_value(&mut s.goal, Some(g), g.to_string());
+                    }
+                });
         }
         egui::ComboBox::from_label("encoder")
             .selected_text(s.encoder.map_or("none", |k| k.id()))

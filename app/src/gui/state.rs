@@ -23,6 +23,8 @@ pub struct RunSettings {
     pub policy: PolicyChoice,
     pub encoder: Option<EncoderKind>,
     pub weights: String,
+    /// With a checkpoint: the goal mode it must have been trained with (`None`: whatever it was).
+    pub goal: Option<slotscope_core::policy::GoalMode>,
     pub seed: u64,
     pub episodes: u32,
     pub max_steps: u32,
@@ -36,6 +38,7 @@ impl Default for RunSettings {
             policy: PolicyChoice::Expert,
             encoder: None,
             weights: String::new(),
+            goal: None,
             seed: 10_000,
             episodes: 3,
             max_steps: 200,

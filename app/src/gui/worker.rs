@@ -136,6 +136,9 @@ impl State {
             PolicyChoice::Expert => None,
             PolicyChoice::Checkpoint(dir) => Some(CheckpointInfo::open(Path::new(dir))?),
         };
+        if let Some(c) = &ckpt {
+            crate::rollout::check_run_matches(c, s.goal, s.env, s.replan_every)?;
+        }
         let enc_choice = match (&ckpt, s.encoder) {
             (Some(c), e) => Some(crate::rollout::policy_encoder(
                 c,
