@@ -147,9 +147,18 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let latest = latest_checkpoint(&args.out)?;
-    if latest.is_some() && !args.resume {
+    let any_checkpoint = std::fs::read_dir(&args.out)?
+        .flatten()
+        .any(|e| e.file_name().to_string_lossy().starts_with("ckpt_"));
+    if any_checkpoint && !args.resume {
         bail!(
             "{} already holds checkpoints: pass --resume to continue that run, or choose another --out",
+            args.out.display()
+        );
+    }
+    if args.resume && any_checkpoint && latest.is_none() {
+        bail!(
+            "{} has checkpoints without trainer.json (made before training was resumable): start a new run in another --out",
             args.out.display()
         );
     }
