@@ -1,5 +1,16 @@
 //! Slot masks for display: per-patch winners, upsampled to the camera image.
 
+/// SPOT's own palette: slot `k` is drawn in colour `k` (recordings and the desktop app).
+pub const SLOT_COLORS: [[u8; 3]; 7] = [
+    [0xe6, 0x19, 0x4b],
+    [0x3c, 0xb4, 0x4b],
+    [0xff, 0xe1, 0x19],
+    [0x43, 0x63, 0xd8],
+    [0xf5, 0x82, 0x31],
+    [0x91, 0x1e, 0xb4],
+    [0x46, 0xf0, 0xf0],
+];
+
 /// Slot `k` is drawn with class id `k + 1`; 0 stays the transparent background.
 pub fn slot_class_id(slot: usize) -> u16 {
     slot as u16 + 1

@@ -41,6 +41,8 @@ pub struct Executor {
     sim: Option<Sim>,
     encoder: Option<Encoder>,
     agents: HashMap<PathBuf, Agent>,
+    /// Read once, on the first episode.
+    calibration: Option<slotscope_core::policy::goal::ApproxCalibration>,
     /// Every episode in ManiSkill's trajectory format (`episodes.h5`).
     trajectories: Option<TrajectoryWriter>,
     /// `--workers`: their trajectory files, merged into `episodes.h5` at the end.
@@ -77,6 +79,7 @@ impl Executor {
             sim: None,
             encoder: None,
             agents: HashMap::new(),
+            calibration: None,
             trajectories: None,
             worker_trajectories: Vec::new(),
             out: out.to_owned(),
@@ -142,6 +145,7 @@ impl Executor {
             cfg.resolution = s.resolution;
             cfg.max_episode_steps = s.max_steps.max(1);
             self.sim = Some(Sim::new(cfg)?);
+            self.calibration = Some(crate::features::load_calibration(&s.calibration)?);
             self.trajectories = Some(TrajectoryWriter::create(
                 &self.out.join("episodes"),
                 env,
@@ -155,7 +159,7 @@ impl Executor {
     fn agent(&mut self, ckpt: &Path) -> Result<&mut Agent> {
         if !self.agents.contains_key(ckpt) {
             let info = CheckpointInfo::open(ckpt)?;
-            let calibration = crate::features::load_calibration(&self.settings.calibration)?;
+            let calibration = self.calibration.clone().expect("loaded");
             let agent = Agent::load(
                 &info,
                 self.encoder.as_ref().expect("loaded"),
@@ -271,9 +275,7 @@ impl Executor {
         };
         let deferred = Deferred::default();
         let mut log = EpisodeLog::begin(deferred.handle(), &info, index, &run_id)?
-            .with_calibration(crate::features::load_calibration(
-                &self.settings.calibration,
-            )?);
+            .with_calibration(self.calibration.clone().expect("loaded"));
         let lp = Loop {
             encoder: Some(encoder),
             compare: &[],

@@ -11,15 +11,7 @@ use slotscope_core::taxonomy::Label;
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 
-const SLOT_COLORS: [[u8; 3]; 7] = [
-    [0xe6, 0x19, 0x4b],
-    [0x3c, 0xb4, 0x4b],
-    [0xff, 0xe1, 0x19],
-    [0x43, 0x63, 0xd8],
-    [0xf5, 0x82, 0x31],
-    [0x91, 0x1e, 0xb4],
-    [0x46, 0xf0, 0xf0],
-];
+use slotscope_core::slots::SLOT_COLORS;
 
 pub struct GuiApp {
     pub state: AppState,

@@ -26,16 +26,7 @@ pub const FILE_BATCHING: rerun::log::ChunkBatcherConfig = rerun::log::ChunkBatch
     flush_num_bytes: 8 * 1024 * 1024,
     ..rerun::log::ChunkBatcherConfig::DEFAULT
 };
-/// SPOT's own palette (slot k = colour k).
-const SLOT_COLORS: [[u8; 3]; 7] = [
-    [0xe6, 0x19, 0x4b],
-    [0x3c, 0xb4, 0x4b],
-    [0xff, 0xe1, 0x19],
-    [0x43, 0x63, 0xd8],
-    [0xf5, 0x82, 0x31],
-    [0x91, 0x1e, 0xb4],
-    [0x46, 0xf0, 0xf0],
-];
+use slotscope_core::slots::SLOT_COLORS;
 const JOINTS: [&str; 8] = ["j1", "j2", "j3", "j4", "j5", "j6", "j7", "gripper"];
 
 /// Camera entity names: ManiSkill's `base_camera` → `base`, `side_camera` → `side`.
