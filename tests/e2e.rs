@@ -36,6 +36,9 @@ fn record_logs_the_layout_and_the_projected_goal_lands_on_the_marker() {
     let out = dir.join("one.rrd");
     let o = run(&[
         "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
         "--episodes",
         "1",
         "--seed",
@@ -220,7 +223,14 @@ fn unwritable_out_fails_before_simulating() {
 fn missing_venv_names_the_setup_command() {
     let dir = scratch("novenv");
     let o = bin()
-        .args(["record", "--out", dir.join("x.rrd").to_str().unwrap()])
+        .args([
+            "record",
+            "--policy",
+            "expert",
+            "--no-encoder",
+            "--out",
+            dir.join("x.rrd").to_str().unwrap(),
+        ])
         .env("SLOTSCOPE_VENV", "/nonexistent-venv")
         .output()
         .unwrap();
@@ -238,6 +248,9 @@ fn no_vulkan_device_names_the_mesa_package() {
     let o = bin()
         .args([
             "record",
+            "--policy",
+            "expert",
+            "--no-encoder",
             "--episodes",
             "1",
             "--out",
@@ -259,6 +272,9 @@ fn python_exceptions_carry_their_traceback() {
     let dir = scratch("traceback");
     let o = run(&[
         "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
         "--resolution",
         "100",
         "--episodes",
@@ -286,6 +302,9 @@ fn ctrl_c_keeps_finished_episodes_readable() {
     let mut child = bin()
         .args([
             "record",
+            "--policy",
+            "expert",
+            "--no-encoder",
             "--episodes",
             "3",
             "--resolution",
@@ -471,6 +490,9 @@ fn record_writes_traces_that_taxonomy_classifies() {
     let (out, traces) = (dir.join("t.rrd"), dir.join("t.jsonl"));
     let o = run(&[
         "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
         "--episodes",
         "1",
         "--seed",
@@ -1077,6 +1099,9 @@ fn replay_reproduces_recorded_and_maniskill_episodes_exactly() {
     let rec = dir.join("rec.rrd");
     let o = run(&[
         "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
         "--episodes",
         "1",
         "--max-steps",
@@ -1190,6 +1215,182 @@ fn replay_reproduces_recorded_and_maniskill_episodes_exactly() {
     assert!(
         err.contains("no episode of") && err.contains("it has 1"),
         "{err}"
+    );
+}
+
+/// frames → train-encoder → features --frames, the bundled encoder's pipeline, on one demo:
+/// shards hold the renders and pooled labels, training is reproducible and lowers the loss,
+/// and features from cached frames equal features from a live replay.
+#[test]
+fn frames_feed_train_encoder_and_features() {
+    let dir = scratch("frames");
+    let demos = trained_run().join("demos");
+    let frames = dir.join("frames");
+    let o = run(&[
+        "frames",
+        "--demos",
+        demos.to_str().unwrap(),
+        "--out",
+        frames.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let shard = candle_core::safetensors::load(
+        frames.join("demo_00002.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let (rgb, labels) = (&shard["rgb"], &shard["labels"]);
+    let t = shard["actions"].dim(0).unwrap();
+    assert_eq!(rgb.dims(), &[t, 2, 224, 224, 3]);
+    assert_eq!(labels.dims(), &[t, 2, 196]);
+    // The base camera sees the robot, the table and the cube (class indices of ObjectClass::ALL).
+    let l0: Vec<u8> = labels.get(0).unwrap().get(0).unwrap().to_vec1().unwrap();
+    for class in [1u8, 4, 5] {
+        assert!(l0.contains(&class), "class {class} missing from {l0:?}");
+    }
+    let train = |name: &str| {
+        let out = dir.join(name);
+        let o = run(&[
+            "train-encoder",
+            "--frames",
+            frames.to_str().unwrap(),
+            "--heldout",
+            frames.to_str().unwrap(),
+            "--stride",
+            "5",
+            "--heldout-stride",
+            "25",
+            "--epochs",
+            "3",
+            "--batch-size",
+            "4",
+            "--lr",
+            "3e-3",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        out
+    };
+    let (a, b) = (train("enc_a"), train("enc_b"));
+    let wa = std::fs::read(a.join("encoder.safetensors")).unwrap();
+    assert_eq!(
+        wa,
+        std::fs::read(b.join("encoder.safetensors")).unwrap(),
+        "same data and seed, same weights"
+    );
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("train.json")).unwrap()).unwrap();
+    let loss: Vec<f64> = info["loss"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e[1].as_f64().unwrap())
+        .collect();
+    assert!(loss[2] < loss[0], "the mask loss falls: {loss:?}");
+    let rows = info["binding"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert!(rows
+        .iter()
+        .any(|r| r["camera"] == "base_camera" && r["env"] == "PickCube-v1"));
+    let weights = a.join("encoder.safetensors");
+    let feats = |src: &str, path: &std::path::Path, out: &str| {
+        let out = dir.join(out);
+        let o = run(&[
+            "features",
+            src,
+            path.to_str().unwrap(),
+            "--encoder",
+            "spot-small",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        candle_core::safetensors::load(
+            out.join("demo_00002.safetensors"),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap()
+    };
+    let live = feats("--demos", &demos, "feat_live");
+    let cached = feats("--frames", &frames, "feat_cached");
+    for k in ["tokens", "proprio", "goal_2d_exact", "actions"] {
+        assert_eq!(live[k].dims(), cached[k].dims(), "{k}");
+        let d = max_abs_diff(&live[k], &cached[k]);
+        assert!(d <= 1e-5, "{k}: max |Δ| = {d}");
+    }
+    assert_eq!(live["tokens"].dims(), &[t, 14, 64]);
+}
+
+fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// The main job's default: no model flags → the bundled policy drives with the bundled
+/// encoder, on a held-out seed, and the recording carries its slot masks and a filled
+/// binding table.
+#[test]
+fn record_with_no_model_flags_runs_the_bundled_models() {
+    let dir = scratch("bundled");
+    let out = dir.join("bundled.rrd");
+    let o = run(&[
+        "record",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "12",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("pickcube-policy"), "{}", text(&o));
+    let recs = recordings(&out);
+    let store = &recs[0];
+    let have = entities(store);
+    for e in [
+        "world/cameras/base/slots",
+        "slots/base/binding",
+        "slots/base/binding/cube",
+        "slots/side/patch_counts",
+    ] {
+        assert!(have.contains(e), "missing {e}; have {have:?}");
+    }
+    let doc = rows::<rerun::components::Text>(
+        store,
+        "slots/base/binding",
+        rerun::TextDocument::descriptor_text().component,
+    );
+    assert!(doc.len() >= 12, "one table per frame: {}", doc.len());
+    assert!(
+        doc[0].1[0].as_str().contains("| slot 6 |"),
+        "{}",
+        doc[0].1[0].as_str()
+    );
+    // Filled: the cube has a slot that overlaps it on most frames.
+    let cube = rows::<rerun::components::Scalar>(
+        store,
+        "slots/base/binding/cube",
+        rerun::Scalars::descriptor_scalars().component,
+    );
+    let bound = cube
+        .iter()
+        .filter(|(_, v)| v.iter().any(|s| s.0 .0 > 0.0))
+        .count();
+    assert!(
+        bound * 2 > cube.len(),
+        "the cube is bound on {bound} of {} frames",
+        cube.len()
     );
 }
 

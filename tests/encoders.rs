@@ -260,3 +260,33 @@ fn other_image_sizes_are_resized_and_cropped() {
     );
     assert!(px(223, 0)[2] > 200);
 }
+
+/// The bundled small encoder against its PyTorch reference (timm's VisionTransformer at the
+/// small size + the same slot attention), on the bundled weights themselves.
+#[test]
+fn spot_small_matches_pytorch_on_the_bundled_weights() {
+    let dir = generate_reference("small.py", "small");
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../assets/models/spot-small/encoder.safetensors");
+    let out = dir.join("ours.safetensors");
+    let o = run(&[
+        "encode",
+        "--encoder",
+        "spot-small",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--image",
+        dir.join("a.png").to_str().unwrap(),
+        "--image",
+        dir.join("b.png").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let (got, refs) = (load(&out), load(&dir.join("small.safetensors")));
+    assert_eq!(got["tokens"].dims(), &[2, 7, 64]);
+    let d = max_abs_diff(&got["tokens"], &refs["tokens"]);
+    assert!(d <= TOKENS_TOL, "slots: max |Δ| = {d}");
+    let d = max_abs_diff(&got["masks"], &refs["masks"]);
+    assert!(d <= MASKS_TOL, "masks: max |Δ| = {d}");
+}

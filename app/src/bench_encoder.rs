@@ -64,8 +64,10 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     let mut rust = HashMap::new();
     for kind in EncoderKind::ALL {
         bar.set_message(format!("candle {kind}"));
-        let enc = Encoder::load(kind, &weights, &device)
-            .map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
+        // spot-small has its own (bundled) weights; the others share the SPOT checkpoint.
+        let w = crate::bundled::default_weights(kind).unwrap_or(weights.clone());
+        let enc =
+            Encoder::load(kind, &w, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
         let mut times = Vec::new();
         for i in 0..args.warmup + args.iters {
             let t0 = Instant::now();
@@ -102,8 +104,35 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
             String::from_utf8_lossy(&o.stderr)
         );
     }
-    let torch: serde_json::Value =
+    let mut torch: serde_json::Value =
         serde_json::from_slice(o.stdout.trim_ascii()).context("bench.py output")?;
+    let o = Command::new(python())
+        .arg(reference_dir().join("small.py"))
+        .args(["--bench", "--out"])
+        .arg(dir.join("small"))
+        .arg("--weights")
+        .arg(crate::bundled::encoder_weights())
+        .args([
+            "--iters",
+            &args.iters.to_string(),
+            "--warmup",
+            &args.warmup.to_string(),
+        ])
+        .args([
+            "--threads",
+            &candle_core::utils::get_num_threads().to_string(),
+        ])
+        .output()
+        .context("running tests/reference/small.py")?;
+    if !o.status.success() {
+        bail!(
+            "tests/reference/small.py failed:\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    let small: serde_json::Value =
+        serde_json::from_slice(o.stdout.trim_ascii()).context("small.py output")?;
+    torch["spot-small"] = small["spot-small"].clone();
     bar.finish_and_clear();
 
     let mut table = Table::new();

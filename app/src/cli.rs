@@ -22,10 +22,16 @@ pub enum Command {
     Record(RecordArgs),
     /// Record motion-planner demonstrations (successful ones) in ManiSkill's trajectory format.
     Demos(DemosArgs),
-    /// Replay demos with both cameras, encode every frame once and cache the training inputs.
+    /// Replay demos with both cameras once and cache the renders, segmentation labels and step columns.
+    Frames(FramesArgs),
+    /// Encode every demo frame once (replayed, or from `frames`) and cache the training inputs.
     Features(FeaturesArgs),
     /// Behaviour cloning of the policy on cached features.
     Train(TrainArgs),
+    /// Train the small slot encoder (spot-small) on `frames` renders; report held-out binding.
+    TrainEncoder(TrainEncoderArgs),
+    /// Slot binding (mean best-slot IoU per object, camera and task) of a slot encoder on `frames` folders.
+    Binding(BindingArgs),
     /// The paper's held-out evaluation of a checkpoint (or a sweep of a run's checkpoints).
     Eval(EvalArgs),
     /// Join the reports of `eval --shard` runs into one.
@@ -101,9 +107,10 @@ pub struct RecordArgs {
     #[command(flatten)]
     pub sim: SimArgs,
     /// `expert`, or a checkpoint folder of `slotscope train` (its encoder and goal mode come
-    /// from the run folder's run.json).
-    #[arg(long, default_value = "expert", value_parser = parse_policy)]
-    pub policy: PolicySource,
+    /// from the run folder's run.json). Default: the bundled PickCube-v1 policy
+    /// (assets/models/pickcube-policy) on PickCube-v1, the expert on StackCube-v1.
+    #[arg(long, value_parser = parse_policy)]
+    pub policy: Option<PolicySource>,
     /// With --policy CKPT: the goal mode it must have been trained with (checked).
     #[arg(long, value_enum)]
     pub goal: Option<GoalArg>,
@@ -122,13 +129,17 @@ pub struct RecordArgs {
     #[arg(long, default_value = "recordings/demo.rrd")]
     pub out: PathBuf,
     /// Also run this encoder on every frame and log its slots (SPOT) or CLS attention (DINO).
-    /// With --policy CKPT: the run's encoder (default), checked.
+    /// With --policy CKPT: the run's encoder (default), checked. With the expert: the bundled
+    /// spot-small by default.
     #[arg(long, value_enum)]
     pub encoder: Option<EncoderArg>,
     /// The encoder's checkpoint (see `slotscope encode --help`); with --policy CKPT the
-    /// default is the one the run's features were made with.
+    /// default is the one the run's features were made with; for spot-small the bundled one.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// With the expert: run no encoder (frames, segmentation and goal only).
+    #[arg(long, conflicts_with_all = ["encoder", "weights"])]
+    pub no_encoder: bool,
     /// Also write each episode's trace (JSON lines, the `taxonomy` command's input).
     #[arg(long)]
     pub traces: Option<PathBuf>,
@@ -155,6 +166,9 @@ pub enum EncoderArg {
     Dino4x4,
     #[value(name = "dino-dense")]
     DinoDense,
+    /// The bundled small model (assets/models/spot-small), SPOT's structure at 1/60 the cost.
+    #[value(name = "spot-small")]
+    SpotSmall,
 }
 
 impl From<EncoderArg> for slotscope_core::encoders::EncoderKind {
@@ -165,6 +179,7 @@ impl From<EncoderArg> for slotscope_core::encoders::EncoderKind {
             EncoderArg::DinoCls => K::DinoCls,
             EncoderArg::Dino4x4 => K::Dino4x4,
             EncoderArg::DinoDense => K::DinoDense,
+            EncoderArg::SpotSmall => K::SpotSmall,
         }
     }
 }
@@ -224,9 +239,12 @@ pub struct DemosArgs {
 
 #[derive(Args, Debug)]
 pub struct FeaturesArgs {
-    /// A `slotscope demos --out` folder.
+    /// A `slotscope demos --out` folder: replay and render every step.
+    #[arg(long, conflicts_with = "frames")]
+    pub demos: Option<PathBuf>,
+    /// A `slotscope frames --out` folder: encode its cached renders (no simulator).
     #[arg(long)]
-    pub demos: PathBuf,
+    pub frames: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "PickCube-v1")]
     pub env: EnvId,
     #[arg(long, value_enum)]
@@ -236,6 +254,28 @@ pub struct FeaturesArgs {
     /// Output folder (one safetensors shard per demo; existing shards are kept).
     #[arg(long)]
     pub out: PathBuf,
+    /// The approximate calibration for `2d-approx` (default: assets/config/calibration_approx.toml).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct FramesArgs {
+    /// A `slotscope demos --out` folder.
+    #[arg(long)]
+    pub demos: PathBuf,
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    /// Output folder (one safetensors shard per demo; existing shards are kept).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Only the first N demos (in seed order).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Render only part I of N (`I/N`, contiguous) of those demos, e.g. one process per core
+    /// (lavapipe renders on one thread) into the same `--out`.
+    #[arg(long)]
+    pub shard: Option<String>,
     /// The approximate calibration for `2d-approx` (default: assets/config/calibration_approx.toml).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
@@ -270,7 +310,9 @@ impl From<GoalArg> for slotscope_core::policy::GoalMode {
 pub enum PolicyPreset {
     /// 8 layers, 8 heads, 256 wide (the paper's).
     Paper,
-    /// 2 layers, 4 heads, 64 wide: trains on two cores.
+    /// 3 layers, 4 heads, 64 wide: the bundled policy, trained on two cores.
+    Small,
+    /// 2 layers, 4 heads, 64 wide: for tests.
     Tiny,
 }
 
@@ -310,10 +352,55 @@ pub struct TrainArgs {
     pub resume: bool,
 }
 
+#[derive(Args, Debug)]
+pub struct BindingArgs {
+    /// `slotscope frames` folders (held-out seeds, ≥ 10000, for a fair number).
+    #[arg(long, required = true)]
+    pub frames: Vec<PathBuf>,
+    #[arg(long, value_enum, default_value = "spot-small")]
+    pub encoder: EncoderArg,
+    /// Default for spot-small: the bundled weights.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Every N-th step of each demo.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainEncoderArgs {
+    /// `slotscope frames --out` folders to train on (repeat the flag: both tasks).
+    #[arg(long, required = true)]
+    pub frames: Vec<PathBuf>,
+    /// Frames folders of held-out seeds (≥ 10000) for the binding report.
+    #[arg(long)]
+    pub heldout: Vec<PathBuf>,
+    /// Every N-th step of each demo (consecutive frames are near duplicates).
+    #[arg(long, default_value_t = 2)]
+    pub stride: usize,
+    #[arg(long, default_value_t = 1)]
+    pub heldout_stride: usize,
+    /// Only the first N demos of each --frames folder.
+    #[arg(long)]
+    pub max_demos: Option<usize>,
+    #[arg(long, default_value_t = 6)]
+    pub epochs: u32,
+    #[arg(long, default_value_t = 32)]
+    pub batch_size: usize,
+    /// Peak learning rate (warm-up, then cosine decay to a tenth).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value = "assets/models/spot-small")]
+    pub out: PathBuf,
+}
+
 #[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
-    /// One checkpoint folder (`runs/NAME/ckpt_0200`).
-    #[arg(long, conflicts_with = "sweep", required_unless_present_any = ["sweep", "plan"])]
+    /// One checkpoint folder (`runs/NAME/ckpt_0200`). Default (without --sweep): the bundled
+    /// PickCube-v1 policy, assets/models/pickcube-policy.
+    #[arg(long, conflicts_with = "sweep")]
     pub policy: Option<PathBuf>,
     /// Every ckpt_* of a run folder against --sweep-episodes seeds; the best then gets the
     /// --runs stability runs on the seed blocks after them.
@@ -367,7 +454,7 @@ pub struct EvalArgs {
 pub struct GuiArgs {
     #[arg(long, value_enum, default_value = "PickCube-v1")]
     pub env: EnvId,
-    /// A checkpoint folder (default: the expert).
+    /// A checkpoint folder (default: the bundled PickCube-v1 policy on PickCube-v1, else the expert).
     #[arg(long)]
     pub policy: Option<PathBuf>,
     #[arg(long, value_enum)]
@@ -499,6 +586,9 @@ pub fn main() -> ExitCode {
         Command::Gui(args) => crate::gui::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Merge(args) => crate::eval::merge(&args).map(|()| ExitCode::SUCCESS),
         Command::Demos(args) => crate::demos::run(&args),
+        Command::Binding(args) => crate::train_encoder::binding(&args).map(|()| ExitCode::SUCCESS),
+        Command::TrainEncoder(args) => crate::train_encoder::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Frames(args) => crate::frames::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Features(args) => crate::features::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => crate::train::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench {

@@ -28,7 +28,7 @@ pub fn load_calibration(path: &Path) -> Result<ApproxCalibration> {
     toml::from_str(&text).with_context(|| format!("bad calibration file {}", path.display()))
 }
 
-fn load_demos(dir: &Path) -> Result<Vec<(u64, Vec<[f32; 8]>)>> {
+pub fn load_demos(dir: &Path) -> Result<Vec<(u64, Vec<[f32; 8]>)>> {
     python::init()?;
     crate::sim::with_sim(|py| {
         let m = py.import("slotscope_sim.demos").py(py)?;
@@ -51,7 +51,57 @@ fn load_demos(dir: &Path) -> Result<Vec<(u64, Vec<[f32; 8]>)>> {
     })
 }
 
+/// The per-step columns every shard carries besides the visual ones: `proprio [T, 7]`,
+/// `goal_2d_exact [T, 4]`, `goal_2d_approx [T, 4]`, `goal_3d [T, 3]`, `actions [T, 8]`.
+#[derive(Default)]
+pub struct StepColumns {
+    cols: HashMap<&'static str, Vec<Tensor>>,
+}
+
+impl StepColumns {
+    pub const NAMES: [&'static str; 5] = [
+        "proprio",
+        "goal_2d_exact",
+        "goal_2d_approx",
+        "goal_3d",
+        "actions",
+    ];
+
+    /// The observation the action `a` was taken from.
+    pub fn push(
+        &mut self,
+        obs: &slotscope_core::Observation,
+        a: &[f32; 8],
+        calibration: &ApproxCalibration,
+    ) -> Result<()> {
+        let goal = GoalInputs::of(obs, calibration).map_err(anyhow::Error::msg)?;
+        let row = |v: &[f32]| Tensor::from_slice(v, (1, v.len()), &Device::Cpu);
+        for (k, v) in [
+            ("proprio", &obs.qpos[..]),
+            ("goal_2d_exact", &goal.exact_2d[..]),
+            ("goal_2d_approx", &goal.approx_2d[..]),
+            ("goal_3d", &goal.world[..]),
+            ("actions", &a[..]),
+        ] {
+            self.cols.entry(k).or_default().push(row(v)?);
+        }
+        Ok(())
+    }
+
+    pub fn into_tensors(self) -> Result<HashMap<String, Tensor>> {
+        self.cols
+            .into_iter()
+            .map(|(k, v)| Ok((k.to_owned(), Tensor::cat(&v, 0)?)))
+            .collect()
+    }
+}
+
 pub fn run(args: &FeaturesArgs) -> Result<()> {
+    match (&args.demos, &args.frames) {
+        (Some(_), None) => {}
+        (None, Some(frames)) => return run_on_frames(args, frames),
+        _ => bail!("features: give exactly one of --demos (replay and render) or --frames (a `slotscope frames` folder)"),
+    }
     let calibration = load_calibration(
         args.calibration
             .as_deref()
@@ -60,12 +110,13 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &Device::Cpu)?;
-    let demos = load_demos(&args.demos)?;
+    let demos_dir = args.demos.as_deref().expect("checked above");
+    let demos = load_demos(demos_dir)?;
     if demos.is_empty() {
         bail!(
             "no demos in {} (make them with `slotscope demos --out {}`)",
-            args.demos.display(),
-            args.demos.display()
+            demos_dir.display(),
+            demos_dir.display()
         );
     }
     let mut sim = Sim::new(SimConfig {
@@ -90,49 +141,69 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         }
         bar.set_message(format!("seed {seed}"));
         let mut obs = sim.reset(*seed)?;
-        let mut cols: HashMap<&str, Vec<Tensor>> = HashMap::new();
+        let mut cols = StepColumns::default();
+        let mut tokens = Vec::new();
         for a in actions {
-            let tokens = crate::encode::encode_observation(&encoder, &obs)?.tokens; // [V, D]
-            cols.entry("tokens").or_default().push(tokens.unsqueeze(0)?);
-            let goal = GoalInputs::of(&obs, &calibration).map_err(anyhow::Error::msg)?;
-            let row = |v: &[f32]| Tensor::from_slice(v, (1, v.len()), &Device::Cpu);
-            cols.entry("proprio").or_default().push(row(&obs.qpos)?);
-            cols.entry("goal_2d_exact")
-                .or_default()
-                .push(row(&goal.exact_2d)?);
-            cols.entry("goal_2d_approx")
-                .or_default()
-                .push(row(&goal.approx_2d)?);
-            cols.entry("goal_3d").or_default().push(row(&goal.world)?);
-            cols.entry("actions").or_default().push(row(a)?);
+            let t = crate::encode::encode_observation(&encoder, &obs)?.tokens; // [V, D]
+            tokens.push(t.unsqueeze(0)?);
+            cols.push(&obs, a, &calibration)?;
             obs = sim.step(a)?;
             bar.inc(1);
         }
         if !obs.success {
             replay_failures.push(*seed);
         }
-        let tensors: HashMap<String, Tensor> = cols
-            .into_iter()
-            .map(|(k, v)| Ok((k.to_owned(), Tensor::cat(&v, 0)?)))
-            .collect::<Result<_>>()?;
-        // Write to a temporary name first: a shard that exists is complete.
-        let tmp = shard.with_extension("partial");
-        candle_core::safetensors::save(&tensors, &tmp)?;
-        std::fs::rename(&tmp, &shard)?;
+        let mut tensors = cols.into_tensors()?;
+        tensors.insert("tokens".into(), Tensor::cat(&tokens, 0)?);
+        crate::frames::save_atomic(&tensors, &shard)?;
         written += 1;
     }
     bar.finish_and_clear();
+    let seeds: Vec<(u64, usize)> = demos.iter().map(|d| (d.0, d.1.len())).collect();
+    write_manifest(args, &encoder, &seeds, &replay_failures)?;
+    summary(
+        demos.len(),
+        written,
+        skipped,
+        total,
+        replay_failures.len(),
+        start,
+    );
+    println!(
+        "features: {} (one demo_<seed>.safetensors per demo, features.json)",
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn write_manifest(
+    args: &FeaturesArgs,
+    encoder: &slotscope_core::encoders::Encoder,
+    demos: &[(u64, usize)],
+    replay_failures: &[u64],
+) -> Result<()> {
     let manifest = serde_json::json!({
         "env": args.env.as_str(),
         "encoder": encoder.kind().id(),
         "weights": args.weights.display().to_string(),
-        "demos": demos.iter().map(|d| serde_json::json!({"seed": d.0, "frames": d.1.len()})).collect::<Vec<_>>(),
+        "demos": demos.iter().map(|d| serde_json::json!({"seed": d.0, "frames": d.1})).collect::<Vec<_>>(),
         "replay_failures": replay_failures,
     });
     std::fs::write(
         args.out.join("features.json"),
         serde_json::to_string_pretty(&manifest)?,
     )?;
+    Ok(())
+}
+
+fn summary(
+    demos: usize,
+    written: usize,
+    skipped: usize,
+    total: u64,
+    replay_failures: usize,
+    start: Instant,
+) {
     let mut t = Table::new();
     t.load_preset(UTF8_FULL_CONDENSED).set_header([
         "demos",
@@ -143,14 +214,93 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         "wall time",
     ]);
     t.add_row([
-        demos.len().to_string(),
+        demos.to_string(),
         written.to_string(),
         skipped.to_string(),
         total.to_string(),
-        replay_failures.len().to_string(),
+        replay_failures.to_string(),
         format!("{:.1} s", start.elapsed().as_secs_f64()),
     ]);
     println!("{t}");
+}
+
+/// Steps encoded per batch from a frames shard (both cameras of each).
+const FRAME_BATCH: usize = 16;
+
+/// `--frames`: encode the cached renders of a `slotscope frames` folder, no simulator.
+fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
+    let shards = crate::frames::shards(frames)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &Device::Cpu)?;
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(frames.join("frames.json")).with_context(|| {
+            format!(
+                "{}: no frames.json (an unfinished `slotscope frames` run? run it again)",
+                frames.display()
+            )
+        })?,
+    )?;
+    if manifest["env"].as_str() != Some(args.env.as_str()) {
+        bail!(
+            "{} holds {} frames, not {}; pass --env {}",
+            frames.display(),
+            manifest["env"],
+            args.env,
+            manifest["env"].as_str().unwrap_or("?")
+        );
+    }
+    let replay_failures: Vec<u64> = serde_json::from_value(manifest["replay_failures"].clone())?;
+    let bar = ProgressBar::new(shards.len() as u64).with_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} demos  {msg}  (eta {eta})",
+        )
+        .unwrap(),
+    );
+    let start = Instant::now();
+    let (mut written, mut skipped, mut total, mut seeds) = (0usize, 0usize, 0u64, Vec::new());
+    for path in &shards {
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        let seed: u64 = name["demo_".len()..name.len() - ".safetensors".len()].parse()?;
+        let out = args.out.join(&name);
+        let mut tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
+        let rgb = tensors
+            .remove("rgb")
+            .with_context(|| format!("{}: no rgb", path.display()))?;
+        tensors.remove("labels");
+        let (t, v, _, _, _) = rgb.dims5()?;
+        total += t as u64;
+        seeds.push((seed, t));
+        bar.set_message(format!("seed {seed}"));
+        if out.is_file() {
+            skipped += 1;
+            bar.inc(1);
+            continue;
+        }
+        let mut tokens = Vec::new();
+        for s in (0..t).step_by(FRAME_BATCH) {
+            let n = FRAME_BATCH.min(t - s);
+            let chunk = rgb.narrow(0, s, n)?.flatten_to(1)?; // [n·V, 224, 224, 3]
+            let pixels = slotscope_core::encoders::preprocess_u8(&chunk)?;
+            let out = encoder.encode(&pixels)?.tokens; // [n·V, K, D]
+            let (_, k, d) = out.dims3()?;
+            tokens.push(out.reshape((n, v * k, d))?);
+        }
+        tensors.insert("tokens".into(), Tensor::cat(&tokens, 0)?);
+        crate::frames::save_atomic(&tensors, &out)?;
+        written += 1;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    write_manifest(args, &encoder, &seeds, &replay_failures)?;
+    summary(
+        shards.len(),
+        written,
+        skipped,
+        total,
+        replay_failures.len(),
+        start,
+    );
     println!(
         "features: {} (one demo_<seed>.safetensors per demo, features.json)",
         args.out.display()

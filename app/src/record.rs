@@ -10,6 +10,7 @@ use crate::sim::{self, Sim, SimConfig};
 use crate::summary::{episodes_table, EpisodeRow};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use slotscope_core::encoders::EncoderKind;
 use slotscope_core::taxonomy::{classify, EpisodeTrace, Label, Thresholds};
 use slotscope_core::EpisodeInfo;
 use std::io::Write;
@@ -26,7 +27,11 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             .as_deref()
             .unwrap_or(&crate::taxonomy::default_config()),
     )?;
-    let ckpt = match &args.policy {
+    let policy = match &args.policy {
+        Some(p) => p.clone(),
+        None => crate::bundled::default_policy(args.sim.env)?,
+    };
+    let ckpt = match &policy {
         PolicySource::Expert => None,
         PolicySource::Checkpoint(dir) => Some(CheckpointInfo::open(dir)?),
     };
@@ -41,12 +46,16 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             Some(policy_encoder(c, e.map(Into::into), w.as_deref())?)
         }
         (None, Some(kind), Some(w)) => Some((kind.into(), w.clone())),
-        (None, Some(_), None) => bail!("--encoder needs --weights (the encoder's checkpoint)"),
+        (None, Some(kind), None) => match crate::bundled::default_weights(kind.into()) {
+            Some(w) => Some((kind.into(), w)),
+            None => bail!("--encoder needs --weights (the encoder's checkpoint)"),
+        },
         (None, None, Some(_)) if args.compare.is_empty() => {
             bail!("--weights needs --encoder (or --compare)")
         }
         (None, None, Some(_)) => None,
-        (None, None, None) => None,
+        (None, None, None) if args.no_encoder => None,
+        (None, None, None) => Some((EncoderKind::SpotSmall, crate::bundled::encoder_weights())),
     };
     let encoder = match &encoder_choice {
         Some((kind, w)) => Some(crate::encode::load_encoder(
@@ -219,8 +228,7 @@ fn record_episode(
         policy: policy_name.clone(),
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
-        with_slots: encoder
-            .is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
+        with_slots: encoder.is_some_and(|e| e.kind().has_slots()),
         compare: ctx
             .compare
             .iter()

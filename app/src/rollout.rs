@@ -58,8 +58,12 @@ impl CheckpointInfo {
                 .with_context(|| format!("{}: no config.json", dir.display()))?,
         )
         .with_context(|| format!("bad {}", dir.join("config.json").display()))?;
-        let run: RunInfo = serde_json::from_str(&read("run.json")?)
+        let mut run: RunInfo = serde_json::from_str(&read("run.json")?)
             .with_context(|| format!("bad {}", run_dir.join("run.json").display()))?;
+        // A relative path (the bundled model's) is relative to the run folder.
+        if run.encoder_weights.is_relative() {
+            run.encoder_weights = run_dir.join(&run.encoder_weights);
+        }
         let training_seeds: Vec<u64> = serde_json::from_str(&read("seeds.json")?)
             .with_context(|| format!("bad {}", run_dir.join("seeds.json").display()))?;
         Ok(CheckpointInfo {

@@ -122,6 +122,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let (_, v, d) = demos[0].tokens.dims3()?;
     let mut cfg = match args.config {
         PolicyPreset::Paper => PolicyConfig::paper(goal),
+        PolicyPreset::Small => PolicyConfig::small(goal),
         PolicyPreset::Tiny => PolicyConfig::tiny(goal),
     };
     cfg.visual_tokens = v;

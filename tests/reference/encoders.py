@@ -81,13 +81,13 @@ class SlotAttention(nn.Module):
 
 
 class SlotAttentionEncoder(nn.Module):
-    def __init__(self):
+    def __init__(self, d_in=768, d_slot=256, hidden=1024):
         super().__init__()
-        self.layer_norm = nn.LayerNorm(768)
-        self.mlp = nn.Sequential(nn.Linear(768, 768), nn.ReLU(), nn.Linear(768, 768))
-        self.slots_init = nn.Embedding(7, 256)
+        self.layer_norm = nn.LayerNorm(d_in)
+        self.mlp = nn.Sequential(nn.Linear(d_in, d_in), nn.ReLU(), nn.Linear(d_in, d_in))
+        self.slots_init = nn.Embedding(7, d_slot)
         nn.init.normal_(self.slots_init.weight)
-        self.slot_attention = SlotAttention()
+        self.slot_attention = SlotAttention(d_in=d_in, d_slot=d_slot, hidden=hidden)
 
     def forward(self, f):
         f = self.mlp(self.layer_norm(f))

@@ -72,6 +72,14 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     let ckpt_dirs = match (&args.policy, &args.sweep) {
         (Some(p), None) => vec![p.clone()],
         (None, Some(run)) => run_checkpoints(run)?,
+        (None, None) if args.env == crate::sim::EnvId::PickCube => {
+            crate::bundled::verify()?;
+            vec![crate::bundled::policy_checkpoint()]
+        }
+        (None, None) => bail!(
+            "no bundled policy for {}: give --policy CKPT or --sweep RUN",
+            args.env
+        ),
         _ => bail!("give --policy CKPT or --sweep RUN"),
     };
     let ckpts: Vec<CheckpointInfo> = ckpt_dirs

@@ -270,7 +270,7 @@ impl Executor {
             policy: format!("policy {}", agent.name),
             segmentation: sim.segmentation().clone(),
             cameras: sim.camera_names().to_vec(),
-            with_slots: encoder.kind() == EncoderKind::Spot,
+            with_slots: encoder.kind().has_slots(),
             compare: Vec::new(),
         };
         let deferred = Deferred::default();

@@ -95,8 +95,21 @@ pub fn run(args: &GuiArgs) -> Result<()> {
                 .as_ref()
                 .map(|p| p.display().to_string())
                 .unwrap_or_default();
-            if let Some(p) = &args.policy {
-                s.policy = PolicyChoice::Checkpoint(p.display().to_string());
+            // Nothing given: the bundled models (the policy where it was trained).
+            if s.encoder.is_none() && args.weights.is_none() {
+                s.encoder = Some(slotscope_core::encoders::EncoderKind::SpotSmall);
+                s.weights = crate::bundled::encoder_weights().display().to_string();
+            }
+            match &args.policy {
+                Some(p) => s.policy = PolicyChoice::Checkpoint(p.display().to_string()),
+                None if args.env == crate::sim::EnvId::PickCube
+                    && crate::bundled::policy_checkpoint().is_dir() =>
+                {
+                    s.policy = PolicyChoice::Checkpoint(
+                        crate::bundled::policy_checkpoint().display().to_string(),
+                    );
+                }
+                None => {}
             }
             if args.autorun || args.screenshot.is_some() {
                 Ok(Box::new(Scripted {

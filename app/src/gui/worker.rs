@@ -208,8 +208,7 @@ impl State {
                 policy: "gui".into(),
                 segmentation: seg.clone(),
                 cameras: sim.camera_names().to_vec(),
-                with_slots: encoder
-                    .is_some_and(|e| e.kind() == slotscope_core::encoders::EncoderKind::Spot),
+                with_slots: encoder.is_some_and(|e| e.kind().has_slots()),
                 compare: Vec::new(),
             };
             let mut log = EpisodeLog::begin(file.handle(), &info, i as u64, &stamp.to_string())?

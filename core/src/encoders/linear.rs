@@ -1,8 +1,12 @@
-//! The encoders' dense layer: `y = x·Wᵀ + b` with PyTorch's `[out, in]` weights.
+//! The encoders' dense layer (`y = x·Wᵀ + b` with PyTorch's `[out, in]` weights), LayerNorm
+//! and softmax, each with a fast inference path and a differentiable one.
 //!
 //! On the CPU with the `openblas` feature (default) the product runs as one `sgemm` of
 //! the flattened batch through the system OpenBLAS, about twice candle's own CPU GEMM on
 //! the 394×768×3072 products of a two-view ViT step; elsewhere it is candle's matmul.
+//! Operands that carry a gradient graph (`train-encoder`: the weights are `Var`s) take
+//! candle's differentiable ops instead: OpenBLAS and candle 0.11's fused LayerNorm and
+//! softmax pass no gradient.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -60,7 +64,12 @@ fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 #[cfg(feature = "openblas")]
 pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
     use candle_core::{DType, Storage};
-    if !a.device().is_cpu() || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
+    if !a.device().is_cpu()
+        || a.dtype() != DType::F32
+        || b.dtype() != DType::F32
+        || a.track_op()
+        || b.track_op()
+    {
         return fallback(a, b, transpose_b);
     }
     let a = a.contiguous()?;
@@ -119,6 +128,43 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tenso
 #[cfg(not(feature = "openblas"))]
 pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
     fallback(a, b, transpose_b)
+}
+
+/// PyTorch's `nn.LayerNorm` over the last dimension: candle's fused kernel at inference,
+/// composed ops when a gradient is needed.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+/// `nn.LayerNorm(size, eps)`, keys `weight` and `bias`.
+pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
+    Ok(LayerNorm {
+        weight: vb.get_with_hints(size, "weight", candle_nn::Init::Const(1.0))?,
+        bias: vb.get_with_hints(size, "bias", candle_nn::Init::Const(0.0))?,
+        eps,
+    })
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.track_op() || self.weight.track_op() {
+            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
+        } else {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
+        }
+    }
+}
+
+/// Softmax over the last dimension (fused unless a gradient is needed).
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if x.track_op() {
+        candle_nn::ops::softmax(x, candle_core::D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
+    }
 }
 
 fn fallback(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {

@@ -6,12 +6,14 @@
 //! | `dino-cls` | 1 × 768 (final-normed CLS) |
 //! | `dino-4x4` | 16 × 768 (final-normed 14×14 patches, adaptive average pool to 4×4) |
 //! | `dino-dense` | 196 × 768 (all final-normed patches) |
+//! | `spot-small` | 7 slots × 64 (the bundled small model: SPOT's structure on a 3-block, 96-wide ViT) |
 //!
 //! The policy and the debugger only see [`EncoderOutput`], never the kind.
 
 pub mod checkpoint;
 pub mod linear;
 pub mod slot_attention;
+pub mod supervision;
 pub mod vit;
 
 use candle_core::{bail, DType, Device, Result, Tensor};
@@ -35,14 +37,17 @@ pub enum EncoderKind {
     Dino4x4,
     #[serde(rename = "dino-dense")]
     DinoDense,
+    #[serde(rename = "spot-small")]
+    SpotSmall,
 }
 
 impl EncoderKind {
-    pub const ALL: [EncoderKind; 4] = [
+    pub const ALL: [EncoderKind; 5] = [
         EncoderKind::Spot,
         EncoderKind::DinoCls,
         EncoderKind::Dino4x4,
         EncoderKind::DinoDense,
+        EncoderKind::SpotSmall,
     ];
 
     pub fn id(self) -> &'static str {
@@ -51,6 +56,28 @@ impl EncoderKind {
             EncoderKind::DinoCls => "dino-cls",
             EncoderKind::Dino4x4 => "dino-4x4",
             EncoderKind::DinoDense => "dino-dense",
+            EncoderKind::SpotSmall => "spot-small",
+        }
+    }
+
+    /// Slot attention on top of the ViT (SPOT and the small model).
+    pub fn has_slots(self) -> bool {
+        matches!(self, EncoderKind::Spot | EncoderKind::SpotSmall)
+    }
+
+    pub fn vit_config(self) -> vit::Config {
+        match self {
+            EncoderKind::SpotSmall => vit::Config::small(),
+            _ => vit::Config::vit_base_16(),
+        }
+    }
+
+    /// `None` for the DINO baselines.
+    pub fn slot_config(self) -> Option<slot_attention::Config> {
+        match self {
+            EncoderKind::Spot => Some(slot_attention::Config::spot_coco()),
+            EncoderKind::SpotSmall => Some(slot_attention::Config::small()),
+            _ => None,
         }
     }
 
@@ -60,18 +87,18 @@ impl EncoderKind {
 
     /// Tokens per camera image.
     pub fn tokens_per_image(self) -> usize {
-        match self {
-            EncoderKind::Spot => slot_attention::Config::spot_coco().num_slots,
-            EncoderKind::DinoCls => 1,
-            EncoderKind::Dino4x4 => 16,
-            EncoderKind::DinoDense => vit::Config::vit_base_16().num_patches(),
+        match (self, self.slot_config()) {
+            (_, Some(sa)) => sa.num_slots,
+            (EncoderKind::DinoCls, _) => 1,
+            (EncoderKind::Dino4x4, _) => 16,
+            _ => self.vit_config().num_patches(),
         }
     }
 
     pub fn token_dim(self) -> usize {
-        match self {
-            EncoderKind::Spot => slot_attention::Config::spot_coco().slot_size,
-            _ => vit::Config::vit_base_16().hidden_size,
+        match self.slot_config() {
+            Some(sa) => sa.slot_size,
+            None => self.vit_config().hidden_size,
         }
     }
 }
@@ -109,10 +136,10 @@ impl Encoder {
     /// checkpoint also serves the DINO baselines through its `second_encoder.*` (stock DINO).
     pub fn load(kind: EncoderKind, path: &Path, device: &Device) -> Result<Encoder> {
         let raw = checkpoint::read(path)?;
-        if kind == EncoderKind::Spot && raw.naming() != Some(checkpoint::Naming::Spot) {
+        if kind.has_slots() && raw.naming() != Some(checkpoint::Naming::Spot) {
             bail!(
-                "{}: the spot encoder needs a SPOT checkpoint (keys encoder.* and slot_attn.*); stock DINO weights \
-                 lack the fine-tuned blocks 8–11 and the slot attention",
+                "{}: the {kind} encoder needs a SPOT checkpoint (SPOT-format keys encoder.* and slot_attn.*); stock DINO \
+                 weights lack the fine-tuned blocks 8–11 and the slot attention",
                 path.display()
             );
         }
@@ -123,28 +150,40 @@ impl Encoder {
                 path.display()
             );
         }
-        let spot_vit = if kind == EncoderKind::Spot {
+        let spot_vit = if kind.has_slots() {
             SpotVit::FineTuned
         } else {
             SpotVit::Original
         };
         let checked = Checked::new(checkpoint::Source::new(raw, path, spot_vit)?);
-        let vb = checked.var_builder(device);
-        let vit = vit::Vit::new(&vit::Config::vit_base_16(), vb.pp("vit"))?;
-        let slots = match kind {
-            EncoderKind::Spot => Some(slot_attention::SlotAttentionEncoder::new(
-                &slot_attention::Config::spot_coco(),
-                vb.pp("slot_attn"),
-            )?),
-            _ => None,
-        };
+        let encoder = Encoder::new(
+            kind,
+            checked.var_builder(device),
+            checked.description().to_owned(),
+        )?;
         checked.finish()?;
+        Ok(encoder)
+    }
+
+    /// Builds `kind` from canonical names (`vit.*`, `slot_attn.*`): a checkpoint's, or the
+    /// `Var`s `train-encoder` optimises.
+    pub fn new(
+        kind: EncoderKind,
+        vb: candle_nn::VarBuilder,
+        description: String,
+    ) -> Result<Encoder> {
+        let device = vb.device().clone();
+        let vit = vit::Vit::new(&kind.vit_config(), vb.pp("vit"))?;
+        let slots = kind
+            .slot_config()
+            .map(|cfg| slot_attention::SlotAttentionEncoder::new(&cfg, vb.pp("slot_attn")))
+            .transpose()?;
         Ok(Encoder {
             kind,
             vit,
             slots,
-            device: device.clone(),
-            description: checked.description().to_owned(),
+            device,
+            description,
         })
     }
 
@@ -186,7 +225,7 @@ impl Encoder {
                         self.vit.config().grid(),
                         4,
                     )?,
-                    EncoderKind::Spot => unreachable!(),
+                    EncoderKind::Spot | EncoderKind::SpotSmall => unreachable!(),
                 };
                 Ok(EncoderOutput {
                     tokens: tokens.contiguous()?,
@@ -231,4 +270,20 @@ pub fn preprocess(images: &[&[u8]], device: &Device) -> Result<Tensor> {
         }
     }
     Tensor::from_vec(data, (images.len(), 3, IMAGE_SIZE, IMAGE_SIZE), device)?.to_dtype(DType::F32)
+}
+
+/// A u8 batch `[B, 224, 224, 3]` (HWC, as rendered) → the normalised `[B, 3, 224, 224]`
+/// batch, through [`preprocess`] (the same numbers as for live frames).
+pub fn preprocess_u8(images: &Tensor) -> Result<Tensor> {
+    let (b, h, w, c) = images.dims4()?;
+    if (h, w, c) != (IMAGE_SIZE, IMAGE_SIZE, 3) {
+        bail!(
+            "expected [B, {IMAGE_SIZE}, {IMAGE_SIZE}, 3] images, got {:?}",
+            images.dims()
+        );
+    }
+    let bytes = images.flatten_all()?.to_vec1::<u8>()?;
+    let refs: Vec<&[u8]> = bytes.chunks_exact(h * w * c).collect();
+    debug_assert_eq!(refs.len(), b);
+    preprocess(&refs, images.device())
 }

@@ -5,9 +5,9 @@
 //! masks taken before the `+eps` renormalisation over the patches, GRU update and a
 //! residual MLP. `../shared/docs/spot.md` §5 is the specification followed line by line.
 
-use super::linear::{linear, linear_no_bias, Linear};
+use super::linear::{layer_norm, linear, linear_no_bias, softmax_last_dim, LayerNorm, Linear};
 use candle_core::{bail, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, LayerNorm, LayerNormConfig, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -24,6 +24,19 @@ pub struct Config {
 }
 
 impl Config {
+    /// The bundled small encoder (`spot-small`): 7 slots of 64 on the small ViT's 96-dim features.
+    pub fn small() -> Config {
+        Config {
+            num_slots: 7,
+            slot_size: 64,
+            input_size: 96,
+            num_iterations: 3,
+            mlp_hidden_size: 128,
+            epsilon: 1e-8,
+            layer_norm_eps: 1e-5,
+        }
+    }
+
     /// The released COCO model.
     pub fn spot_coco() -> Config {
         Config {
@@ -112,10 +125,7 @@ struct SlotAttention {
 
 impl SlotAttention {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let ln = LayerNormConfig {
-            eps: cfg.layer_norm_eps,
-            ..Default::default()
-        };
+        let ln = cfg.layer_norm_eps;
         let (d, s) = (cfg.input_size, cfg.slot_size);
         Ok(Self {
             norm_inputs: layer_norm(d, ln, vb.pp("norm_inputs"))?,
@@ -147,7 +157,7 @@ impl SlotAttention {
             let prev = slots.clone();
             let q = self.project_q.forward(&self.norm_slots.forward(&slots)?)?;
             let logits = k.matmul(&q.t()?)?; // [B, N, K]
-            let attn = candle_nn::ops::softmax_last_dim(&logits)?; // over the slots
+            let attn = softmax_last_dim(&logits)?; // over the slots
             let w = (&attn + self.cfg.epsilon)?;
             let w = w.broadcast_div(&w.sum_keepdim(1)?)?; // over the patches
             let updates = w.t()?.matmul(&v)?; // [B, K, S]
@@ -184,10 +194,7 @@ pub struct Slots {
 
 impl SlotAttentionEncoder {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let ln = LayerNormConfig {
-            eps: cfg.layer_norm_eps,
-            ..Default::default()
-        };
+        let ln = cfg.layer_norm_eps;
         let d = cfg.input_size;
         Ok(Self {
             layer_norm: layer_norm(d, ln, vb.pp("layer_norm"))?,

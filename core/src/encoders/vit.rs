@@ -4,9 +4,9 @@
 //! Exact-erf GELU and LayerNorm eps 1e-6, as in the original; candle's `gelu()` is the tanh
 //! approximation and would break parity.
 
-use super::linear::{batched_matmul, linear, Linear};
+use super::linear::{batched_matmul, layer_norm, linear, softmax_last_dim, LayerNorm, Linear};
 use candle_core::{bail, IndexOp, Module, Result, Tensor};
-use candle_nn::{layer_norm, Conv2d, Conv2dConfig, LayerNorm, LayerNormConfig, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -34,6 +34,20 @@ impl Config {
         }
     }
 
+    /// The bundled small encoder's ViT (`spot-small`): 96 wide, 3 blocks, on the same
+    /// 224² / 16-px grid, so its masks, patch counts and binding match SPOT's 14×14 layout.
+    pub fn small() -> Config {
+        Config {
+            image_size: 224,
+            patch_size: 16,
+            hidden_size: 96,
+            depth: 3,
+            num_heads: 4,
+            mlp_size: 192,
+            layer_norm_eps: 1e-6,
+        }
+    }
+
     pub fn grid(&self) -> usize {
         self.image_size / self.patch_size
     }
@@ -43,25 +57,39 @@ impl Config {
     }
 }
 
+/// The 16×16 stride-16 convolution as one product over unfolded patches: the same
+/// function as PyTorch's `Conv2d` (weight `[C, 3, 16, 16]` read as `[C, 768]`), with a
+/// cheap backward (candle's CPU conv2d backward is slow) and the OpenBLAS path at inference.
 struct PatchEmbed {
-    proj: Conv2d,
+    proj: Linear,
+    patch: usize,
 }
 
 impl PatchEmbed {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let conv = Conv2dConfig {
-            stride: cfg.patch_size,
-            ..Default::default()
-        };
-        let proj = candle_nn::conv2d(3, cfg.hidden_size, cfg.patch_size, conv, vb.pp("proj"))?;
-        Ok(Self { proj })
+        let (c, p) = (cfg.hidden_size, cfg.patch_size);
+        let vb = vb.pp("proj");
+        let w = vb.get((c, 3, p, p), "weight")?.reshape((c, 3 * p * p))?;
+        Ok(Self {
+            proj: Linear::new(w, Some(vb.get(c, "bias")?)),
+            patch: p,
+        })
     }
 }
 
 impl Module for PatchEmbed {
     /// `[B, 3, H, W]` → `[B, patches, hidden]` in raster order (`row * grid + col`).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.proj.forward(x)?.flatten_from(2)?.transpose(1, 2)
+        let (b, c, h, w) = x.dims4()?;
+        let p = self.patch;
+        let (gh, gw) = (h / p, w / p);
+        // [B, C, gh, p, gw, p] → [B, gh, gw, C, p, p]: each row one patch in the weight's order.
+        let patches = x
+            .reshape((b, c, gh, p, gw, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b, gh * gw, c * p * p))?;
+        self.proj.forward(&patches)
     }
 }
 
@@ -97,7 +125,7 @@ impl Attention {
         let q = (qkv.i(0)?.reshape((bh, n, hd))? * self.scale)?;
         let k = qkv.i(1)?.reshape((bh, n, hd))?;
         let v = qkv.i(2)?.reshape((bh, n, hd))?;
-        let attn = candle_nn::ops::softmax_last_dim(&batched_matmul(&q, &k, true)?)?;
+        let attn = softmax_last_dim(&batched_matmul(&q, &k, true)?)?;
         let out = batched_matmul(&attn, &v, false)?.reshape((b, self.num_heads, n, hd))?;
         let out = out.transpose(1, 2)?.reshape((b, n, c))?;
         let attn = attn.reshape((b, self.num_heads, n, n))?;
@@ -134,10 +162,7 @@ struct Block {
 
 impl Block {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let ln = LayerNormConfig {
-            eps: cfg.layer_norm_eps,
-            ..Default::default()
-        };
+        let ln = cfg.layer_norm_eps;
         Ok(Self {
             norm1: layer_norm(cfg.hidden_size, ln, vb.pp("norm1"))?,
             attn: Attention::new(cfg, vb.pp("attn"))?,
@@ -178,10 +203,7 @@ impl Vit {
         let blocks = (0..cfg.depth)
             .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
             .collect::<Result<_>>()?;
-        let ln = LayerNormConfig {
-            eps: cfg.layer_norm_eps,
-            ..Default::default()
-        };
+        let ln = cfg.layer_norm_eps;
         Ok(Self {
             patch_embed: PatchEmbed::new(cfg, vb.pp("patch_embed"))?,
             cls_token: vb.get((1, 1, cfg.hidden_size), "cls_token")?,

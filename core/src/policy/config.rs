@@ -97,6 +97,20 @@ impl PolicyConfig {
         }
     }
 
+    /// The bundled CPU policy: 3 layers, 4 heads, 64 wide (a training epoch over 500 demos
+    /// takes minutes on two cores, the paper's ~1.5 h); the paper's window and chunk.
+    pub fn small(goal: GoalMode) -> PolicyConfig {
+        PolicyConfig {
+            token_dim: 64,
+            n_layer: 3,
+            n_head: 4,
+            hidden: 64,
+            gpt_output_dim: 64,
+            mlp_hidden: 128,
+            ..PolicyConfig::paper(goal)
+        }
+    }
+
     /// Small enough to train on two cores.
     pub fn tiny(goal: GoalMode) -> PolicyConfig {
         PolicyConfig {

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# Rebuilds assets/models/ from nothing: demos → frames → train-encoder → features → train →
+# eval, then copies the results in and writes SHA256SUMS. Every stage keeps what it already
+# wrote, so an interrupted run continues. On the 2-core reference VM the renders dominate
+# (~110 ms per step for two cameras on lavapipe, ~39k steps for 500 PickCube demos).
+# DATA (default data/bundled) holds the intermediate files, ~12 GB of renders.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+S="bash scripts/slotscope"
+DATA="${DATA:-data/bundled}"
+PICK_DEMOS="${PICK_DEMOS:-500}"
+ENC_DEMOS="${ENC_DEMOS:-40}"
+ENC_EPOCHS="${ENC_EPOCHS:-5}"
+POLICY_EPOCHS="${POLICY_EPOCHS:-8}"
+EVAL_EPISODES="${EVAL_EPISODES:-100}"
+OUT=assets/models
+
+# 1. Motion-planner demos (training seeds) and a few held-out ones for the binding report.
+$S demos --env PickCube-v1 --count "$PICK_DEMOS" --seeds 0..9999 --out "$DATA/demos/PickCube-v1"
+$S demos --env StackCube-v1 --count 16 --seeds 0..9999 --out "$DATA/demos/StackCube-v1"
+$S demos --env PickCube-v1 --count 8 --seeds 10000..10100 --allow-eval-seeds --out "$DATA/demos/heldout-PickCube-v1"
+$S demos --env StackCube-v1 --count 6 --seeds 10000..10100 --allow-eval-seeds --out "$DATA/demos/heldout-StackCube-v1"
+
+# 2. Render every demo step once (two processes: lavapipe renders on one thread each).
+$S frames --env StackCube-v1 --demos "$DATA/demos/StackCube-v1" --out "$DATA/frames/StackCube-v1"
+$S frames --demos "$DATA/demos/PickCube-v1" --limit "$PICK_DEMOS" --shard 0/2 --out "$DATA/frames/PickCube-v1" &
+$S frames --demos "$DATA/demos/PickCube-v1" --limit "$PICK_DEMOS" --shard 1/2 --out "$DATA/frames/PickCube-v1"
+wait
+$S frames --demos "$DATA/demos/heldout-PickCube-v1" --out "$DATA/frames/heldout-PickCube-v1"
+$S frames --env StackCube-v1 --demos "$DATA/demos/heldout-StackCube-v1" --out "$DATA/frames/heldout-StackCube-v1"
+
+# 3. The encoder (privileged mask supervision; see assets/models/README.md).
+RAYON_NUM_THREADS=1 $S train-encoder \
+  --frames "$DATA/frames/PickCube-v1" --frames "$DATA/frames/StackCube-v1" --max-demos "$ENC_DEMOS" --stride 2 \
+  --epochs "$ENC_EPOCHS" --heldout "$DATA/frames/heldout-PickCube-v1" --heldout "$DATA/frames/heldout-StackCube-v1" \
+  --heldout-stride 2 --out "$OUT/spot-small"
+
+# 4. Features from the cached renders, then behaviour cloning with the 2d-exact goal.
+$S features --frames "$DATA/frames/PickCube-v1" --encoder spot-small --weights "$OUT/spot-small/encoder.safetensors" \
+  --out "$DATA/features/spot-small"
+$S train --features "$DATA/features/spot-small" --goal 2d-exact --config small --epochs "$POLICY_EPOCHS" \
+  --save-every 1 --batch-size 64 --lr 5e-4 --dropout 0 --out "$DATA/runs/pickcube-small"
+
+# 5. Held-out evaluation of the last checkpoint, then the copy into assets/models.
+CKPT="$(ls -d "$DATA/runs/pickcube-small"/ckpt_* | sort | tail -1)"
+$S eval --policy "$CKPT" --episodes "$EVAL_EPISODES" --workers 2 --out "$DATA/eval/pickcube-small"
+P="$OUT/pickcube-policy"
+rm -rf "$P" && mkdir -p "$P/ckpt" "$P/eval"
+cp "$CKPT"/{model.safetensors,config.json,normalization.json} "$P/ckpt/"
+cp "$DATA/runs/pickcube-small"/{seeds.json,loss.csv} "$P/"
+cp "$DATA/eval/pickcube-small"/{report.md,report.json} "$P/eval/"
+python3 - "$DATA/runs/pickcube-small/run.json" "$P/run.json" <<'PY'
+import json, sys
+run = json.load(open(sys.argv[1]))
+run["encoder_weights"] = "../spot-small/encoder.safetensors"   # relative to this folder
+run["features"] = "data/bundled/features/spot-small (scripts/train_bundled.sh)"
+json.dump(run, open(sys.argv[2], "w"), indent=2)
+PY
+(cd "$OUT" && sha256sum spot-small/encoder.safetensors spot-small/train.json pickcube-policy/run.json \
+  pickcube-policy/seeds.json pickcube-policy/ckpt/model.safetensors pickcube-policy/ckpt/config.json \
+  pickcube-policy/ckpt/normalization.json > SHA256SUMS)
+du -sh "$OUT"
