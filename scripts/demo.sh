@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The main job: set up, then record 3 expert PickCube-v1 episodes to recordings/demo.rrd.
+# The main job: set up, then run the bundled PickCube-v1 policy (assets/models) with the bundled
+# spot-small encoder on 3 held-out seeds → recordings/demo.rrd (slot masks, binding, goal, labels).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/setup.sh"
 cd "$ROOT"
-exec bash scripts/slotscope record --env PickCube-v1 --policy expert --episodes 3 --seed 10000 --out recordings/demo.rrd "$@"
+exec bash scripts/slotscope record --env PickCube-v1 --episodes 3 --seed 10000 --out recordings/demo.rrd "$@"

@@ -1243,10 +1243,10 @@ fn frames_feed_train_encoder_and_features() {
     let t = shard["actions"].dim(0).unwrap();
     assert_eq!(rgb.dims(), &[t, 2, 224, 224, 3]);
     assert_eq!(labels.dims(), &[t, 2, 196]);
-    // The base camera sees the robot, the table and the cube (class indices of ObjectClass::ALL).
-    let l0: Vec<u8> = labels.get(0).unwrap().get(0).unwrap().to_vec1().unwrap();
-    for class in [1u8, 4, 5] {
-        assert!(l0.contains(&class), "class {class} missing from {l0:?}");
+    // The episode shows the cube, the goal, the robot and the table (ObjectClass::ALL indices).
+    let all: Vec<u8> = labels.flatten_all().unwrap().to_vec1().unwrap();
+    for class in [1u8, 3, 4, 5] {
+        assert!(all.contains(&class), "class {class} never labelled");
     }
     let train = |name: &str| {
         let out = dir.join(name);
@@ -1322,19 +1322,6 @@ fn frames_feed_train_encoder_and_features() {
         assert!(d <= 1e-5, "{k}: max |Δ| = {d}");
     }
     assert_eq!(live["tokens"].dims(), &[t, 14, 64]);
-}
-
-fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 /// The main job's default: no model flags → the bundled policy drives with the bundled

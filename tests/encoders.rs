@@ -67,22 +67,6 @@ fn encode_one(encoder: &str, weights: &str) -> std::process::Output {
     ])
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    let a = a.to_dtype(DType::F32).unwrap();
-    let b = b.to_dtype(DType::F32).unwrap();
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 fn reference() -> HashMap<String, Tensor> {
     load(&fixtures().join("reference.safetensors"))
 }

@@ -46,6 +46,22 @@ pub fn fixtures(weights: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
     Ok((dir.clone(), weights.map(Path::to_path_buf).unwrap_or(ckpt)))
 }
 
+/// Runs a `tests/reference` timing script; its stdout is one JSON object.
+fn reference_timings(script: &str, args: &[String]) -> Result<serde_json::Value> {
+    let o = Command::new(python())
+        .arg(reference_dir().join(script))
+        .args(args)
+        .output()
+        .with_context(|| format!("running tests/reference/{script}"))?;
+    if !o.status.success() {
+        bail!(
+            "tests/reference/{script} failed:\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    serde_json::from_slice(o.stdout.trim_ascii()).with_context(|| format!("{script} output"))
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
@@ -59,10 +75,16 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     ];
     let device = Device::Cpu;
     let x = preprocess(&[&images[0], &images[1]], &device)?;
-    let bar = ProgressBar::new(EncoderKind::ALL.len() as u64 + 1)
+    let kinds: Vec<EncoderKind> = if args.encoders.is_empty() {
+        EncoderKind::ALL.to_vec()
+    } else {
+        args.encoders.iter().map(|&e| e.into()).collect()
+    };
+    let big = kinds.iter().any(|k| *k != EncoderKind::SpotSmall);
+    let bar = ProgressBar::new(kinds.len() as u64 + 1)
         .with_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap());
     let mut rust = HashMap::new();
-    for kind in EncoderKind::ALL {
+    for &kind in &kinds {
         bar.set_message(format!("candle {kind}"));
         // spot-small has its own (bundled) weights; the others share the SPOT checkpoint.
         let w = crate::bundled::default_weights(kind).unwrap_or(weights.clone());
@@ -80,59 +102,36 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.set_message("PyTorch");
-    let mut cmd = Command::new(python());
-    cmd.arg(reference_dir().join("bench.py"))
-        .arg("--weights")
-        .arg(&weights)
-        .args([
-            "--iters",
-            &args.iters.to_string(),
-            "--warmup",
-            &args.warmup.to_string(),
-        ])
-        .args([
-            "--threads",
-            &candle_core::utils::get_num_threads().to_string(),
-        ]);
-    if args.bf16 {
-        cmd.arg("--bf16");
+    let timing = [
+        "--iters".to_owned(),
+        args.iters.to_string(),
+        "--warmup".into(),
+        args.warmup.to_string(),
+    ];
+    let threads = [
+        "--threads".to_owned(),
+        candle_core::utils::get_num_threads().to_string(),
+    ];
+    let mut torch = serde_json::json!({});
+    if big {
+        let mut extra = vec!["--weights".to_owned(), weights.display().to_string()];
+        if args.bf16 {
+            extra.push("--bf16".into());
+        }
+        torch = reference_timings("bench.py", &[&extra[..], &timing, &threads].concat())?;
     }
-    let o = cmd.output().context("running tests/reference/bench.py")?;
-    if !o.status.success() {
-        bail!(
-            "tests/reference/bench.py failed:\n{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+    if kinds.contains(&EncoderKind::SpotSmall) {
+        let extra = [
+            "--bench".to_owned(),
+            "--out".into(),
+            dir.join("small").display().to_string(),
+            "--weights".into(),
+            crate::bundled::encoder_weights().display().to_string(),
+        ];
+        let small = reference_timings("small.py", &[&extra[..], &timing, &threads].concat())?;
+        torch["spot-small"] = small["spot-small"].clone();
+        torch["_torch"] = small["_torch"].clone();
     }
-    let mut torch: serde_json::Value =
-        serde_json::from_slice(o.stdout.trim_ascii()).context("bench.py output")?;
-    let o = Command::new(python())
-        .arg(reference_dir().join("small.py"))
-        .args(["--bench", "--out"])
-        .arg(dir.join("small"))
-        .arg("--weights")
-        .arg(crate::bundled::encoder_weights())
-        .args([
-            "--iters",
-            &args.iters.to_string(),
-            "--warmup",
-            &args.warmup.to_string(),
-        ])
-        .args([
-            "--threads",
-            &candle_core::utils::get_num_threads().to_string(),
-        ])
-        .output()
-        .context("running tests/reference/small.py")?;
-    if !o.status.success() {
-        bail!(
-            "tests/reference/small.py failed:\n{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-    }
-    let small: serde_json::Value =
-        serde_json::from_slice(o.stdout.trim_ascii()).context("small.py output")?;
-    torch["spot-small"] = small["spot-small"].clone();
     bar.finish_and_clear();
 
     let mut table = Table::new();
@@ -143,7 +142,7 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
         "candle / PyTorch",
         "PyTorch bf16 autocast (ms/step)",
     ]);
-    for kind in EncoderKind::ALL {
+    for &kind in &kinds {
         let ours = rust[&kind];
         let theirs = torch[kind.id()].as_f64().unwrap_or(f64::NAN);
         let bf16 = torch

@@ -245,6 +245,10 @@ pub struct FeaturesArgs {
     /// A `slotscope frames --out` folder: encode its cached renders (no simulator).
     #[arg(long)]
     pub frames: Option<PathBuf>,
+    /// With --frames: encode only part I of N (`I/N`) of the shards, one process per core;
+    /// a last run without it writes the manifest over all of them (encoding nothing again).
+    #[arg(long, requires = "frames")]
+    pub shard: Option<String>,
     #[arg(long, value_enum, default_value = "PickCube-v1")]
     pub env: EnvId,
     #[arg(long, value_enum)]
@@ -365,6 +369,9 @@ pub struct BindingArgs {
     /// Every N-th step of each demo.
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
+    /// Also write the table as markdown to this file.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -570,6 +577,9 @@ pub struct BenchEncoderArgs {
     /// Also time PyTorch with bf16 autocast.
     #[arg(long)]
     pub bf16: bool,
+    /// Only these encoders (default: all; e.g. `--encoders spot-small`).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub encoders: Vec<EncoderArg>,
 }
 
 /// Exit code for an interrupted run (128 + SIGINT), as shells expect.

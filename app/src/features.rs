@@ -229,7 +229,11 @@ const FRAME_BATCH: usize = 16;
 
 /// `--frames`: encode the cached renders of a `slotscope frames` folder, no simulator.
 fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
-    let shards = crate::frames::shards(frames)?;
+    let mut shards = crate::frames::shards(frames)?;
+    if let Some(s) = &args.shard {
+        let (i, n) = crate::eval::parse_shard(s)?;
+        shards = slotscope_core::evaluation::shard(&shards, i, n);
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &Device::Cpu)?;
@@ -263,6 +267,16 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
         let name = path.file_name().unwrap().to_string_lossy().into_owned();
         let seed: u64 = name["demo_".len()..name.len() - ".safetensors".len()].parse()?;
         let out = args.out.join(&name);
+        bar.set_message(format!("seed {seed}"));
+        if out.is_file() {
+            // Encoded earlier: only its length is needed (the shard is small).
+            let t = candle_core::safetensors::load(&out, &Device::Cpu)?["actions"].dim(0)?;
+            total += t as u64;
+            seeds.push((seed, t));
+            skipped += 1;
+            bar.inc(1);
+            continue;
+        }
         let mut tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
         let rgb = tensors
             .remove("rgb")
@@ -271,12 +285,6 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
         let (t, v, _, _, _) = rgb.dims5()?;
         total += t as u64;
         seeds.push((seed, t));
-        bar.set_message(format!("seed {seed}"));
-        if out.is_file() {
-            skipped += 1;
-            bar.inc(1);
-            continue;
-        }
         let mut tokens = Vec::new();
         for s in (0..t).step_by(FRAME_BATCH) {
             let n = FRAME_BATCH.min(t - s);

@@ -183,9 +183,14 @@ pub fn binding_report(
     Ok(rows)
 }
 
-pub fn binding_table(rows: &[BindingRow]) -> Table {
+/// The binding rows as a table: `markdown` for files, box drawing for the terminal.
+pub fn binding_table(rows: &[BindingRow], markdown: bool) -> Table {
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED);
+    t.load_preset(if markdown {
+        comfy_table::presets::ASCII_MARKDOWN
+    } else {
+        UTF8_FULL_CONDENSED
+    });
     let mut header = vec!["env".to_owned(), "camera".into(), "images".into()];
     header.extend(OBJECTS.iter().map(|o| o.name().to_owned()));
     t.set_header(header);
@@ -266,7 +271,11 @@ pub fn binding(args: &BindingArgs) -> Result<()> {
     let encoder = crate::encode::load_encoder(kind, &weights, &Device::Cpu)?;
     let set = ImageSet::load(&args.frames, args.stride, None)?;
     let rows = binding_report(&encoder, &set, &CAMERAS.map(String::from))?;
-    println!("{}", binding_table(&rows));
+    println!("{}", binding_table(&rows, false));
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{}\n", binding_table(&rows, true)))
+            .with_context(|| format!("cannot write --out {}", out.display()))?;
+    }
     println!("{} images; weights {}", set.len(), weights.display());
     Ok(())
 }
@@ -386,12 +395,15 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
         losses.add_row([e.to_string(), format!("{l:.4}")]);
     }
     println!("{losses}");
-    let table = binding_table(&rows);
     if !rows.is_empty() {
         println!(
-            "held-out binding (mean best-slot IoU per object, images with it in view):\n{table}"
+            "held-out binding (mean best-slot IoU per object, images with it in view):\n{}",
+            binding_table(&rows, false)
         );
-        std::fs::write(args.out.join("binding.md"), format!("{table}\n"))?;
+        std::fs::write(
+            args.out.join("binding.md"),
+            format!("{}\n", binding_table(&rows, true)),
+        )?;
     }
     let info = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
