@@ -162,16 +162,13 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     let seeds: Vec<(u64, usize)> = demos.iter().map(|d| (d.0, d.1.len())).collect();
     write_manifest(args, &encoder, &seeds, &replay_failures)?;
     summary(
+        args,
         demos.len(),
         written,
         skipped,
         total,
         replay_failures.len(),
         start,
-    );
-    println!(
-        "features: {} (one demo_<seed>.safetensors per demo, features.json)",
-        args.out.display()
     );
     Ok(())
 }
@@ -197,6 +194,7 @@ fn write_manifest(
 }
 
 fn summary(
+    args: &FeaturesArgs,
     demos: usize,
     written: usize,
     skipped: usize,
@@ -222,6 +220,10 @@ fn summary(
         format!("{:.1} s", start.elapsed().as_secs_f64()),
     ]);
     println!("{t}");
+    println!(
+        "features: {} (one demo_<seed>.safetensors per demo, features.json)",
+        args.out.display()
+    );
 }
 
 /// Steps encoded per batch from a frames shard (both cameras of each).
@@ -300,18 +302,18 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    write_manifest(args, &encoder, &seeds, &replay_failures)?;
+    // A shard's run leaves the manifest (all demos) to the final unsharded one.
+    if args.shard.is_none() {
+        write_manifest(args, &encoder, &seeds, &replay_failures)?;
+    }
     summary(
+        args,
         shards.len(),
         written,
         skipped,
         total,
         replay_failures.len(),
         start,
-    );
-    println!(
-        "features: {} (one demo_<seed>.safetensors per demo, features.json)",
-        args.out.display()
     );
     Ok(())
 }
