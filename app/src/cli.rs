@@ -108,7 +108,8 @@ pub struct RecordArgs {
     pub sim: SimArgs,
     /// `expert`, or a checkpoint folder of `slotscope train` (its encoder and goal mode come
     /// from the run folder's run.json). Default: the bundled PickCube-v1 policy
-    /// (assets/models/pickcube-policy) on PickCube-v1, the expert on StackCube-v1.
+    /// (assets/models/pickcube-policy) on PickCube-v1, the expert on StackCube-v1 or when
+    /// another encoder (`--encoder`, `--weights`) or `--no-encoder` is asked for.
     #[arg(long, value_parser = parse_policy)]
     pub policy: Option<PolicySource>,
     /// With --policy CKPT: the goal mode it must have been trained with (checked).

@@ -27,8 +27,16 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             .as_deref()
             .unwrap_or(&crate::taxonomy::default_config()),
     )?;
+    // No policy given: the bundled one, unless other encoder weights were asked for (its
+    // tokens are spot-small's); then the motion planner.
+    let other_encoder = args.weights.is_some()
+        || args.no_encoder
+        || args
+            .encoder
+            .is_some_and(|e| EncoderKind::from(e) != EncoderKind::SpotSmall);
     let policy = match &args.policy {
         Some(p) => p.clone(),
+        None if other_encoder => PolicySource::Expert,
         None => crate::bundled::default_policy(args.sim.env)?,
     };
     let ckpt = match &policy {
@@ -57,6 +65,23 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         (None, None, None) if args.no_encoder => None,
         (None, None, None) => Some((EncoderKind::SpotSmall, crate::bundled::encoder_weights())),
     };
+    // Say what runs: the defaults pick models the user did not name.
+    eprintln!(
+        "policy: {}{} · encoder: {}",
+        match &policy {
+            PolicySource::Expert => "expert (motion planner)".to_owned(),
+            PolicySource::Checkpoint(d) => d.display().to_string(),
+        },
+        if args.policy.is_none() {
+            " (default)"
+        } else {
+            ""
+        },
+        match &encoder_choice {
+            Some((kind, w)) => format!("{kind} ({})", w.display()),
+            None => "none".into(),
+        }
+    );
     let encoder = match &encoder_choice {
         Some((kind, w)) => Some(crate::encode::load_encoder(
             *kind,
