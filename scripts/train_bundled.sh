@@ -11,9 +11,9 @@ S="bash scripts/slotscope"
 DATA="${DATA:-data/bundled}"
 PICK_DEMOS="${PICK_DEMOS:-500}"
 ENC_DEMOS="${ENC_DEMOS:-40}"
-ENC_EPOCHS="${ENC_EPOCHS:-5}"
-POLICY_EPOCHS="${POLICY_EPOCHS:-8}"
-EVAL_EPISODES="${EVAL_EPISODES:-100}"
+ENC_EPOCHS="${ENC_EPOCHS:-2}"
+POLICY_EPOCHS="${POLICY_EPOCHS:-3}"
+EVAL_EPISODES="${EVAL_EPISODES:-50}"
 OUT=assets/models
 
 # 1. Motion-planner demos (training seeds) and a few held-out ones for the binding report.
@@ -37,14 +37,19 @@ RAYON_NUM_THREADS=1 $S train-encoder \
   --heldout-stride 2 --out "$OUT/spot-small"
 
 # 4. Features from the cached renders, then behaviour cloning with the 2d-exact goal.
+for i in 0 1; do
+  RAYON_NUM_THREADS=1 $S features --frames "$DATA/frames/PickCube-v1" --shard "$i/2" --encoder spot-small \
+    --weights "$OUT/spot-small/encoder.safetensors" --out "$DATA/features/spot-small" &
+done
+wait
 $S features --frames "$DATA/frames/PickCube-v1" --encoder spot-small --weights "$OUT/spot-small/encoder.safetensors" \
-  --out "$DATA/features/spot-small"
+  --out "$DATA/features/spot-small"   # the manifest over all shards
 $S train --features "$DATA/features/spot-small" --goal 2d-exact --config small --epochs "$POLICY_EPOCHS" \
-  --save-every 1 --batch-size 64 --lr 5e-4 --dropout 0 --out "$DATA/runs/pickcube-small"
+  --save-every 1 --batch-size 128 --lr 1e-3 --dropout 0 --out "$DATA/runs/pickcube-small"
 
 # 5. Held-out evaluation of the last checkpoint, then the copy into assets/models.
 CKPT="$(ls -d "$DATA/runs/pickcube-small"/ckpt_* | sort | tail -1)"
-$S eval --policy "$CKPT" --episodes "$EVAL_EPISODES" --workers 2 --out "$DATA/eval/pickcube-small"
+$S eval --policy "$CKPT" --episodes "$EVAL_EPISODES" --max-steps 120 --workers 2 --out "$DATA/eval/pickcube-small"
 P="$OUT/pickcube-policy"
 rm -rf "$P" && mkdir -p "$P/ckpt" "$P/eval"
 cp "$CKPT"/{model.safetensors,config.json,normalization.json} "$P/ckpt/"
