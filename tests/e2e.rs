@@ -1433,6 +1433,12 @@ mod gui {
             std::thread::sleep(std::time::Duration::from_millis(100));
             h.step();
         }
+        // The run's Done (with its finished recording) follows the episode's outcome.
+        while h.state().state.recording.is_none() {
+            assert!(t0.elapsed().as_secs() < 300, "the run never finished");
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            h.step();
+        }
         h.run_steps(3);
         let s = &h.state().state;
         assert_eq!(s.episodes.len(), 1, "{:?}", s.error);
