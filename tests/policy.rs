@@ -39,16 +39,7 @@ fn check(goal: GoalMode, name: &str) {
     };
     let ours = policy.forward(&inputs, false).unwrap();
     assert_eq!(ours.dims(), &[3, 10, 8]);
-    let d = (ours - &io["chunk"])
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let d = max_abs_diff(&ours, &io["chunk"]);
     assert!(d <= 1e-5, "{name}: chunk max |Δ| = {d:e}");
 }
 
