@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use indicatif::{ProgressBar, ProgressStyle};
-use slotscope_core::encoders::{plain_error, preprocess, Encoder, EncoderKind};
+use slotscope_core::encoders::{plain_error, preprocess, Encoder, EncoderKind, Precision};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -62,6 +62,75 @@ fn reference_timings(script: &str, args: &[String]) -> Result<serde_json::Value>
     serde_json::from_slice(o.stdout.trim_ascii()).with_context(|| format!("{script} output"))
 }
 
+/// One encoder step in milliseconds.
+fn time_step(enc: &Encoder, x: &candle_core::Tensor) -> Result<f64> {
+    let t0 = Instant::now();
+    std::hint::black_box(enc.encode(x)?);
+    Ok(t0.elapsed().as_secs_f64() * 1e3)
+}
+
+/// `tests/reference/bench.py --serve`: the PyTorch encoders, one timed step per request.
+struct Server {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    stdout: std::io::BufReader<std::process::ChildStdout>,
+    torch: String,
+}
+
+impl Server {
+    fn start(weights: &Path, threads: usize) -> Result<Server> {
+        use std::process::Stdio;
+        let mut child = Command::new(python())
+            .arg(reference_dir().join("bench.py"))
+            .arg("--serve")
+            .arg("--weights")
+            .arg(weights)
+            .args(["--threads", &threads.to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("running tests/reference/bench.py")?;
+        let stdin = child.stdin.take().expect("piped");
+        let stdout = std::io::BufReader::new(child.stdout.take().expect("piped"));
+        let mut s = Server {
+            child,
+            stdin,
+            stdout,
+            torch: String::new(),
+        };
+        let ready = s.reply()?;
+        s.torch = ready["_torch"].as_str().unwrap_or("?").to_owned();
+        Ok(s)
+    }
+
+    fn reply(&mut self) -> Result<serde_json::Value> {
+        use std::io::BufRead;
+        let mut line = String::new();
+        self.stdout.read_line(&mut line)?;
+        if line.is_empty() {
+            let status = self.child.wait()?;
+            bail!("tests/reference/bench.py --serve exited ({status}); its traceback is above");
+        }
+        serde_json::from_str(&line).with_context(|| format!("bench.py answered {line:?}"))
+    }
+
+    fn step(&mut self, encoder: &str, mode: &str) -> Result<f64> {
+        use std::io::Write;
+        writeln!(self.stdin, "{encoder} {mode}")?;
+        self.stdin.flush()?;
+        self.reply()?["ms"]
+            .as_f64()
+            .context("bench.py: a reply without ms")
+    }
+
+    fn finish(self) -> Result<()> {
+        let Server { mut child, stdin, .. } = self;
+        drop(stdin);
+        child.wait()?;
+        Ok(())
+    }
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
@@ -81,45 +150,73 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
         args.encoders.iter().map(|&e| e.into()).collect()
     };
     let big = kinds.iter().any(|k| *k != EncoderKind::SpotSmall);
-    let bar = ProgressBar::new(kinds.len() as u64 + 1)
+    let threads = candle_core::utils::get_num_threads();
+    let bar = ProgressBar::new(kinds.len() as u64)
         .with_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap());
-    let mut rust = HashMap::new();
+    // The big encoders alternate step by step with a PyTorch server on the same weights,
+    // so both sides see the same machine load (this VM's speed drifts by ±30 %).
+    let mut server = if big {
+        bar.set_message("starting PyTorch");
+        Some(Server::start(&weights, threads)?)
+    } else {
+        None
+    };
+    let (mut rust, mut rust_bf16) = (HashMap::new(), HashMap::new());
+    let mut torch = serde_json::json!({});
     for &kind in &kinds {
-        bar.set_message(format!("candle {kind}"));
+        bar.set_message(format!("{kind}"));
         // spot-small has its own (bundled) weights; the others share the SPOT checkpoint.
         let w = crate::bundled::default_weights(kind).unwrap_or(weights.clone());
         let enc =
             Encoder::load(kind, &w, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
-        let mut times = Vec::new();
+        let enc16 = if args.bf16 {
+            let e = Encoder::load(kind, &w, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
+            Some(e.with_precision(Precision::Bf16)?)
+        } else {
+            None
+        };
+        let mut times: [Vec<f64>; 4] = Default::default();
         for i in 0..args.warmup + args.iters {
-            let t0 = Instant::now();
-            std::hint::black_box(enc.encode(&x)?);
-            if i >= args.warmup {
-                times.push(t0.elapsed().as_secs_f64() * 1e3);
+            let mut timed = |slot: usize, t: f64| {
+                if i >= args.warmup {
+                    times[slot].push(t);
+                }
+            };
+            timed(0, time_step(&enc, &x)?);
+            if let (Some(s), true) = (server.as_mut(), kind != EncoderKind::SpotSmall) {
+                timed(1, s.step(kind.id(), "fp32")?);
+            }
+            if let Some(e) = &enc16 {
+                timed(2, time_step(e, &x)?);
+                if let (Some(s), true) = (server.as_mut(), kind != EncoderKind::SpotSmall) {
+                    timed(3, s.step(kind.id(), "bf16")?);
+                }
             }
         }
-        rust.insert(kind, median(times));
+        let [ours, theirs, ours16, theirs16] = times.map(|t| (!t.is_empty()).then(|| median(t)));
+        rust.insert(kind, ours.unwrap_or(f64::NAN));
+        if let Some(v) = ours16 {
+            rust_bf16.insert(kind, v);
+        }
+        if let Some(v) = theirs {
+            torch[kind.id()] = v.into();
+        }
+        if let Some(v) = theirs16 {
+            torch[format!("{}/bf16", kind.id())] = v.into();
+        }
         bar.inc(1);
     }
-    bar.set_message("PyTorch");
+    if let Some(s) = server {
+        torch["_torch"] = s.torch.clone().into();
+        s.finish()?;
+    }
     let timing = [
         "--iters".to_owned(),
         args.iters.to_string(),
         "--warmup".into(),
         args.warmup.to_string(),
     ];
-    let threads = [
-        "--threads".to_owned(),
-        candle_core::utils::get_num_threads().to_string(),
-    ];
-    let mut torch = serde_json::json!({});
-    if big {
-        let mut extra = vec!["--weights".to_owned(), weights.display().to_string()];
-        if args.bf16 {
-            extra.push("--bf16".into());
-        }
-        torch = reference_timings("bench.py", &[&extra[..], &timing, &threads].concat())?;
-    }
+    let threads = ["--threads".to_owned(), threads.to_string()];
     if kinds.contains(&EncoderKind::SpotSmall) {
         let extra = [
             "--bench".to_owned(),
@@ -131,30 +228,48 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
         let small = reference_timings("small.py", &[&extra[..], &timing, &threads].concat())?;
         torch["spot-small"] = small["spot-small"].clone();
         torch["_torch"] = small["_torch"].clone();
+        if args.bf16 {
+            bar.println("spot-small: no PyTorch bf16 reference (tests/reference/small.py times fp32)");
+        }
     }
     bar.finish_and_clear();
 
     let mut table = Table::new();
-    table.load_preset(UTF8_FULL_CONDENSED).set_header([
+    let mut header = vec![
         "encoder",
         "candle fp32 (ms/step)",
         "PyTorch fp32 (ms/step)",
         "candle / PyTorch",
-        "PyTorch bf16 autocast (ms/step)",
-    ]);
-    for &kind in &kinds {
-        let ours = rust[&kind];
-        let theirs = torch[kind.id()].as_f64().unwrap_or(f64::NAN);
-        let bf16 = torch
-            .get(format!("{}/bf16", kind.id()))
-            .and_then(|v| v.as_f64());
-        table.add_row([
-            kind.id().to_owned(),
-            format!("{ours:.1}"),
-            format!("{theirs:.1}"),
-            format!("{:.2}", ours / theirs),
-            bf16.map_or("—".into(), |v| format!("{v:.1}")),
+    ];
+    if args.bf16 {
+        header.extend([
+            "candle bf16 (ms/step)",
+            "PyTorch bf16 autocast (ms/step)",
+            "candle bf16 / PyTorch bf16",
+            "candle bf16 / PyTorch fp32",
         ]);
+    }
+    table.load_preset(UTF8_FULL_CONDENSED).set_header(header);
+    let ms = |v: Option<f64>| v.map_or("—".into(), |v| format!("{v:.1}"));
+    let ratio = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => format!("{:.2}", a / b),
+        _ => "—".into(),
+    };
+    for &kind in &kinds {
+        let ours = rust.get(&kind).copied();
+        let theirs = torch[kind.id()].as_f64();
+        let mut row = vec![kind.id().to_owned(), ms(ours), ms(theirs), ratio(ours, theirs)];
+        if args.bf16 {
+            let ours16 = rust_bf16.get(&kind).copied();
+            let theirs16 = torch.get(format!("{}/bf16", kind.id())).and_then(|v| v.as_f64());
+            row.extend([
+                ms(ours16),
+                ms(theirs16),
+                ratio(ours16, theirs16),
+                ratio(ours16, theirs),
+            ]);
+        }
+        table.add_row(row);
     }
     println!("{table}");
     println!(

@@ -37,9 +37,19 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let cfg = PolicyConfig::paper(GoalMode::TwoDExact);
     let varmap = VarMap::new();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+    // Inference on plain tensors, as a loaded checkpoint gives them (a Var carries a
+    // gradient graph, which keeps every product on candle's differentiable path).
+    let frozen: std::collections::HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    let frozen = Policy::new(&cfg, VarBuilder::from_tensors(frozen, DType::F32, &dev))?;
     let x1 = inputs(1, &dev)?;
     let infer = median_ms(
-        || Ok(policy.forward(&x1, false).map(|_| ())?),
+        || Ok(frozen.forward(&x1, false).map(|_| ())?),
         args.warmup,
         args.iters,
     )?;

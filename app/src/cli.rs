@@ -575,7 +575,7 @@ pub struct BenchEncoderArgs {
     pub iters: u32,
     #[arg(long, default_value_t = 1)]
     pub warmup: u32,
-    /// Also time PyTorch with bf16 autocast.
+    /// Also time bf16: candle with bf16 dense layers (AMX through MKL) and PyTorch with bf16 autocast.
     #[arg(long)]
     pub bf16: bool,
     /// Only these encoders (default: all; e.g. `--encoders spot-small`).

@@ -7,5 +7,13 @@ fn main() -> std::process::ExitCode {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
     }
+    // MKL's threads (GNU OpenMP) spin ~300k iterations after each product by default,
+    // holding both cores while candle's elementwise ops want them (a 2× slowdown of the
+    // residual adds and LayerNorms between a ViT's products). A short spin keeps the
+    // wake-up cheap for back-to-back products without starving the ops in between.
+    // SAFETY: before any other thread exists; libgomp reads it when MKL first loads it.
+    if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none() {
+        unsafe { std::env::set_var("GOMP_SPINCOUNT", "10000") };
+    }
     slotscope::cli::main()
 }

@@ -1,6 +1,10 @@
 """PyTorch half of `slotscope bench encoder`: the reference encoders timed on the same
 machine, same images and same checkpoint. Prints one JSON object: encoder id → ms per step
-(one step = both 224² camera views, batched), median over the timed iterations."""
+(one step = both 224² camera views, batched), median over the timed iterations.
+
+With --serve it times one step per request instead, so the Rust side can interleave its own
+steps with PyTorch's and both see the same machine load: after one line {"ready": ...} it
+reads lines "ENCODER fp32|bf16" on stdin and answers each with {"ms": ...}."""
 
 import argparse
 import json
@@ -25,6 +29,7 @@ def main():
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--bf16", action="store_true", help="also time bf16 autocast")
+    ap.add_argument("--serve", action="store_true", help="time one step per stdin request")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sd = torch.load(args.weights, map_location="cpu", weights_only=True)["model"]
@@ -56,6 +61,9 @@ def main():
         return t[:, 1:], a
 
     fns = {"spot": spot, "dino-cls": dino_cls, "dino-4x4": dino_4x4, "dino-dense": dino_dense}
+    if args.serve:
+        serve(fns)
+        return
     out = {}
     modes = [("fp32", False)] + ([("bf16", True)] if args.bf16 else [])
     for name, fn in fns.items():
@@ -71,6 +79,17 @@ def main():
     out["_threads"] = torch.get_num_threads()
     out["_torch"] = torch.__version__
     print(json.dumps(out))
+
+
+def serve(fns):
+    print(json.dumps({"ready": True, "_torch": torch.__version__, "_threads": torch.get_num_threads()}), flush=True)
+    for line in sys.stdin:
+        name, mode = line.split()
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
+            t0 = time.perf_counter()
+            fns[name]()
+            ms = (time.perf_counter() - t0) * 1e3
+        print(json.dumps({"ms": ms}), flush=True)
 
 
 if __name__ == "__main__":

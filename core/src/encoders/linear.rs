@@ -1,26 +1,194 @@
 //! The encoders' dense layer (`y = x·Wᵀ + b` with PyTorch's `[out, in]` weights), LayerNorm
 //! and softmax, each with a fast inference path and a differentiable one.
 //!
-//! On the CPU with the `openblas` feature (default) the product runs as one `sgemm` of
-//! the flattened batch through the system OpenBLAS, about twice candle's own CPU GEMM on
-//! the 394×768×3072 products of a two-view ViT step; elsewhere it is candle's matmul.
-//! Operands that carry a gradient graph (`train-encoder`: the weights are `Var`s) take
-//! candle's differentiable ops instead: OpenBLAS and candle 0.11's fused LayerNorm and
-//! softmax pass no gradient.
+//! On the CPU with the `mkl` feature (default) the product runs as one `sgemm` of the
+//! flattened batch through Intel MKL (~3× candle's own CPU GEMM, ~1.5× OpenBLAS on the
+//! 394×768×3072 products of a two-view ViT step; `openblas` links the system OpenBLAS
+//! instead); elsewhere it is candle's matmul. Operands that carry a gradient graph
+//! (`train-encoder`: the weights are `Var`s) take candle's differentiable ops instead: BLAS
+//! calls and candle 0.11's fused LayerNorm and softmax pass no gradient.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+/// The arithmetic of the dense products at inference.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// fp32 throughout (the reference; what training uses).
+    #[default]
+    F32,
+    /// Dense layers in bf16 with f32 accumulation, on the CPU's AMX units through MKL (the
+    /// `mkl` feature); everything else, attention products included, stays fp32 — like
+    /// PyTorch's bf16 autocast, within bf16 tolerance of the fp32 outputs.
+    Bf16,
+}
 
 #[derive(Clone, Debug)]
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    /// The weights rounded to bf16 once, when built for [`Precision::Bf16`].
+    #[cfg(feature = "mkl")]
+    weight_bf16: Option<std::sync::Arc<Vec<u16>>>,
+    /// The weights packed for MKL, one per row count met at inference (at most
+    /// [`MAX_PACKED`]; other row counts take the unpacked product).
+    #[cfg(feature = "mkl")]
+    packed: std::sync::Arc<std::sync::Mutex<Vec<std::sync::Arc<super::mkl::PackedB>>>>,
 }
+
+/// Row counts a layer keeps packed weights for (a model meets one or two: 394 rows for a
+/// two-view ViT step, 85 for a policy step, and a last short batch).
+#[cfg(feature = "mkl")]
+const MAX_PACKED: usize = 4;
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Linear {
-        Linear { weight, bias }
+        Linear {
+            weight,
+            bias,
+            #[cfg(feature = "mkl")]
+            weight_bf16: None,
+            #[cfg(feature = "mkl")]
+            packed: Default::default(),
+        }
     }
+
+    /// This layer at `precision` (bf16 needs the `mkl` feature and a CPU tensor).
+    pub fn with_precision(self, precision: Precision) -> Result<Linear> {
+        match precision {
+            Precision::F32 => Ok(self),
+            #[cfg(feature = "mkl")]
+            Precision::Bf16 => {
+                if !self.weight.device().is_cpu() {
+                    candle_core::bail!("bf16 dense layers run on the CPU only (use --precision f32)");
+                }
+                let w = self.weight.flatten_all()?.to_vec1::<f32>()?;
+                let mut b = Vec::new();
+                super::mkl::to_bf16(&w, &mut b);
+                Ok(Linear {
+                    weight_bf16: Some(std::sync::Arc::new(b)),
+                    packed: Default::default(),
+                    ..self
+                })
+            }
+            #[cfg(not(feature = "mkl"))]
+            Precision::Bf16 => candle_core::bail!(
+                "bf16 dense layers need Intel MKL: build slotscope-core with its default `mkl` feature"
+            ),
+        }
+    }
+
+    /// `gelu_erf(self(x))`, fused into the product's output on the fast path.
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        #[cfg(feature = "mkl")]
+        if let Some(y) = self.forward_mkl(x, true)? {
+            return Ok(y);
+        }
+        self.forward(x)?.gelu_erf()
+    }
+
+    /// The inference path through MKL: the bias preloaded into the output (`beta = 1`), the
+    /// product in f32 or bf16, the GELU applied in place. `None` where it does not apply
+    /// (another device or dtype, or a gradient to keep).
+    #[cfg(feature = "mkl")]
+    fn forward_mkl(&self, x: &Tensor, gelu: bool) -> Result<Option<Tensor>> {
+        use super::mkl;
+        if !x.device().is_cpu()
+            || x.dtype() != candle_core::DType::F32
+            || self.weight.dtype() != candle_core::DType::F32
+            || x.track_op()
+            || self.weight.track_op()
+            || self.bias.as_ref().is_some_and(|b| b.track_op())
+        {
+            return Ok(None);
+        }
+        let dims = x.dims().to_vec();
+        let (&k, lead) = dims.split_last().expect("a tensor of rank ≥ 1");
+        let m: usize = lead.iter().product();
+        let (n, kw) = self.weight.dims2()?;
+        if kw != k {
+            candle_core::bail!("Linear: input {:?} for weight [{n}, {kw}]", x.dims());
+        }
+        let mut out = match &self.bias {
+            Some(b) => {
+                let b = b.to_vec1::<f32>()?;
+                let mut o = Vec::with_capacity(m * n);
+                (0..m).for_each(|_| o.extend_from_slice(&b));
+                o
+            }
+            None => mkl::scratch(m * n),
+        };
+        let beta = if self.bias.is_some() { 1.0 } else { 0.0 };
+        let packed = self.packed_for(m, n, k)?;
+        let x = x.contiguous()?;
+        with_f32(&x, |xv| {
+            let mut xb = Vec::new();
+            if self.weight_bf16.is_some() {
+                mkl::to_bf16(xv, &mut xb);
+            }
+            match (&packed, &self.weight_bf16) {
+                (Some(p), _) => p.compute(xv, &xb, beta, &mut out),
+                (None, Some(wb)) => mkl::gemm_bf16_wt(m, n, k, &xb, wb, beta, &mut out),
+                (None, None) => with_f32(&self.weight.contiguous()?, |wv| {
+                    let (a, b) = (mkl::Mat { data: xv, ld: k }, mkl::Mat { data: wv, ld: k });
+                    mkl::sgemm(m, n, k, 1.0, a, b, true, beta, &mut out, n);
+                    Ok(())
+                })?,
+            }
+            Ok(())
+        })?;
+        if gelu {
+            mkl::gelu_inplace(&mut out);
+        }
+        let mut shape = lead.to_vec();
+        shape.push(n);
+        Ok(Some(Tensor::from_vec(out, shape, x.device())?))
+    }
+}
+
+#[cfg(feature = "mkl")]
+impl Linear {
+    /// This layer's weights packed for `m`-row products, packed now if it is a new row
+    /// count and there is room.
+    fn packed_for(
+        &self,
+        m: usize,
+        n: usize,
+        k: usize,
+    ) -> Result<Option<std::sync::Arc<super::mkl::PackedB>>> {
+        use super::mkl::PackedB;
+        let mut cache = self.packed.lock().expect("a packing panicked");
+        if let Some(p) = cache.iter().find(|p| p.rows() == m) {
+            return Ok(Some(p.clone()));
+        }
+        if cache.len() >= MAX_PACKED {
+            return Ok(None);
+        }
+        let p = match &self.weight_bf16 {
+            Some(wb) => PackedB::bf16(wb, m, n, k),
+            None => with_f32(&self.weight.contiguous()?, |w| Ok(PackedB::f32(w, m, n, k)))?,
+        };
+        let p = std::sync::Arc::new(p);
+        cache.push(p.clone());
+        Ok(Some(p))
+    }
+}
+
+/// Runs `f` on the values of a contiguous f32 CPU tensor.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+pub(crate) fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    use candle_core::Storage;
+    if !t.is_contiguous() {
+        candle_core::bail!("with_f32: a non-contiguous tensor {:?}", t.dims());
+    }
+    let (st, l) = t.storage_and_layout();
+    let Storage::Cpu(st) = &*st else {
+        candle_core::bail!("with_f32: not a CPU tensor")
+    };
+    let v = &st.as_slice::<f32>()?[l.start_offset()..l.start_offset() + t.elem_count()];
+    f(v)
 }
 
 /// `Linear(in, out)` with a bias, keys `weight` and `bias`.
@@ -38,6 +206,10 @@ pub fn linear_no_bias(input: usize, output: usize, vb: VarBuilder) -> Result<Lin
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        #[cfg(feature = "mkl")]
+        if let Some(y) = self.forward_mkl(x, false)? {
+            return Ok(y);
+        }
         let dims = x.dims().to_vec();
         let (&k, lead) = dims.split_last().expect("a tensor of rank ≥ 1");
         let m: usize = lead.iter().product();
@@ -60,8 +232,8 @@ fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 }
 
 /// `a [B, m, k] · b [B, k, n]`, or `· b[i]ᵀ` for `b [B, n, k]` when `transpose_b`:
-/// the attention products, one `sgemm` per batch entry through OpenBLAS on the CPU.
-#[cfg(feature = "openblas")]
+/// the attention products, one `sgemm` per batch entry through the BLAS on the CPU.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
 pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
     use candle_core::{DType, Storage};
     if !a.device().is_cpu()
@@ -85,6 +257,8 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tenso
             b.dims()
         );
     }
+    #[cfg(feature = "mkl")]
+    super::mkl::init();
     let mut out = vec![0f32; batch * m * n];
     {
         let (as_, al) = a.storage_and_layout();
@@ -125,9 +299,85 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tenso
     Tensor::from_vec(out, (batch, m, n), a.device())
 }
 
-#[cfg(not(feature = "openblas"))]
+#[cfg(not(any(feature = "mkl", feature = "openblas")))]
 pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
     fallback(a, b, transpose_b)
+}
+
+/// Multi-head attention straight on a `[b, n, 3c]` qkv buffer (PyTorch's layout: q, k, v
+/// side by side, head h at columns h·hd of each), on the inference fast path: returns the
+/// `[b, n, c]` output and the `[b, heads, n, n]` probabilities, or `None` where it does not
+/// apply (no `mkl` feature, another device or dtype, or a gradient to keep).
+///
+/// q, k and v are strided views of the buffer (leading dimension 3c) and the scale rides in
+/// the first product's alpha: no head split, transpose or scaling pass. `causal` masks each
+/// query's later keys (the policy's token-level lower-triangular mask). The heads run in
+/// parallel on rayon's threads, each with single-threaded MKL (a 197×197×64 product is too
+/// small for MKL's own fork-join), and land in their columns of the output.
+pub fn fused_attention(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    causal: bool,
+) -> Result<Option<(Tensor, Tensor)>> {
+    #[cfg(feature = "mkl")]
+    if qkv.device().is_cpu() && qkv.dtype() == candle_core::DType::F32 && !qkv.track_op() {
+        return attention_mkl(qkv, heads, scale as f32, causal).map(Some);
+    }
+    let _ = (qkv, heads, scale, causal);
+    Ok(None)
+}
+
+#[cfg(feature = "mkl")]
+fn attention_mkl(qkv: &Tensor, h: usize, scale: f32, causal: bool) -> Result<(Tensor, Tensor)> {
+    use super::mkl::{scratch, sequential, sgemm, softmax_rows_inplace, Mat};
+    use rayon::prelude::*;
+    let (b, n, c3) = qkv.dims3()?;
+    let c = c3 / 3;
+    if c3 % 3 != 0 || c % h != 0 {
+        candle_core::bail!("attention: qkv {:?} for {h} heads", qkv.dims());
+    }
+    let hd = c / h;
+    let qkv = qkv.contiguous()?;
+    let mut attn = scratch(b * h * n * n);
+    let mut out = scratch(b * n * c);
+    with_f32(&qkv, |v| {
+        let per_head: Vec<Vec<f32>> = attn
+            .par_chunks_exact_mut(n * n)
+            .enumerate()
+            .map(|(bh, a)| {
+                sequential(|| {
+                    let base = (bh / h) * n * c3 + (bh % h) * hd;
+                    let q = Mat { data: &v[base..], ld: c3 };
+                    let k = Mat { data: &v[base + c..], ld: c3 };
+                    sgemm(n, n, hd, scale, q, k, true, 0.0, a, n);
+                    if causal {
+                        for (i, row) in a.chunks_exact_mut(n).enumerate() {
+                            row[i + 1..].fill(f32::NEG_INFINITY);
+                        }
+                    }
+                    softmax_rows_inplace(a, n);
+                    let vv = Mat { data: &v[base + 2 * c..], ld: c3 };
+                    let mut o = scratch(n * hd);
+                    sgemm(n, hd, n, 1.0, Mat { data: a, ld: n }, vv, false, 0.0, &mut o, hd);
+                    o
+                })
+            })
+            .collect();
+        for (bh, o) in per_head.iter().enumerate() {
+            let (bi, hi) = (bh / h, bh % h);
+            for (row, src) in o.chunks_exact(hd).enumerate() {
+                let at = (bi * n + row) * c + hi * hd;
+                out[at..at + hd].copy_from_slice(src);
+            }
+        }
+        Ok(())
+    })?;
+    let dev = qkv.device();
+    Ok((
+        Tensor::from_vec(out, (b, n, c), dev)?,
+        Tensor::from_vec(attn, (b, h, n, n), dev)?,
+    ))
 }
 
 /// PyTorch's `nn.LayerNorm` over the last dimension: candle's fused kernel at inference,

@@ -12,12 +12,15 @@
 
 pub mod checkpoint;
 pub mod linear;
+#[cfg(feature = "mkl")]
+mod mkl;
 pub mod slot_attention;
 pub mod supervision;
 pub mod vit;
 
 use candle_core::{bail, DType, Device, Result, Tensor};
 use checkpoint::{Checked, SpotVit};
+pub use linear::Precision;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -184,6 +187,19 @@ impl Encoder {
             slots,
             device,
             description,
+        })
+    }
+
+    /// The ViT's dense layers at `precision` (the slot attention, a few percent of the cost,
+    /// stays fp32). `Bf16` is inference only and CPU only (the `mkl` feature).
+    pub fn with_precision(self, precision: Precision) -> Result<Encoder> {
+        Ok(Encoder {
+            vit: self.vit.with_precision(precision)?,
+            description: match precision {
+                Precision::F32 => self.description,
+                Precision::Bf16 => format!("{} (bf16 dense layers)", self.description),
+            },
+            ..self
         })
     }
 

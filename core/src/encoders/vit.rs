@@ -4,7 +4,10 @@
 //! Exact-erf GELU and LayerNorm eps 1e-6, as in the original; candle's `gelu()` is the tanh
 //! approximation and would break parity.
 
-use super::linear::{batched_matmul, layer_norm, linear, softmax_last_dim, LayerNorm, Linear};
+use super::linear::{
+    batched_matmul, fused_attention, layer_norm, linear, softmax_last_dim, LayerNorm, Linear,
+    Precision,
+};
 use candle_core::{bail, IndexOp, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
@@ -111,14 +114,24 @@ impl Attention {
         })
     }
 
+    fn with_precision(self, p: Precision) -> Result<Self> {
+        Ok(Self {
+            qkv: self.qkv.with_precision(p)?,
+            proj: self.proj.with_precision(p)?,
+            ..self
+        })
+    }
+
     /// Returns the output and, when asked, the attention probabilities `[B, heads, N, N]`.
     fn forward(&self, x: &Tensor, keep_attention: bool) -> Result<(Tensor, Option<Tensor>)> {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.num_heads;
+        let qkv = self.qkv.forward(x)?;
+        if let Some((out, attn)) = fused_attention(&qkv, self.num_heads, self.scale, false)? {
+            return Ok((self.proj.forward(&out)?, keep_attention.then_some(attn)));
+        }
         // [B, N, 3, heads, hd] → [3, B, heads, N, hd]; feature index s*C + h*hd + d as in PyTorch.
-        let qkv = self
-            .qkv
-            .forward(x)?
+        let qkv = qkv
             .reshape((b, n, 3, self.num_heads, hd))?
             .permute((2, 0, 3, 1, 4))?;
         let bh = b * self.num_heads;
@@ -147,9 +160,18 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    fn with_precision(self, p: Precision) -> Result<Self> {
+        Ok(Self {
+            fc1: self.fc1.with_precision(p)?,
+            fc2: self.fc2.with_precision(p)?,
+        })
+    }
+}
+
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2.forward(&self.fc1.forward_gelu(x)?)
     }
 }
 
@@ -216,6 +238,29 @@ impl Vit {
 
     pub fn config(&self) -> &Config {
         &self.cfg
+    }
+
+    /// The patch embedding and every block's dense layers at `precision`.
+    pub fn with_precision(self, p: Precision) -> Result<Self> {
+        let blocks = self
+            .blocks
+            .into_iter()
+            .map(|b| {
+                Ok(Block {
+                    attn: b.attn.with_precision(p)?,
+                    mlp: b.mlp.with_precision(p)?,
+                    ..b
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            patch_embed: PatchEmbed {
+                proj: self.patch_embed.proj.with_precision(p)?,
+                ..self.patch_embed
+            },
+            blocks,
+            ..self
+        })
     }
 
     /// `x`: normalised images `[B, 3, 224, 224]`.

@@ -9,8 +9,10 @@
 //! (tested against the training path), several times faster at batch 1.
 
 use super::config::PolicyConfig;
+use crate::encoders::linear::fused_attention;
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{embedding, linear, linear_no_bias, Embedding, Linear, VarBuilder};
+use crate::encoders::linear::{linear, linear_no_bias, Linear};
+use candle_nn::{embedding, Embedding, VarBuilder};
 
 /// LayerNorm from tensor ops (PyTorch default eps 1e-5).
 pub struct LayerNorm {
@@ -40,15 +42,6 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.apply(x, false)
-    }
-}
-
-/// `x·Wᵀ + b`: candle's (differentiable) Linear in training, one OpenBLAS sgemm otherwise.
-fn dense(l: &Linear, x: &Tensor, fast: bool) -> Result<Tensor> {
-    if fast {
-        crate::encoders::linear::Linear::new(l.weight().clone(), l.bias().cloned()).forward(x)
-    } else {
-        l.forward(x)
     }
 }
 
@@ -88,7 +81,13 @@ impl CausalSelfAttention {
         let (b, t, c) = x.dims3()?;
         let hs = c / self.n_head;
         let fast = !train;
-        let qkv = dense(&self.c_attn, x, fast)?;
+        let qkv = self.c_attn.forward(x)?;
+        if fast {
+            let scale = (hs as f64).powf(-0.5);
+            if let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true)? {
+                return self.c_proj.forward(&y);
+            }
+        }
         let heads = |i: usize| {
             qkv.narrow(2, i * c, c)?
                 .reshape((b, t, self.n_head, hs))?
@@ -110,7 +109,7 @@ impl CausalSelfAttention {
         let y = matmul4(&att, &v, false, fast)?
             .transpose(1, 2)?
             .reshape((b, t, c))?;
-        let y = dense(&self.c_proj, &y, fast)?;
+        let y = self.c_proj.forward(&y)?;
         if train {
             candle_nn::ops::dropout(&y, dropout)
         } else {
@@ -143,8 +142,8 @@ impl Block {
         let x = (x + self
             .attn
             .forward(&self.ln_1.apply(x, fast)?, mask, train, dropout)?)?;
-        let h = dense(&self.fc, &self.ln_2.apply(&x, fast)?, fast)?.gelu_erf()?;
-        let h = dense(&self.proj, &h, fast)?;
+        let h = self.fc.forward_gelu(&self.ln_2.apply(&x, fast)?)?;
+        let h = self.proj.forward(&h)?;
         let h = if train {
             candle_nn::ops::dropout(&h, dropout)?
         } else {
@@ -188,7 +187,7 @@ impl Gpt {
             candle_core::bail!("GPT block size is {}, got {t} tokens", self.block_size);
         }
         let pos = Tensor::arange(0u32, t as u32, x.device())?;
-        let mut h = dense(&self.wte, x, !train)?.broadcast_add(&self.wpe.forward(&pos)?)?;
+        let mut h = self.wte.forward(x)?.broadcast_add(&self.wpe.forward(&pos)?)?;
         if train {
             h = candle_nn::ops::dropout(&h, self.dropout)?;
         }
@@ -196,7 +195,7 @@ impl Gpt {
         for block in &self.blocks {
             h = block.forward(&h, &mask, train, self.dropout)?;
         }
-        dense(&self.lm_head, &self.ln_f.apply(&h, !train)?, !train)
+        self.lm_head.forward(&self.ln_f.apply(&h, !train)?)
     }
 }
 

@@ -1,0 +1,397 @@
+//! Intel MKL beyond the CBLAS that `cblas-sys` declares: the threading layer, the vector
+//! math (VML) behind the fused GELU and softmax, and the bf16 × bf16 → f32 product that runs
+//! on the CPU's AMX units.
+//!
+//! Everything here works on plain row-major `f32` slices; `linear.rs` and `vit.rs` check
+//! shapes and wrap the results in tensors.
+
+use std::sync::Once;
+
+const MKL_THREADING_GNU: i32 = 3;
+/// VML's "low accuracy" mode: at most 4 ulp (HA: 1 ulp) at about half the cost; far inside
+/// the parity tolerances (1e-4 on tokens, 1e-5 on masks).
+const VML_LA: u64 = 1;
+
+extern "C" {
+    fn MKL_Set_Threading_Layer(code: i32) -> i32;
+    fn MKL_Set_Num_Threads_Local(n: i32) -> i32;
+    fn vmsCdfNorm(n: i64, a: *const f32, r: *mut f32, mode: u64);
+    fn vmsExp(n: i64, a: *const f32, r: *mut f32, mode: u64);
+    fn vmsMul(n: i64, a: *const f32, b: *const f32, r: *mut f32, mode: u64);
+    fn MKL_malloc(size: usize, align: i32) -> *mut u8;
+    fn MKL_free(p: *mut u8);
+    fn cblas_sgemm_pack_get_size(id: i32, m: i32, n: i32, k: i32) -> usize;
+    fn cblas_gemm_bf16bf16f32_pack_get_size(id: i32, m: i32, n: i32, k: i32) -> usize;
+    #[allow(clippy::too_many_arguments)]
+    fn cblas_sgemm_pack(
+        layout: cblas_sys::CBLAS_LAYOUT,
+        id: i32,
+        trans: cblas_sys::CBLAS_TRANSPOSE,
+        m: i32,
+        n: i32,
+        k: i32,
+        alpha: f32,
+        src: *const f32,
+        ld: i32,
+        dest: *mut u8,
+    );
+    #[allow(clippy::too_many_arguments)]
+    fn cblas_gemm_bf16bf16f32_pack(
+        layout: cblas_sys::CBLAS_LAYOUT,
+        id: i32,
+        trans: cblas_sys::CBLAS_TRANSPOSE,
+        m: i32,
+        n: i32,
+        k: i32,
+        src: *const u16,
+        ld: i32,
+        dest: *mut u8,
+    );
+    #[allow(clippy::too_many_arguments)]
+    fn cblas_sgemm_compute(
+        layout: cblas_sys::CBLAS_LAYOUT,
+        transa: i32,
+        transb: i32,
+        m: i32,
+        n: i32,
+        k: i32,
+        a: *const f32,
+        lda: i32,
+        b: *const u8,
+        ldb: i32,
+        beta: f32,
+        c: *mut f32,
+        ldc: i32,
+    );
+    #[allow(clippy::too_many_arguments)]
+    fn cblas_gemm_bf16bf16f32_compute(
+        layout: cblas_sys::CBLAS_LAYOUT,
+        transa: i32,
+        transb: i32,
+        m: i32,
+        n: i32,
+        k: i32,
+        alpha: f32,
+        a: *const u16,
+        lda: i32,
+        b: *const u8,
+        ldb: i32,
+        beta: f32,
+        c: *mut f32,
+        ldc: i32,
+    );
+    #[allow(clippy::too_many_arguments)]
+    fn cblas_gemm_bf16bf16f32(
+        layout: cblas_sys::CBLAS_LAYOUT,
+        transa: cblas_sys::CBLAS_TRANSPOSE,
+        transb: cblas_sys::CBLAS_TRANSPOSE,
+        m: i32,
+        n: i32,
+        k: i32,
+        alpha: f32,
+        a: *const u16,
+        lda: i32,
+        b: *const u16,
+        ldb: i32,
+        beta: f32,
+        c: *mut f32,
+        ldc: i32,
+    );
+}
+
+/// GNU OpenMP (the system libgomp) instead of MKL's default Intel OpenMP: no second
+/// libiomp5 to load, and measured as fast or faster on these products here.
+pub fn init() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("MKL_THREADING_LAYER").is_none() {
+            // SAFETY: a plain setter, called once before any other MKL call of ours.
+            unsafe {
+                MKL_Set_Threading_Layer(MKL_THREADING_GNU);
+            }
+        }
+    });
+}
+
+/// Runs `f` with MKL single-threaded on this thread: for work that is already split across
+/// rayon's threads (one attention head each), where MKL's own fork-join per small product
+/// costs more than the product.
+pub fn sequential<R>(f: impl FnOnce() -> R) -> R {
+    init();
+    // SAFETY: thread-local setters; 0 restores the global setting.
+    let prev = unsafe { MKL_Set_Num_Threads_Local(1) };
+    let r = f();
+    unsafe { MKL_Set_Num_Threads_Local(prev) };
+    r
+}
+
+/// A row-major matrix view: `rows × cols` with leading dimension `ld` (≥ cols).
+#[derive(Clone, Copy)]
+pub struct Mat<'a, T> {
+    pub data: &'a [T],
+    pub ld: usize,
+}
+
+fn check<T>(name: &str, m: Mat<T>, rows: usize, cols: usize) {
+    assert!(
+        m.ld >= cols && (rows == 0 || m.data.len() >= (rows - 1) * m.ld + cols),
+        "{name}: {} values for {rows}×{cols} with leading dimension {}",
+        m.data.len(),
+        m.ld
+    );
+}
+
+/// `c = alpha · a · op(b) + beta · c`, `a` m×k, `op(b)` k×n (`b` n×k when `trans_b`),
+/// `c` m×n with leading dimension `ldc`.
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    a: Mat<f32>,
+    b: Mat<f32>,
+    trans_b: bool,
+    beta: f32,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    init();
+    check("sgemm a", a, m, k);
+    if trans_b {
+        check("sgemm b", b, n, k);
+    } else {
+        check("sgemm b", b, k, n);
+    }
+    assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n));
+    let tb = if trans_b {
+        cblas_sys::CBLAS_TRANSPOSE::CblasTrans
+    } else {
+        cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans
+    };
+    // SAFETY: every operand's extent was checked against its shape and leading dimension.
+    unsafe {
+        cblas_sys::cblas_sgemm(
+            cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
+            cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans,
+            tb,
+            m as i32,
+            n as i32,
+            k as i32,
+            alpha,
+            a.data.as_ptr(),
+            a.ld as i32,
+            b.data.as_ptr(),
+            b.ld as i32,
+            beta,
+            c.as_mut_ptr(),
+            ldc as i32,
+        );
+    }
+}
+
+const CBLAS_B_MATRIX: i32 = 162;
+const CBLAS_NO_TRANS: i32 = 111;
+const CBLAS_PACKED: i32 = 151;
+
+/// A layer's weights `w [n, k]` as the B operand of `x · wᵀ`, in MKL's internal packed
+/// layout for one row count `m`: packing a weight matrix once instead of inside every call
+/// saves the copy that otherwise costs up to a sixth of a small product (the policy's 85
+/// rows). MKL documents a packed matrix for the `m, n, k` it was packed with, so a layer
+/// keeps one per row count it meets.
+pub struct PackedB {
+    ptr: *mut u8,
+    m: usize,
+    n: usize,
+    k: usize,
+    bf16: bool,
+}
+
+// SAFETY: the buffer is written once by the pack call, then only read.
+unsafe impl Send for PackedB {}
+unsafe impl Sync for PackedB {}
+
+impl Drop for PackedB {
+    fn drop(&mut self) {
+        // SAFETY: allocated by MKL_malloc in pack_f32/pack_bf16, freed once here.
+        unsafe { MKL_free(self.ptr) }
+    }
+}
+
+impl std::fmt::Debug for PackedB {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedB({}×{}×{}, bf16: {})", self.m, self.n, self.k, self.bf16)
+    }
+}
+
+fn alloc(size: usize) -> *mut u8 {
+    // SAFETY: a plain aligned allocation; checked for failure below.
+    let p = unsafe { MKL_malloc(size.max(64), 64) };
+    assert!(!p.is_null(), "MKL_malloc({size}) failed");
+    p
+}
+
+impl PackedB {
+    pub fn rows(&self) -> usize {
+        self.m
+    }
+
+    /// Packs f32 weights `w [n, k]` for products with `m` rows.
+    pub fn f32(w: &[f32], m: usize, n: usize, k: usize) -> PackedB {
+        init();
+        assert!(w.len() >= n * k);
+        // SAFETY: the buffer has the size MKL asks for; w holds n·k values.
+        unsafe {
+            let size = cblas_sgemm_pack_get_size(CBLAS_B_MATRIX, m as i32, n as i32, k as i32);
+            let ptr = alloc(size);
+            cblas_sgemm_pack(
+                cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
+                CBLAS_B_MATRIX,
+                cblas_sys::CBLAS_TRANSPOSE::CblasTrans,
+                m as i32,
+                n as i32,
+                k as i32,
+                1.0,
+                w.as_ptr(),
+                k as i32,
+                ptr,
+            );
+            PackedB { ptr, m, n, k, bf16: false }
+        }
+    }
+
+    /// Packs bf16 weights `w [n, k]` for products with `m` rows.
+    pub fn bf16(w: &[u16], m: usize, n: usize, k: usize) -> PackedB {
+        init();
+        assert!(w.len() >= n * k);
+        // SAFETY: as in `f32`.
+        unsafe {
+            let size =
+                cblas_gemm_bf16bf16f32_pack_get_size(CBLAS_B_MATRIX, m as i32, n as i32, k as i32);
+            let ptr = alloc(size);
+            cblas_gemm_bf16bf16f32_pack(
+                cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
+                CBLAS_B_MATRIX,
+                cblas_sys::CBLAS_TRANSPOSE::CblasTrans,
+                m as i32,
+                n as i32,
+                k as i32,
+                w.as_ptr(),
+                k as i32,
+                ptr,
+            );
+            PackedB { ptr, m, n, k, bf16: true }
+        }
+    }
+
+    /// `c = x · wᵀ + beta · c` for f32 `x [m, k]` (f32 weights) or its bf16 rounding
+    /// `xb` (bf16 weights); `c [m, n]` contiguous.
+    pub fn compute(&self, x: &[f32], xb: &[u16], beta: f32, c: &mut [f32]) {
+        let (m, n, k) = (self.m, self.n, self.k);
+        assert!(c.len() >= m * n);
+        let layout = cblas_sys::CBLAS_LAYOUT::CblasRowMajor;
+        // SAFETY: operands of the packed shape, checked here.
+        unsafe {
+            if self.bf16 {
+                assert!(xb.len() >= m * k);
+                cblas_gemm_bf16bf16f32_compute(
+                    layout, CBLAS_NO_TRANS, CBLAS_PACKED, m as i32, n as i32, k as i32, 1.0,
+                    xb.as_ptr(), k as i32, self.ptr, k as i32, beta, c.as_mut_ptr(), n as i32,
+                );
+            } else {
+                assert!(x.len() >= m * k);
+                cblas_sgemm_compute(
+                    layout, CBLAS_NO_TRANS, CBLAS_PACKED, m as i32, n as i32, k as i32,
+                    x.as_ptr(), k as i32, self.ptr, k as i32, beta, c.as_mut_ptr(), n as i32,
+                );
+            }
+        }
+    }
+}
+
+/// `c = a · bᵀ + beta · c` in bf16 with f32 accumulation (AMX where the CPU has it):
+/// `a` m×k, `b` n×k, `c` m×n contiguous.
+pub fn gemm_bf16_wt(m: usize, n: usize, k: usize, a: &[u16], b: &[u16], beta: f32, c: &mut [f32]) {
+    init();
+    assert!(a.len() >= m * k && b.len() >= n * k && c.len() >= m * n);
+    // SAFETY: contiguous operands of the checked sizes.
+    unsafe {
+        cblas_gemm_bf16bf16f32(
+            cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
+            cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans,
+            cblas_sys::CBLAS_TRANSPOSE::CblasTrans,
+            m as i32,
+            n as i32,
+            k as i32,
+            1.0,
+            a.as_ptr(),
+            k as i32,
+            b.as_ptr(),
+            k as i32,
+            beta,
+            c.as_mut_ptr(),
+            n as i32,
+        );
+    }
+}
+
+/// f32 → bf16, round to nearest even (what PyTorch's `.to(torch.bfloat16)` does for finite
+/// values). A plain loop over bits that the compiler vectorises.
+pub fn to_bf16(x: &[f32], out: &mut Vec<u16>) {
+    out.resize(x.len(), 0);
+    for (o, v) in out.iter_mut().zip(x) {
+        let b = v.to_bits();
+        *o = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    }
+}
+
+/// `x ← x · Φ(x)`: exact-erf GELU (`Φ` the standard normal CDF, `½(1 + erf(x/√2))`),
+/// through MKL's vectorised `vsCdfNorm`.
+pub fn gelu_inplace(x: &mut [f32]) {
+    init();
+    let mut cdf = scratch(x.len());
+    // SAFETY: both buffers hold x.len() values (vsCdfNorm writes all of cdf); VML allows r == a.
+    unsafe {
+        vmsCdfNorm(x.len() as i64, x.as_ptr(), cdf.as_mut_ptr(), VML_LA);
+        vmsMul(x.len() as i64, x.as_ptr(), cdf.as_ptr(), x.as_mut_ptr(), VML_LA);
+    }
+}
+
+/// Softmax of each `row`-long row of `x`, in place (exponentials through `vsExp`).
+pub fn softmax_rows_inplace(x: &mut [f32], row: usize) {
+    init();
+    assert!(row > 0 && x.len() % row == 0);
+    for r in x.chunks_exact_mut(row) {
+        let max = lanes(r, f32::NEG_INFINITY, f32::max);
+        r.iter_mut().for_each(|v| *v -= max);
+    }
+    // SAFETY: in place over x.len() values.
+    unsafe { vmsExp(x.len() as i64, x.as_ptr(), x.as_mut_ptr(), VML_LA) };
+    for r in x.chunks_exact_mut(row) {
+        let inv = 1.0 / lanes(r, 0.0, |a, b| a + b);
+        r.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// A reduction over 16 independent lanes, which the compiler keeps in one vector register
+/// (a plain fold is one serial chain).
+fn lanes(r: &[f32], init: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
+    let mut acc = [init; 16];
+    let chunks = r.chunks_exact(16);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a = f(*a, *v);
+        }
+    }
+    tail.iter().chain(acc.iter()).copied().fold(init, f)
+}
+
+/// A buffer of `n` values that the next BLAS call overwrites whole (`beta = 0`): no zero-fill pass.
+pub fn scratch(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: f32 has no invalid bit patterns, and every caller writes all n values (a
+    // `beta = 0` product over the whole buffer) before any is read.
+    unsafe { v.set_len(n) };
+    v
+}
