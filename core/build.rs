@@ -27,7 +27,10 @@ fn main() {
                 dir.display()
             );
         }
-        println!("cargo:rerun-if-changed={}", dir.join("libmkl_rt.so.3").display());
+        println!(
+            "cargo:rerun-if-changed={}",
+            dir.join("libmkl_rt.so.3").display()
+        );
         println!("cargo:rustc-link-search=native={}", dir.display());
         println!("cargo:rustc-link-lib=dylib:+verbatim=libmkl_rt.so.3");
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());

@@ -17,6 +17,10 @@ use support::*;
 const TOKENS_TOL: f32 = 1e-4;
 const MASKS_TOL: f32 = 1e-5;
 const TIE: f32 = 1e-6;
+/// `--precision bf16` against PyTorch fp32 (see the test).
+const BF16_TOKENS_REL: f32 = 1e-2;
+const BF16_MASKS_TOL: f32 = 1e-2;
+const BF16_ARGMAX_AGREEMENT: f64 = 0.98;
 
 /// The fixtures, generated once per test run.
 fn fixtures() -> &'static Path {
@@ -30,21 +34,33 @@ fn load(path: &Path) -> HashMap<String, Tensor> {
 }
 
 fn encode(encoder: &str, weights: &str, name: &str) -> HashMap<String, Tensor> {
+    encode_with(encoder, weights, name, &[])
+}
+
+fn encode_with(
+    encoder: &str,
+    weights: &str,
+    name: &str,
+    extra: &[&str],
+) -> HashMap<String, Tensor> {
     let dir = fixtures();
     let out = dir.join(format!("{name}.safetensors"));
-    let o = run(&[
+    let (w, a, b) = (dir.join(weights), dir.join("a.png"), dir.join("b.png"));
+    let mut args = vec![
         "encode",
         "--encoder",
         encoder,
         "--weights",
-        dir.join(weights).to_str().unwrap(),
+        w.to_str().unwrap(),
         "--image",
-        dir.join("a.png").to_str().unwrap(),
+        a.to_str().unwrap(),
         "--image",
-        dir.join("b.png").to_str().unwrap(),
+        b.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = run(&args);
     assert!(o.status.success(), "{}", text(&o));
     load(&out)
 }
@@ -178,6 +194,62 @@ fn spot_matches_the_pytorch_reference() {
     if margin.iter().all(|m| *m > TIE) {
         assert_eq!(counts, ref_counts);
     }
+}
+
+/// The bf16 path (the ViT's dense layers in bf16 with f32 accumulation on AMX, everything
+/// else fp32, as PyTorch's bf16 autocast) against PyTorch fp32. bf16 keeps 8 significant
+/// bits (relative rounding 2^-9 ≈ 2e-3 per operand), compounded over 12 blocks; the bounds
+/// are relative to the reference's largest magnitude.
+#[test]
+fn spot_in_bf16_stays_within_bf16_tolerance_of_pytorch_fp32() {
+    let got = encode_with(
+        "spot",
+        "checkpoint.pt.tar",
+        "spot-bf16",
+        &["--precision", "bf16"],
+    );
+    let refs = reference();
+    let peak = |t: &Tensor| {
+        t.abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let (tokens, want) = (&got["tokens"], &refs["spot.tokens"]);
+    let rel = max_abs_diff(tokens, want) / peak(want);
+    let masks = max_abs_diff(&got["masks"], &refs["spot.masks"]);
+    let ours = got["masks"]
+        .argmax(2)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u32>()
+        .unwrap();
+    let theirs = refs["spot.masks"]
+        .argmax(2)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u32>()
+        .unwrap();
+    let agree = ours.iter().zip(&theirs).filter(|(a, b)| a == b).count() as f64 / ours.len() as f64;
+    eprintln!("bf16 vs fp32: slots max |Δ| / max |ref| = {rel:.2e}, masks max |Δ| = {masks:.2e}, argmax agreement {agree:.4}");
+    assert!(
+        rel <= BF16_TOKENS_REL,
+        "slots max |Δ| / max |ref| = {rel:e}"
+    );
+    assert!(masks <= BF16_MASKS_TOL, "masks max |Δ| = {masks:e}");
+    assert!(
+        agree >= BF16_ARGMAX_AGREEMENT,
+        "per-patch argmax agrees on {agree:.4}"
+    );
+    // And it is not the fp32 path in disguise.
+    let fp32 = encode("spot", "checkpoint.pt.tar", "spot");
+    assert!(max_abs_diff(tokens, &fp32["tokens"]) > 0.0);
 }
 
 #[test]

@@ -124,7 +124,9 @@ impl Server {
     }
 
     fn finish(self) -> Result<()> {
-        let Server { mut child, stdin, .. } = self;
+        let Server {
+            mut child, stdin, ..
+        } = self;
         drop(stdin);
         child.wait()?;
         Ok(())
@@ -170,7 +172,8 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
         let enc =
             Encoder::load(kind, &w, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
         let enc16 = if args.bf16 {
-            let e = Encoder::load(kind, &w, &device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
+            let e = Encoder::load(kind, &w, &device)
+                .map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
             Some(e.with_precision(Precision::Bf16)?)
         } else {
             None
@@ -229,7 +232,9 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
         torch["spot-small"] = small["spot-small"].clone();
         torch["_torch"] = small["_torch"].clone();
         if args.bf16 {
-            bar.println("spot-small: no PyTorch bf16 reference (tests/reference/small.py times fp32)");
+            bar.println(
+                "spot-small: no PyTorch bf16 reference (tests/reference/small.py times fp32)",
+            );
         }
     }
     bar.finish_and_clear();
@@ -258,10 +263,17 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     for &kind in &kinds {
         let ours = rust.get(&kind).copied();
         let theirs = torch[kind.id()].as_f64();
-        let mut row = vec![kind.id().to_owned(), ms(ours), ms(theirs), ratio(ours, theirs)];
+        let mut row = vec![
+            kind.id().to_owned(),
+            ms(ours),
+            ms(theirs),
+            ratio(ours, theirs),
+        ];
         if args.bf16 {
             let ours16 = rust_bf16.get(&kind).copied();
-            let theirs16 = torch.get(format!("{}/bf16", kind.id())).and_then(|v| v.as_f64());
+            let theirs16 = torch
+                .get(format!("{}/bf16", kind.id()))
+                .and_then(|v| v.as_f64());
             row.extend([
                 ms(ours16),
                 ms(theirs16),

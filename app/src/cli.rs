@@ -192,6 +192,25 @@ pub enum DeviceArg {
     Cuda,
 }
 
+/// The encoder's arithmetic (`encode`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PrecisionArg {
+    /// fp32 throughout: the reference.
+    F32,
+    /// The ViT's dense layers in bf16 on the CPU's AMX units (MKL), the rest fp32; within
+    /// bf16 tolerance of fp32 (tests/encoders.rs), ~2× faster here.
+    Bf16,
+}
+
+impl From<PrecisionArg> for slotscope_core::encoders::Precision {
+    fn from(p: PrecisionArg) -> Self {
+        match p {
+            PrecisionArg::F32 => Self::F32,
+            PrecisionArg::Bf16 => Self::Bf16,
+        }
+    }
+}
+
 #[derive(Args, Debug)]
 pub struct EncodeArgs {
     #[arg(long, value_enum)]
@@ -206,6 +225,8 @@ pub struct EncodeArgs {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: DeviceArg,
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: PrecisionArg,
 }
 
 #[derive(Args, Debug)]

@@ -154,7 +154,9 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
         .map(|p| load_image(p))
         .collect::<Result<_>>()?;
     let t0 = Instant::now();
-    let encoder = load_encoder(args.encoder.into(), &args.weights, &device)?;
+    let encoder = load_encoder(args.encoder.into(), &args.weights, &device)?
+        .with_precision(args.precision.into())
+        .map_err(|e| anyhow::anyhow!("{}", plain_error(e)))?;
     let load_s = t0.elapsed().as_secs_f64();
     let refs: Vec<&[u8]> = images.iter().map(|v| v.as_slice()).collect();
     let x = preprocess(&refs, &device)?;

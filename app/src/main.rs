@@ -12,7 +12,8 @@ fn main() -> std::process::ExitCode {
     // residual adds and LayerNorms between a ViT's products). A short spin keeps the
     // wake-up cheap for back-to-back products without starving the ops in between.
     // SAFETY: before any other thread exists; libgomp reads it when MKL first loads it.
-    if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none() {
+    if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none()
+    {
         unsafe { std::env::set_var("GOMP_SPINCOUNT", "10000") };
     }
     slotscope::cli::main()

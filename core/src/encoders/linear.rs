@@ -348,8 +348,14 @@ fn attention_mkl(qkv: &Tensor, h: usize, scale: f32, causal: bool) -> Result<(Te
             .map(|(bh, a)| {
                 sequential(|| {
                     let base = (bh / h) * n * c3 + (bh % h) * hd;
-                    let q = Mat { data: &v[base..], ld: c3 };
-                    let k = Mat { data: &v[base + c..], ld: c3 };
+                    let q = Mat {
+                        data: &v[base..],
+                        ld: c3,
+                    };
+                    let k = Mat {
+                        data: &v[base + c..],
+                        ld: c3,
+                    };
                     sgemm(n, n, hd, scale, q, k, true, 0.0, a, n);
                     if causal {
                         for (i, row) in a.chunks_exact_mut(n).enumerate() {
@@ -357,9 +363,23 @@ fn attention_mkl(qkv: &Tensor, h: usize, scale: f32, causal: bool) -> Result<(Te
                         }
                     }
                     softmax_rows_inplace(a, n);
-                    let vv = Mat { data: &v[base + 2 * c..], ld: c3 };
+                    let vv = Mat {
+                        data: &v[base + 2 * c..],
+                        ld: c3,
+                    };
                     let mut o = scratch(n * hd);
-                    sgemm(n, hd, n, 1.0, Mat { data: a, ld: n }, vv, false, 0.0, &mut o, hd);
+                    sgemm(
+                        n,
+                        hd,
+                        n,
+                        1.0,
+                        Mat { data: a, ld: n },
+                        vv,
+                        false,
+                        0.0,
+                        &mut o,
+                        hd,
+                    );
                     o
                 })
             })
@@ -429,6 +449,143 @@ fn fallback(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    #[test]
+    fn packed_products_match_candle_for_every_row_count() {
+        let d = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (40, 33), &d).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 40, &d).unwrap();
+        let ours = Linear::new(w.clone(), Some(b.clone()));
+        let want = candle_nn::Linear::new(w, Some(b));
+        // More row counts than a layer packs for (the rest take the unpacked product), and
+        // repeats that reuse a packed copy.
+        for m in [5, 1, 85, 7, 9, 11, 5, 85] {
+            let x = Tensor::randn(0f32, 1.0, (m, 33), &d).unwrap();
+            let dd = max_diff(&ours.forward(&x).unwrap(), &want.forward(&x).unwrap());
+            assert!(dd < 1e-4, "m = {m}: {dd}");
+        }
+    }
+
+    #[test]
+    fn fused_gelu_matches_candle_gelu_erf() {
+        let d = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (64, 16), &d).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 64, &d).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (3, 10, 16), &d).unwrap();
+        let ours = Linear::new(w.clone(), Some(b.clone()))
+            .forward_gelu(&x)
+            .unwrap();
+        let want = candle_nn::Linear::new(w, Some(b))
+            .forward(&x)
+            .unwrap()
+            .gelu_erf()
+            .unwrap();
+        assert_eq!(ours.dims(), &[3, 10, 64]);
+        let dd = max_diff(&ours, &want);
+        assert!(dd < 1e-4, "{dd}");
+    }
+
+    /// The attention of `fused_attention` written out in candle ops.
+    fn composed_attention(qkv: &Tensor, h: usize, scale: f64, causal: bool) -> (Tensor, Tensor) {
+        let (b, n, c3) = qkv.dims3().unwrap();
+        let (c, hd) = (c3 / 3, c3 / 3 / h);
+        let part = |i: usize| {
+            qkv.narrow(2, i * c, c)
+                .unwrap()
+                .reshape((b, n, h, hd))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let (q, k, v) = (part(0), part(1), part(2));
+        let mut s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
+        if causal {
+            let mask: Vec<f32> = (0..n * n)
+                .map(|i| {
+                    if i % n > i / n {
+                        f32::NEG_INFINITY
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let mask = Tensor::from_vec(mask, (n, n), qkv.device()).unwrap();
+            s = s.broadcast_add(&mask).unwrap();
+        }
+        let a = candle_nn::ops::softmax(&s, candle_core::D::Minus1).unwrap();
+        let o = a
+            .matmul(&v)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, n, c))
+            .unwrap();
+        (o, a)
+    }
+
+    #[test]
+    fn fused_attention_matches_the_composed_ops() {
+        let d = Device::Cpu;
+        let qkv = Tensor::randn(0f32, 1.0, (2, 9, 3 * 12), &d).unwrap();
+        for causal in [false, true] {
+            let Some((o, a)) = fused_attention(&qkv, 3, 0.5, causal).unwrap() else {
+                if cfg!(feature = "mkl") {
+                    panic!("the fused path applies to plain f32 CPU tensors");
+                }
+                return;
+            };
+            let (wo, wa) = composed_attention(&qkv, 3, 0.5, causal);
+            assert_eq!((o.dims(), a.dims()), (&[2, 9, 12][..], &[2, 3, 9, 9][..]));
+            let (d_o, d_a) = (max_diff(&o, &wo), max_diff(&a, &wa));
+            assert!(
+                d_o < 1e-5 && d_a < 1e-6,
+                "causal {causal}: out {d_o}, probabilities {d_a}"
+            );
+        }
+    }
+
+    #[cfg(feature = "mkl")]
+    #[test]
+    fn bf16_dense_layers_stay_within_bf16_rounding() {
+        let d = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (48, 256), &d).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 48, &d).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 7, 256), &d).unwrap();
+        let f32_layer = Linear::new(w, Some(b));
+        let want = f32_layer.forward(&x).unwrap();
+        let got = f32_layer
+            .with_precision(Precision::Bf16)
+            .unwrap()
+            .forward(&x)
+            .unwrap();
+        let peak = want
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let rel = max_diff(&got, &want) / peak;
+        // Both operands rounded to 8 significant bits (2^-9 relative each), 256-term sums.
+        assert!(rel > 0.0 && rel < 1e-2, "{rel}");
+    }
 
     #[test]
     fn matches_candle_matmul_on_a_batch() {

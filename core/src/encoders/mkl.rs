@@ -220,7 +220,11 @@ impl Drop for PackedB {
 
 impl std::fmt::Debug for PackedB {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "PackedB({}×{}×{}, bf16: {})", self.m, self.n, self.k, self.bf16)
+        write!(
+            f,
+            "PackedB({}×{}×{}, bf16: {})",
+            self.m, self.n, self.k, self.bf16
+        )
     }
 }
 
@@ -256,7 +260,13 @@ impl PackedB {
                 k as i32,
                 ptr,
             );
-            PackedB { ptr, m, n, k, bf16: false }
+            PackedB {
+                ptr,
+                m,
+                n,
+                k,
+                bf16: false,
+            }
         }
     }
 
@@ -280,7 +290,13 @@ impl PackedB {
                 k as i32,
                 ptr,
             );
-            PackedB { ptr, m, n, k, bf16: true }
+            PackedB {
+                ptr,
+                m,
+                n,
+                k,
+                bf16: true,
+            }
         }
     }
 
@@ -295,14 +311,37 @@ impl PackedB {
             if self.bf16 {
                 assert!(xb.len() >= m * k);
                 cblas_gemm_bf16bf16f32_compute(
-                    layout, CBLAS_NO_TRANS, CBLAS_PACKED, m as i32, n as i32, k as i32, 1.0,
-                    xb.as_ptr(), k as i32, self.ptr, k as i32, beta, c.as_mut_ptr(), n as i32,
+                    layout,
+                    CBLAS_NO_TRANS,
+                    CBLAS_PACKED,
+                    m as i32,
+                    n as i32,
+                    k as i32,
+                    1.0,
+                    xb.as_ptr(),
+                    k as i32,
+                    self.ptr,
+                    k as i32,
+                    beta,
+                    c.as_mut_ptr(),
+                    n as i32,
                 );
             } else {
                 assert!(x.len() >= m * k);
                 cblas_sgemm_compute(
-                    layout, CBLAS_NO_TRANS, CBLAS_PACKED, m as i32, n as i32, k as i32,
-                    x.as_ptr(), k as i32, self.ptr, k as i32, beta, c.as_mut_ptr(), n as i32,
+                    layout,
+                    CBLAS_NO_TRANS,
+                    CBLAS_PACKED,
+                    m as i32,
+                    n as i32,
+                    k as i32,
+                    x.as_ptr(),
+                    k as i32,
+                    self.ptr,
+                    k as i32,
+                    beta,
+                    c.as_mut_ptr(),
+                    n as i32,
                 );
             }
         }
@@ -353,7 +392,13 @@ pub fn gelu_inplace(x: &mut [f32]) {
     // SAFETY: both buffers hold x.len() values (vsCdfNorm writes all of cdf); VML allows r == a.
     unsafe {
         vmsCdfNorm(x.len() as i64, x.as_ptr(), cdf.as_mut_ptr(), VML_LA);
-        vmsMul(x.len() as i64, x.as_ptr(), cdf.as_ptr(), x.as_mut_ptr(), VML_LA);
+        vmsMul(
+            x.len() as i64,
+            x.as_ptr(),
+            cdf.as_ptr(),
+            x.as_mut_ptr(),
+            VML_LA,
+        );
     }
 }
 

@@ -10,8 +10,8 @@
 
 use super::config::PolicyConfig;
 use crate::encoders::linear::fused_attention;
-use candle_core::{Module, Result, Tensor, D};
 use crate::encoders::linear::{linear, linear_no_bias, Linear};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{embedding, Embedding, VarBuilder};
 
 /// LayerNorm from tensor ops (PyTorch default eps 1e-5).
@@ -187,7 +187,10 @@ impl Gpt {
             candle_core::bail!("GPT block size is {}, got {t} tokens", self.block_size);
         }
         let pos = Tensor::arange(0u32, t as u32, x.device())?;
-        let mut h = self.wte.forward(x)?.broadcast_add(&self.wpe.forward(&pos)?)?;
+        let mut h = self
+            .wte
+            .forward(x)?
+            .broadcast_add(&self.wpe.forward(&pos)?)?;
         if train {
             h = candle_nn::ops::dropout(&h, self.dropout)?;
         }

@@ -5,8 +5,8 @@
 
 use super::config::{GoalMode, PolicyConfig};
 use super::gpt::Gpt;
-use candle_core::{bail, Module, Result, Tensor};
 use crate::encoders::linear::{linear, Linear};
+use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 /// `Linear → ReLU → … → Linear`, keyed `{0, 2, 4, …}` as in `nn.Sequential`.
