@@ -83,24 +83,40 @@ impl Linear {
     /// `gelu_erf(self(x))`, fused into the product's output on the fast path.
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
         #[cfg(feature = "mkl")]
-        if let Some(y) = self.forward_mkl(x, true)? {
+        if let Some(y) = self.forward_mkl(x, true, None)? {
             return Ok(y);
         }
         self.forward(x)?.gelu_erf()
+    }
+
+    /// `residual + self(x)` (a pre-norm block's skip connection), the residual preloaded
+    /// into the product's output on the fast path instead of a separate addition.
+    pub fn forward_add(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        #[cfg(feature = "mkl")]
+        if let Some(y) = self.forward_mkl(x, false, Some(residual))? {
+            return Ok(y);
+        }
+        residual + self.forward(x)?
     }
 
     /// The inference path through MKL: the bias preloaded into the output (`beta = 1`), the
     /// product in f32 or bf16, the GELU applied in place. `None` where it does not apply
     /// (another device or dtype, or a gradient to keep).
     #[cfg(feature = "mkl")]
-    fn forward_mkl(&self, x: &Tensor, gelu: bool) -> Result<Option<Tensor>> {
+    fn forward_mkl(
+        &self,
+        x: &Tensor,
+        gelu: bool,
+        residual: Option<&Tensor>,
+    ) -> Result<Option<Tensor>> {
         use super::mkl;
-        if !x.device().is_cpu()
-            || x.dtype() != candle_core::DType::F32
-            || self.weight.dtype() != candle_core::DType::F32
-            || x.track_op()
-            || self.weight.track_op()
-            || self.bias.as_ref().is_some_and(|b| b.track_op())
+        let plain = |t: &Tensor| {
+            t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && !t.track_op()
+        };
+        if !plain(x)
+            || !plain(&self.weight)
+            || self.bias.as_ref().is_some_and(|b| !plain(b))
+            || residual.is_some_and(|r| !plain(r))
         {
             return Ok(None);
         }
@@ -111,16 +127,32 @@ impl Linear {
         if kw != k {
             candle_core::bail!("Linear: input {:?} for weight [{n}, {kw}]", x.dims());
         }
-        let mut out = match &self.bias {
-            Some(b) => {
-                let b = b.to_vec1::<f32>()?;
-                let mut o = Vec::with_capacity(m * n);
-                (0..m).for_each(|_| o.extend_from_slice(&b));
+        let mut shape = lead.to_vec();
+        shape.push(n);
+        let bias = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
+        let mut out = match residual {
+            Some(r) => {
+                if r.dims() != shape.as_slice() {
+                    candle_core::bail!("Linear: residual {:?} for output {shape:?}", r.dims());
+                }
+                let mut o = r.flatten_all()?.to_vec1::<f32>()?;
+                if let Some(b) = &bias {
+                    for row in o.chunks_exact_mut(n) {
+                        row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+                    }
+                }
                 o
             }
-            None => mkl::scratch(m * n),
+            None => match &bias {
+                Some(b) => {
+                    let mut o = Vec::with_capacity(m * n);
+                    (0..m).for_each(|_| o.extend_from_slice(b));
+                    o
+                }
+                None => mkl::scratch(m * n),
+            },
         };
-        let beta = if self.bias.is_some() { 1.0 } else { 0.0 };
+        let beta = if bias.is_some() || residual.is_some() { 1.0 } else { 0.0 };
         let packed = self.packed_for(m, n, k)?;
         let x = x.contiguous()?;
         with_f32(&x, |xv| {
@@ -142,8 +174,6 @@ impl Linear {
         if gelu {
             mkl::gelu_inplace(&mut out);
         }
-        let mut shape = lead.to_vec();
-        shape.push(n);
         Ok(Some(Tensor::from_vec(out, shape, x.device())?))
     }
 }
@@ -207,7 +237,7 @@ pub fn linear_no_bias(input: usize, output: usize, vb: VarBuilder) -> Result<Lin
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         #[cfg(feature = "mkl")]
-        if let Some(y) = self.forward_mkl(x, false)? {
+        if let Some(y) = self.forward_mkl(x, false, None)? {
             return Ok(y);
         }
         let dims = x.dims().to_vec();

@@ -62,7 +62,7 @@ impl Config {
 
 /// The 16×16 stride-16 convolution as one product over unfolded patches: the same
 /// function as PyTorch's `Conv2d` (weight `[C, 3, 16, 16]` read as `[C, 768]`), with a
-/// cheap backward (candle's CPU conv2d backward is slow) and the OpenBLAS path at inference.
+/// cheap backward (candle's CPU conv2d backward is slow) and the MKL path at inference.
 struct PatchEmbed {
     proj: Linear,
     patch: usize,
@@ -122,13 +122,20 @@ impl Attention {
         })
     }
 
-    /// Returns the output and, when asked, the attention probabilities `[B, heads, N, N]`.
-    fn forward(&self, x: &Tensor, keep_attention: bool) -> Result<(Tensor, Option<Tensor>)> {
+    /// Returns `residual` + the attention output and, when asked, the attention
+    /// probabilities `[B, heads, N, N]`.
+    fn forward(
+        &self,
+        x: &Tensor,
+        residual: &Tensor,
+        keep_attention: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.num_heads;
         let qkv = self.qkv.forward(x)?;
         if let Some((out, attn)) = fused_attention(&qkv, self.num_heads, self.scale, false)? {
-            return Ok((self.proj.forward(&out)?, keep_attention.then_some(attn)));
+            let y = self.proj.forward_add(&out, residual)?;
+            return Ok((y, keep_attention.then_some(attn)));
         }
         // [B, N, 3, heads, hd] → [3, B, heads, N, hd]; feature index s*C + h*hd + d as in PyTorch.
         let qkv = qkv
@@ -142,7 +149,8 @@ impl Attention {
         let out = batched_matmul(&attn, &v, false)?.reshape((b, self.num_heads, n, hd))?;
         let out = out.transpose(1, 2)?.reshape((b, n, c))?;
         let attn = attn.reshape((b, self.num_heads, n, n))?;
-        Ok((self.proj.forward(&out)?, keep_attention.then_some(attn)))
+        let y = self.proj.forward_add(&out, residual)?;
+        Ok((y, keep_attention.then_some(attn)))
     }
 }
 
@@ -169,9 +177,10 @@ impl Mlp {
     }
 }
 
-impl Module for Mlp {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward_gelu(x)?)
+impl Mlp {
+    /// `residual + fc2(gelu(fc1(x)))`.
+    fn forward_add(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        self.fc2.forward_add(&self.fc1.forward_gelu(x)?, residual)
     }
 }
 
@@ -194,9 +203,8 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor, keep_attention: bool) -> Result<(Tensor, Option<Tensor>)> {
-        let (a, attn) = self.attn.forward(&self.norm1.forward(x)?, keep_attention)?;
-        let x = (x + a)?;
-        let x = (&x + self.mlp.forward(&self.norm2.forward(&x)?)?)?;
+        let (x, attn) = self.attn.forward(&self.norm1.forward(x)?, x, keep_attention)?;
+        let x = self.mlp.forward_add(&self.norm2.forward(&x)?, &x)?;
         Ok((x, attn))
     }
 }

@@ -5,7 +5,7 @@
 //!
 //! Training runs only differentiable candle ops (candle 0.11's fused LayerNorm and softmax
 //! pass no gradient). Inference (`train = false`) takes the fused LayerNorm and softmax and
-//! the OpenBLAS products of [`crate::encoders::linear`]: the same function to ≤ 1e-6
+//! the MKL products and fused attention of [`crate::encoders::linear`]: the same function to ≤ 1e-6
 //! (tested against the training path), several times faster at batch 1.
 
 use super::config::PolicyConfig;
@@ -77,7 +77,15 @@ impl CausalSelfAttention {
         })
     }
 
-    fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
+    /// `residual` + the attention output (with dropout in training).
+    fn forward(
+        &self,
+        x: &Tensor,
+        residual: &Tensor,
+        mask: &Tensor,
+        train: bool,
+        dropout: f32,
+    ) -> Result<Tensor> {
         let (b, t, c) = x.dims3()?;
         let hs = c / self.n_head;
         let fast = !train;
@@ -85,7 +93,7 @@ impl CausalSelfAttention {
         if fast {
             let scale = (hs as f64).powf(-0.5);
             if let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true)? {
-                return self.c_proj.forward(&y);
+                return self.c_proj.forward_add(&y, residual);
             }
         }
         let heads = |i: usize| {
@@ -109,11 +117,10 @@ impl CausalSelfAttention {
         let y = matmul4(&att, &v, false, fast)?
             .transpose(1, 2)?
             .reshape((b, t, c))?;
-        let y = self.c_proj.forward(&y)?;
         if train {
-            candle_nn::ops::dropout(&y, dropout)
+            residual + candle_nn::ops::dropout(&self.c_proj.forward(&y)?, dropout)?
         } else {
-            Ok(y)
+            self.c_proj.forward_add(&y, residual)
         }
     }
 }
@@ -139,17 +146,15 @@ impl Block {
 
     fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
         let fast = !train;
-        let x = (x + self
+        let x = self
             .attn
-            .forward(&self.ln_1.apply(x, fast)?, mask, train, dropout)?)?;
+            .forward(&self.ln_1.apply(x, fast)?, x, mask, train, dropout)?;
         let h = self.fc.forward_gelu(&self.ln_2.apply(&x, fast)?)?;
-        let h = self.proj.forward(&h)?;
-        let h = if train {
-            candle_nn::ops::dropout(&h, dropout)?
+        if train {
+            &x + candle_nn::ops::dropout(&self.proj.forward(&h)?, dropout)?
         } else {
-            h
-        };
-        x + h
+            self.proj.forward_add(&h, &x)
+        }
     }
 }
 
@@ -255,6 +260,6 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(d <= 1e-5, "max |Δ| = {d}");
-        eprintln!("fused/OpenBLAS inference vs differentiable ops: max |Δ| = {d:e}");
+        eprintln!("fused/MKL inference vs differentiable ops: max |Δ| = {d:e}");
     }
 }
