@@ -83,6 +83,17 @@ fn encode_one(encoder: &str, weights: &str) -> std::process::Output {
     ])
 }
 
+/// Each patch's best slot, `[B, 196, 7]` masks → flat.
+fn slot_argmax(masks: &Tensor) -> Vec<u32> {
+    masks
+        .argmax(2)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u32>()
+        .unwrap()
+}
+
 fn reference() -> HashMap<String, Tensor> {
     load(&fixtures().join("reference.safetensors"))
 }
@@ -152,20 +163,7 @@ fn spot_matches_the_pytorch_reference() {
         .unwrap();
     assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
     // Per-patch argmax identical except exact ties.
-    let ours = got["masks"]
-        .argmax(2)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<u32>()
-        .unwrap();
-    let theirs = refs["spot.masks"]
-        .argmax(2)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<u32>()
-        .unwrap();
+    let (ours, theirs) = (slot_argmax(&got["masks"]), slot_argmax(&refs["spot.masks"]));
     let margin = refs["spot.argmax_margin"]
         .flatten_all()
         .unwrap()
@@ -209,33 +207,11 @@ fn spot_in_bf16_stays_within_bf16_tolerance_of_pytorch_fp32() {
         &["--precision", "bf16"],
     );
     let refs = reference();
-    let peak = |t: &Tensor| {
-        t.abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
     let (tokens, want) = (&got["tokens"], &refs["spot.tokens"]);
-    let rel = max_abs_diff(tokens, want) / peak(want);
+    let zero = want.zeros_like().unwrap();
+    let rel = max_abs_diff(tokens, want) / max_abs_diff(want, &zero);
     let masks = max_abs_diff(&got["masks"], &refs["spot.masks"]);
-    let ours = got["masks"]
-        .argmax(2)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<u32>()
-        .unwrap();
-    let theirs = refs["spot.masks"]
-        .argmax(2)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<u32>()
-        .unwrap();
+    let (ours, theirs) = (slot_argmax(&got["masks"]), slot_argmax(&refs["spot.masks"]));
     let agree = ours.iter().zip(&theirs).filter(|(a, b)| a == b).count() as f64 / ours.len() as f64;
     eprintln!("bf16 vs fp32: slots max |Δ| / max |ref| = {rel:.2e}, masks max |Δ| = {masks:.2e}, argmax agreement {agree:.4}");
     assert!(

@@ -72,7 +72,11 @@ pub fn run(
             .stdin(Stdio::null())
             .stdout(std::fs::File::create(&log)?)
             .stderr(std::fs::File::options().append(true).open(&log)?);
-        for var in ["RAYON_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"] {
+        for var in [
+            "RAYON_NUM_THREADS",
+            "MKL_NUM_THREADS",
+            "OPENBLAS_NUM_THREADS",
+        ] {
             if std::env::var_os(var).is_none() {
                 cmd.env(var, &threads);
             }

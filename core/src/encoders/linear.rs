@@ -152,7 +152,11 @@ impl Linear {
                 None => mkl::scratch(m * n),
             },
         };
-        let beta = if bias.is_some() || residual.is_some() { 1.0 } else { 0.0 };
+        let beta = if bias.is_some() || residual.is_some() {
+            1.0
+        } else {
+            0.0
+        };
         let packed = self.packed_for(m, n, k)?;
         let x = x.contiguous()?;
         with_f32(&x, |xv| {
@@ -603,16 +607,7 @@ mod tests {
             .unwrap()
             .forward(&x)
             .unwrap();
-        let peak = want
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let rel = max_diff(&got, &want) / peak;
+        let rel = max_diff(&got, &want) / max_diff(&want, &want.zeros_like().unwrap());
         // Both operands rounded to 8 significant bits (2^-9 relative each), 256-term sums.
         assert!(rel > 0.0 && rel < 1e-2, "{rel}");
     }
@@ -626,16 +621,7 @@ mod tests {
         let ours = Linear::new(w.clone(), Some(b.clone())).forward(&x).unwrap();
         let want = candle_nn::Linear::new(w, Some(b)).forward(&x).unwrap();
         assert_eq!(ours.dims(), &[2, 5, 3]);
-        let d = (ours - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_diff(&ours, &want);
         assert!(d < 1e-5, "{d}");
     }
 
@@ -655,16 +641,7 @@ mod tests {
                 a.matmul(&b).unwrap(),
             ),
         ] {
-            let d = (ours - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = max_diff(&ours, &want);
             assert!(d < 1e-5, "{d}");
         }
     }

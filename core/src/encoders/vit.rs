@@ -203,7 +203,9 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor, keep_attention: bool) -> Result<(Tensor, Option<Tensor>)> {
-        let (x, attn) = self.attn.forward(&self.norm1.forward(x)?, x, keep_attention)?;
+        let (x, attn) = self
+            .attn
+            .forward(&self.norm1.forward(x)?, x, keep_attention)?;
         let x = self.mlp.forward_add(&self.norm2.forward(&x)?, &x)?;
         Ok((x, attn))
     }
