@@ -4,9 +4,9 @@
 # 13.4, the newest cudarc 0.19 knows), unpacked once into $SLOTSCOPE_CUDA (default
 # ~/.cache/slotscope/cuda-13.4); a separate target dir keeps the CPU build untouched.
 #
-# This proves the CUDA code compiles (Rust and every candle kernel, as PTX for sm_90). Linking a
-# binary needs the NVIDIA driver's libcuda.so as well; on a GPU machine with a toolkit, build
-# with `cargo build --features cuda` directly.
+# This proves the CUDA code compiles: core and candle with every kernel (PTX for sm_90) built,
+# the app type-checked. Linking a binary needs the NVIDIA driver's libcuda.so as well; on a GPU
+# machine with a toolkit, build with `cargo build --features cuda` directly.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$ROOT/scripts/env.sh"
@@ -26,5 +26,8 @@ export PATH="$R/bin:$R/nvvm/bin:$PATH" CUDA_HOME="$R" CUDA_ROOT="$R" CUDA_PATH="
 export CUDA_COMPUTE_CAP="${CUDA_COMPUTE_CAP:-90}" NVCC_APPEND_FLAGS="-I$R/include/cccl"
 export CARGO_TARGET_DIR="${SLOTSCOPE_CUDA_TARGET:-$HOME/.cache/slotscope/target-cuda}"
 nvcc --version | tail -1
-cd "$ROOT" && cargo build -p slotscope-core --features cuda "$@"
+cd "$ROOT"
+cargo build -p slotscope-core --features cuda "$@"
 echo "check_cuda: slotscope-core built with --features cuda (kernels for sm_$CUDA_COMPUTE_CAP)"
+cargo check -p slotscope --features cuda --bins "$@"
+echo "check_cuda: the slotscope binary type-checks with --features cuda (linking needs libcuda.so)"
