@@ -647,10 +647,13 @@ fn record_with_spot_logs_slot_masks_and_patch_counts() {
         "--compare",
         "dino-cls",
         "--soft-masks",
+        "--precision",
+        "bf16",
         "--out",
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("in bf16"), "{}", text(&o));
     let recs = recordings(&out);
     let store = &recs[0];
     // --compare: the other encoder's view of the same frames under its own root.

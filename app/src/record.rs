@@ -66,8 +66,9 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         (None, None, None) => Some((EncoderKind::SpotSmall, crate::bundled::encoder_weights())),
     };
     // Say what runs: the defaults pick models the user did not name.
+    let precision: slotscope_core::encoders::Precision = args.precision.into();
     eprintln!(
-        "policy: {}{} · encoder: {}",
+        "policy: {}{} · encoder: {}{}",
         match &policy {
             PolicySource::Expert => "expert (motion planner)".to_owned(),
             PolicySource::Checkpoint(d) => d.display().to_string(),
@@ -80,13 +81,16 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         match &encoder_choice {
             Some((kind, w)) => format!("{kind} ({})", w.display()),
             None => "none".into(),
+        },
+        match precision {
+            slotscope_core::encoders::Precision::Bf16 => " in bf16",
+            slotscope_core::encoders::Precision::F32 => "",
         }
     );
     let encoder = match &encoder_choice {
-        Some((kind, w)) => Some(crate::encode::load_encoder(
-            *kind,
-            w,
-            &candle_core::Device::Cpu,
+        Some((kind, w)) => Some(at_precision(
+            crate::encode::load_encoder(*kind, w, &candle_core::Device::Cpu)?,
+            precision,
         )?),
         None => None,
     };
@@ -95,7 +99,10 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         args.weights
             .as_deref()
             .or(encoder_choice.as_ref().map(|c| c.1.as_path())),
-    )?;
+    )?
+    .into_iter()
+    .map(|e| at_precision(e, precision))
+    .collect::<Result<Vec<_>>>()?;
     let calibration = crate::features::load_calibration(
         args.control
             .calibration
@@ -349,4 +356,12 @@ fn record_episode(
         },
         done.trace,
     ))
+}
+
+fn at_precision(
+    e: slotscope_core::encoders::Encoder,
+    p: slotscope_core::encoders::Precision,
+) -> Result<slotscope_core::encoders::Encoder> {
+    e.with_precision(p)
+        .map_err(|e| anyhow::anyhow!("{}", slotscope_core::encoders::plain_error(e)))
 }
