@@ -211,7 +211,7 @@ impl Linear {
 }
 
 /// Runs `f` on the values of a contiguous f32 CPU tensor.
-#[cfg(any(feature = "mkl", feature = "openblas"))]
+#[cfg(feature = "mkl")]
 pub(crate) fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     use candle_core::Storage;
     if !t.is_contiguous() {
