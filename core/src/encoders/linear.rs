@@ -109,6 +109,7 @@ impl Linear {
         gelu: bool,
         residual: Option<&Tensor>,
     ) -> Result<Option<Tensor>> {
+        use super::blas::{sgemm, Mat};
         use super::mkl;
         let plain = |t: &Tensor| {
             t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && !t.track_op()
@@ -168,8 +169,8 @@ impl Linear {
                 (Some(p), _) => p.compute(xv, &xb, beta, &mut out),
                 (None, Some(wb)) => mkl::gemm_bf16_wt(m, n, k, &xb, wb, beta, &mut out),
                 (None, None) => with_f32(&self.weight.contiguous()?, |wv| {
-                    let (a, b) = (mkl::Mat { data: xv, ld: k }, mkl::Mat { data: wv, ld: k });
-                    mkl::sgemm(m, n, k, 1.0, a, b, true, beta, &mut out, n);
+                    let (a, b) = (Mat { data: xv, ld: k }, Mat { data: wv, ld: k });
+                    sgemm(m, n, k, 1.0, a, b, true, beta, &mut out, n);
                     Ok(())
                 })?,
             }
@@ -211,7 +212,7 @@ impl Linear {
 }
 
 /// Runs `f` on the values of a contiguous f32 CPU tensor.
-#[cfg(feature = "mkl")]
+#[cfg(any(feature = "mkl", feature = "openblas"))]
 pub(crate) fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     use candle_core::Storage;
     if !t.is_contiguous() {
@@ -269,7 +270,8 @@ fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 /// the attention products, one `sgemm` per batch entry through the BLAS on the CPU.
 #[cfg(any(feature = "mkl", feature = "openblas"))]
 pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
-    use candle_core::{DType, Storage};
+    use super::blas::{sgemm, Mat};
+    use candle_core::DType;
     if !a.device().is_cpu()
         || a.dtype() != DType::F32
         || b.dtype() != DType::F32
@@ -291,45 +293,24 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tenso
             b.dims()
         );
     }
-    #[cfg(feature = "mkl")]
-    super::mkl::init();
     let mut out = vec![0f32; batch * m * n];
-    {
-        let (as_, al) = a.storage_and_layout();
-        let (bs, bl) = b.storage_and_layout();
-        let (Storage::Cpu(as_), Storage::Cpu(bs)) = (&*as_, &*bs) else {
-            unreachable!("checked: CPU tensors")
-        };
-        let av = &as_.as_slice::<f32>()?[al.start_offset()..];
-        let bv = &bs.as_slice::<f32>()?[bl.start_offset()..];
-        let (tb, ldb) = if transpose_b {
-            (cblas_sys::CBLAS_TRANSPOSE::CblasTrans, k)
-        } else {
-            (cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans, n)
-        };
-        for i in 0..batch {
-            // SAFETY: contiguous row-major operands of the checked shapes; each call reads
-            // its own a/b slices and writes its own m·n block of out.
-            unsafe {
-                cblas_sys::cblas_sgemm(
-                    cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
-                    cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans,
-                    tb,
-                    m as i32,
-                    n as i32,
-                    k as i32,
-                    1.0,
-                    av[i * m * k..].as_ptr(),
-                    k as i32,
-                    bv[i * k * n..].as_ptr(),
-                    ldb as i32,
-                    0.0,
-                    out[i * m * n..].as_mut_ptr(),
-                    n as i32,
-                );
+    with_f32(&a, |av| {
+        with_f32(&b, |bv| {
+            let ldb = if transpose_b { k } else { n };
+            for (i, o) in out.chunks_exact_mut(m * n).enumerate() {
+                let a = Mat {
+                    data: &av[i * m * k..(i + 1) * m * k],
+                    ld: k,
+                };
+                let b = Mat {
+                    data: &bv[i * k * n..(i + 1) * k * n],
+                    ld: ldb,
+                };
+                sgemm(m, n, k, 1.0, a, b, transpose_b, 0.0, o, n);
             }
-        }
-    }
+            Ok(())
+        })
+    })?;
     Tensor::from_vec(out, (batch, m, n), a.device())
 }
 
@@ -364,7 +345,8 @@ pub fn fused_attention(
 
 #[cfg(feature = "mkl")]
 fn attention_mkl(qkv: &Tensor, h: usize, scale: f32, causal: bool) -> Result<(Tensor, Tensor)> {
-    use super::mkl::{scratch, sequential, sgemm, softmax_rows_inplace, Mat};
+    use super::blas::{sgemm, Mat};
+    use super::mkl::{scratch, sequential, softmax_rows_inplace};
     use rayon::prelude::*;
     let (b, n, c3) = qkv.dims3()?;
     let c = c3 / 3;
@@ -480,11 +462,12 @@ fn fallback(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::Device;
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    /// max |a − b| (core's tests; the integration tests have `tests/support`'s).
+    pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
             .abs()

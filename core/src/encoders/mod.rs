@@ -10,6 +10,8 @@
 //!
 //! The policy and the debugger only see [`EncoderOutput`], never the kind.
 
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+mod blas;
 pub mod checkpoint;
 pub mod linear;
 #[cfg(feature = "mkl")]

@@ -249,16 +249,7 @@ mod tests {
         .unwrap();
         let slow = gpt.forward(&x, true).unwrap();
         let fast = gpt.forward(&x, false).unwrap();
-        let d = (slow - fast)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::encoders::linear::tests::max_diff(&slow, &fast);
         assert!(d <= 1e-5, "max |Δ| = {d}");
         eprintln!("fused/MKL inference vs differentiable ops: max |Δ| = {d:e}");
     }
