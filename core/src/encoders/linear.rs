@@ -212,7 +212,6 @@ impl Linear {
 }
 
 /// Runs `f` on the values of a contiguous f32 CPU tensor.
-#[cfg(any(feature = "mkl", feature = "openblas"))]
 pub(crate) fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     use candle_core::Storage;
     if !t.is_contiguous() {
@@ -321,98 +320,99 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tenso
 
 /// Multi-head attention straight on a `[b, n, 3c]` qkv buffer (PyTorch's layout: q, k, v
 /// side by side, head h at columns h·hd of each), on the inference fast path: returns the
-/// `[b, n, c]` output and the `[b, heads, n, n]` probabilities, or `None` where it does not
-/// apply (no `mkl` feature, another device or dtype, or a gradient to keep).
+/// `[b, m, c]` output and the `[b, heads, m, n]` probabilities of the `m = n − first_query`
+/// queries from row `first_query` on (0: every row), or `None` where it does not apply (no
+/// `mkl` feature, another device or dtype, or a gradient to keep).
 ///
 /// q, k and v are strided views of the buffer (leading dimension 3c) and the scale rides in
 /// the first product's alpha: no head split, transpose or scaling pass. `causal` masks each
-/// query's later keys (the policy's token-level lower-triangular mask). The heads run in
-/// parallel on rayon's threads, each with single-threaded MKL (a 197×197×64 product is too
-/// small for MKL's own fork-join), and land in their columns of the output.
+/// query's later keys (the policy's token-level lower-triangular mask). Each product runs for
+/// all heads in one batched MKL call on its OpenMP threads (a rayon pool beside them cost a
+/// policy step more in thread hand-offs than the products took).
 pub fn fused_attention(
     qkv: &Tensor,
     heads: usize,
     scale: f64,
     causal: bool,
+    first_query: usize,
 ) -> Result<Option<(Tensor, Tensor)>> {
     #[cfg(feature = "mkl")]
     if qkv.device().is_cpu() && qkv.dtype() == candle_core::DType::F32 && !qkv.track_op() {
-        return attention_mkl(qkv, heads, scale as f32, causal).map(Some);
+        return attention_mkl(qkv, heads, scale as f32, causal, first_query).map(Some);
     }
-    let _ = (qkv, heads, scale, causal);
+    let _ = (qkv, heads, scale, causal, first_query);
     Ok(None)
 }
 
 #[cfg(feature = "mkl")]
-fn attention_mkl(qkv: &Tensor, h: usize, scale: f32, causal: bool) -> Result<(Tensor, Tensor)> {
-    use super::blas::{sgemm, Mat};
-    use super::mkl::{scratch, sequential, softmax_rows_inplace};
-    use rayon::prelude::*;
+fn attention_mkl(
+    qkv: &Tensor,
+    h: usize,
+    scale: f32,
+    causal: bool,
+    q0: usize,
+) -> Result<(Tensor, Tensor)> {
+    use super::blas::{sgemm_batch_strided, Mat};
+    use super::mkl::{scratch, softmax_rows_inplace};
     let (b, n, c3) = qkv.dims3()?;
     let c = c3 / 3;
-    if c3 % 3 != 0 || c % h != 0 {
-        candle_core::bail!("attention: qkv {:?} for {h} heads", qkv.dims());
+    if c3 % 3 != 0 || c % h != 0 || q0 >= n {
+        candle_core::bail!(
+            "attention: qkv {:?} for {h} heads, queries from row {q0}",
+            qkv.dims()
+        );
     }
-    let hd = c / h;
+    let (hd, m) = (c / h, n - q0);
     let qkv = qkv.contiguous()?;
-    let mut attn = scratch(b * h * n * n);
-    let mut out = scratch(b * n * c);
+    let mut attn = scratch(b * h * m * n);
+    let mut out = scratch(b * m * c);
+    let mut heads_out = scratch(h * m * hd);
     with_f32(&qkv, |v| {
-        let per_head: Vec<Vec<f32>> = attn
-            .par_chunks_exact_mut(n * n)
-            .enumerate()
-            .map(|(bh, a)| {
-                sequential(|| {
-                    let base = (bh / h) * n * c3 + (bh % h) * hd;
-                    let q = Mat {
-                        data: &v[base..],
-                        ld: c3,
-                    };
-                    let k = Mat {
-                        data: &v[base + c..],
-                        ld: c3,
-                    };
-                    sgemm(n, n, hd, scale, q, k, true, 0.0, a, n);
-                    if causal {
-                        for (i, row) in a.chunks_exact_mut(n).enumerate() {
-                            row[i + 1..].fill(f32::NEG_INFINITY);
-                        }
-                    }
-                    softmax_rows_inplace(a, n);
-                    let vv = Mat {
-                        data: &v[base + 2 * c..],
-                        ld: c3,
-                    };
-                    let mut o = scratch(n * hd);
-                    sgemm(
-                        n,
-                        hd,
-                        n,
-                        1.0,
-                        Mat { data: a, ld: n },
-                        vv,
-                        false,
-                        0.0,
-                        &mut o,
-                        hd,
-                    );
-                    o
-                })
-            })
-            .collect();
-        for (bh, o) in per_head.iter().enumerate() {
-            let (bi, hi) = (bh / h, bh % h);
-            for (row, src) in o.chunks_exact(hd).enumerate() {
-                let at = (bi * n + row) * c + hi * hd;
-                out[at..at + hd].copy_from_slice(src);
+        for bi in 0..b {
+            let seq = &v[bi * n * c3..(bi + 1) * n * c3];
+            let a = &mut attn[bi * h * m * n..(bi + 1) * h * m * n];
+            // Every head's scores q·kᵀ in one call; head i is the column block i·hd.
+            let q = Mat {
+                data: &seq[q0 * c3..],
+                ld: c3,
+            };
+            let k = Mat {
+                data: &seq[c..],
+                ld: c3,
+            };
+            sgemm_batch_strided((m, n, hd), scale, (q, hd), (k, hd), true, 0.0, (a, n, m * n), h);
+            // A causal row sees keys up to its own position: the softmax runs over that prefix
+            // and the rest is exactly 0, as exp(−∞) would give.
+            softmax_rows_inplace(a, n, |i| if causal { q0 + i % m + 1 } else { n });
+            let p = Mat { data: &*a, ld: n };
+            let vv = Mat {
+                data: &seq[2 * c..],
+                ld: c3,
+            };
+            sgemm_batch_strided(
+                (m, hd, n),
+                1.0,
+                (p, m * n),
+                (vv, hd),
+                false,
+                0.0,
+                (&mut heads_out, hd, m * hd),
+                h,
+            );
+            // Each head's [m, hd] output into its column block of the [m, c] result.
+            for (hi, o) in heads_out.chunks_exact(m * hd).enumerate() {
+                for (row, src) in o.chunks_exact(hd).enumerate() {
+                    let at = (bi * m + row) * c + hi * hd;
+                    out[at..at + hd].copy_from_slice(src);
+                }
             }
         }
         Ok(())
     })?;
     let dev = qkv.device();
     Ok((
-        Tensor::from_vec(out, (b, n, c), dev)?,
-        Tensor::from_vec(attn, (b, h, n, n), dev)?,
+        Tensor::from_vec(out, (b, m, c), dev)?,
+        Tensor::from_vec(attn, (b, h, m, n), dev)?,
     ))
 }
 
@@ -439,9 +439,67 @@ impl Module for LayerNorm {
         if x.track_op() || self.weight.track_op() {
             candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
         } else {
-            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
+            layer_norm_inference(x, &self.weight, &self.bias, self.eps as f32)
         }
     }
+}
+
+/// LayerNorm over the last dimension at inference. On the CPU in f32: two passes per row
+/// (mean, then the centred variance) on this thread, in vectorised lanes — candle's kernel
+/// runs one serial chain per row on rayon's threads, which at a policy step's 85 rows cost
+/// more in hand-offs than the arithmetic (and woke a second thread pool beside MKL's).
+pub(crate) fn layer_norm_inference(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let plain = |t: &Tensor| t.device().is_cpu() && t.dtype() == candle_core::DType::F32;
+    if !(plain(&x) && plain(w) && plain(b)) {
+        return candle_nn::ops::layer_norm(&x, w, b, eps);
+    }
+    let (w, b) = (w.to_vec1::<f32>()?, b.to_vec1::<f32>()?);
+    let n = w.len();
+    if x.dims().last() != Some(&n) || b.len() != n {
+        candle_core::bail!("LayerNorm({n}) on {:?}", x.dims());
+    }
+    let out = with_f32(&x, |xv| {
+        let mut out = vec![0f32; xv.len()];
+        for (xr, o) in xv.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
+            let mean = lanes(xr, 0.0, |a, v| a + v) / n as f32;
+            o.iter_mut().zip(xr).for_each(|(o, v)| *o = v - mean);
+            let var = sum_of_squares(o) / n as f32;
+            let inv = 1.0 / (var + eps).sqrt();
+            o.iter_mut()
+                .zip(w.iter().zip(&b))
+                .for_each(|(o, (w, b))| *o = *o * inv * w + b);
+        }
+        Ok(out)
+    })?;
+    Tensor::from_vec(out, x.dims(), x.device())
+}
+
+/// A reduction over 16 independent lanes, which the compiler keeps in one vector register
+/// (a plain fold is one serial chain).
+pub(crate) fn lanes(r: &[f32], init: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
+    let mut acc = [init; 16];
+    let chunks = r.chunks_exact(16);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a = f(*a, *v);
+        }
+    }
+    tail.iter().chain(acc.iter()).copied().fold(init, f)
+}
+
+/// `Σ v²` over 16 independent lanes (see [`lanes`]).
+fn sum_of_squares(r: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let chunks = r.chunks_exact(16);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += v * v;
+        }
+    }
+    tail.iter().map(|v| v * v).chain(acc).sum()
 }
 
 /// Softmax over the last dimension (fused unless a gradient is needed).
@@ -559,19 +617,21 @@ pub(crate) mod tests {
     fn fused_attention_matches_the_composed_ops() {
         let d = Device::Cpu;
         let qkv = Tensor::randn(0f32, 1.0, (2, 9, 3 * 12), &d).unwrap();
-        for causal in [false, true] {
-            let Some((o, a)) = fused_attention(&qkv, 3, 0.5, causal).unwrap() else {
+        for (causal, q0) in [(false, 0), (true, 0), (true, 6), (false, 8)] {
+            let Some((o, a)) = fused_attention(&qkv, 3, 0.5, causal, q0).unwrap() else {
                 if cfg!(feature = "mkl") {
                     panic!("the fused path applies to plain f32 CPU tensors");
                 }
                 return;
             };
             let (wo, wa) = composed_attention(&qkv, 3, 0.5, causal);
-            assert_eq!((o.dims(), a.dims()), (&[2, 9, 12][..], &[2, 3, 9, 9][..]));
+            let m = 9 - q0;
+            let (wo, wa) = (wo.narrow(1, q0, m).unwrap(), wa.narrow(2, q0, m).unwrap());
+            assert_eq!((o.dims(), a.dims()), (&[2, m, 12][..], &[2, 3, m, 9][..]));
             let (d_o, d_a) = (max_diff(&o, &wo), max_diff(&a, &wa));
             assert!(
                 d_o < 1e-5 && d_a < 1e-6,
-                "causal {causal}: out {d_o}, probabilities {d_a}"
+                "causal {causal}, queries from {q0}: out {d_o}, probabilities {d_a}"
             );
         }
     }
@@ -629,3 +689,4 @@ pub(crate) mod tests {
         }
     }
 }
+

@@ -5,6 +5,7 @@
 //! Everything here works on plain row-major `f32` slices; `linear.rs` and `vit.rs` check
 //! shapes and wrap the results in tensors.
 
+use super::linear::lanes;
 use std::sync::Once;
 
 const MKL_THREADING_GNU: i32 = 3;
@@ -14,7 +15,6 @@ const VML_LA: u64 = 1;
 
 extern "C" {
     fn MKL_Set_Threading_Layer(code: i32) -> i32;
-    fn MKL_Set_Num_Threads_Local(n: i32) -> i32;
     fn vmsCdfNorm(n: i64, a: *const f32, r: *mut f32, mode: u64);
     fn vmsExp(n: i64, a: *const f32, r: *mut f32, mode: u64);
     fn vmsMul(n: i64, a: *const f32, b: *const f32, r: *mut f32, mode: u64);
@@ -111,18 +111,6 @@ pub fn init() {
             }
         }
     });
-}
-
-/// Runs `f` with MKL single-threaded on this thread: for work that is already split across
-/// rayon's threads (one attention head each), where MKL's own fork-join per small product
-/// costs more than the product.
-pub fn sequential<R>(f: impl FnOnce() -> R) -> R {
-    init();
-    // SAFETY: thread-local setters; 0 restores the global setting.
-    let prev = unsafe { MKL_Set_Num_Threads_Local(1) };
-    let r = f();
-    unsafe { MKL_Set_Num_Threads_Local(prev) };
-    r
 }
 
 const CBLAS_B_MATRIX: i32 = 162;
@@ -337,34 +325,26 @@ pub fn gelu_inplace(x: &mut [f32]) {
     }
 }
 
-/// Softmax of each `row`-long row of `x`, in place (exponentials through `vsExp`).
-pub fn softmax_rows_inplace(x: &mut [f32], row: usize) {
+/// Softmax of each `row`-long row of `x` in place, over its first `len(i)` entries (row `i`);
+/// the rest of the row becomes exactly 0 (a causal row's masked keys). One `vsExp` call on
+/// the whole buffer: a call per short row costs more than its exponentials.
+pub fn softmax_rows_inplace(x: &mut [f32], row: usize, len: impl Fn(usize) -> usize) {
     init();
     assert!(row > 0 && x.len() % row == 0);
-    for r in x.chunks_exact_mut(row) {
-        let max = lanes(r, f32::NEG_INFINITY, f32::max);
-        r.iter_mut().for_each(|v| *v -= max);
+    for (i, r) in x.chunks_exact_mut(row).enumerate() {
+        let (live, masked) = r.split_at_mut(len(i).clamp(1, row));
+        let max = lanes(live, f32::NEG_INFINITY, f32::max);
+        live.iter_mut().for_each(|v| *v -= max);
+        masked.fill(0.0); // finite, so exp stays on its fast path; zeroed below
     }
     // SAFETY: in place over x.len() values.
     unsafe { vmsExp(x.len() as i64, x.as_ptr(), x.as_mut_ptr(), VML_LA) };
-    for r in x.chunks_exact_mut(row) {
-        let inv = 1.0 / lanes(r, 0.0, |a, b| a + b);
-        r.iter_mut().for_each(|v| *v *= inv);
+    for (i, r) in x.chunks_exact_mut(row).enumerate() {
+        let (live, masked) = r.split_at_mut(len(i).clamp(1, row));
+        let inv = 1.0 / lanes(live, 0.0, |a, b| a + b);
+        live.iter_mut().for_each(|v| *v *= inv);
+        masked.fill(0.0);
     }
-}
-
-/// A reduction over 16 independent lanes, which the compiler keeps in one vector register
-/// (a plain fold is one serial chain).
-fn lanes(r: &[f32], init: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
-    let mut acc = [init; 16];
-    let chunks = r.chunks_exact(16);
-    let tail = chunks.remainder();
-    for c in chunks {
-        for (a, v) in acc.iter_mut().zip(c) {
-            *a = f(*a, *v);
-        }
-    }
-    tail.iter().chain(acc.iter()).copied().fold(init, f)
 }
 
 /// A buffer of `n` values that the next BLAS call overwrites whole (`beta = 0`): no zero-fill pass.
@@ -375,3 +355,4 @@ pub fn scratch(n: usize) -> Vec<f32> {
     unsafe { v.set_len(n) };
     v
 }
+

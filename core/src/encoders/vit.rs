@@ -133,7 +133,7 @@ impl Attention {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.num_heads;
         let qkv = self.qkv.forward(x)?;
-        if let Some((out, attn)) = fused_attention(&qkv, self.num_heads, self.scale, false)? {
+        if let Some((out, attn)) = fused_attention(&qkv, self.num_heads, self.scale, false, 0)? {
             let y = self.proj.forward_add(&out, residual)?;
             return Ok((y, keep_attention.then_some(attn)));
         }

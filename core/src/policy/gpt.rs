@@ -4,9 +4,10 @@
 //! `transformer.ln_f`, `lm_head` (no bias). The `attn.bias` mask buffer is not a parameter.
 //!
 //! Training runs only differentiable candle ops (candle 0.11's fused LayerNorm and softmax
-//! pass no gradient). Inference (`train = false`) takes the fused LayerNorm and softmax and
-//! the MKL products and fused attention of [`crate::encoders::linear`]: the same function to ≤ 1e-6
-//! (tested against the training path), several times faster at batch 1.
+//! pass no gradient). Inference (`train = false`) takes the LayerNorm, MKL products and fused
+//! attention of [`crate::encoders::linear`], and a policy step ([`Gpt::forward_last`]) runs
+//! the last block for the last token alone: the same function to ≤ 1e-5 (tested against the
+//! training path), several times faster at batch 1.
 
 use super::config::PolicyConfig;
 use crate::encoders::linear::fused_attention;
@@ -32,7 +33,7 @@ impl LayerNorm {
 impl LayerNorm {
     fn apply(&self, x: &Tensor, fast: bool) -> Result<Tensor> {
         if fast {
-            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, 1e-5)
+            crate::encoders::linear::layer_norm_inference(x, &self.weight, &self.bias, 1e-5)
         } else {
             candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
         }
@@ -92,7 +93,7 @@ impl CausalSelfAttention {
         let qkv = self.c_attn.forward(x)?;
         if fast {
             let scale = (hs as f64).powf(-0.5);
-            if let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true)? {
+            if let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true, 0)? {
                 return self.c_proj.forward_add(&y, residual);
             }
         }
@@ -122,6 +123,21 @@ impl CausalSelfAttention {
         } else {
             self.c_proj.forward_add(&y, residual)
         }
+    }
+
+    /// Inference for the last query alone: `residual`'s last row + its attention output,
+    /// `[B, 1, C]` (keys and values still from every row); `None` off the fast path.
+    fn forward_last(&self, x: &Tensor, residual: &Tensor) -> Result<Option<Tensor>> {
+        let (_, t, c) = x.dims3()?;
+        let qkv = self.c_attn.forward(x)?;
+        let scale = ((c / self.n_head) as f64).powf(-0.5);
+        let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true, t - 1)? else {
+            return Ok(None);
+        };
+        Ok(Some(
+            self.c_proj
+                .forward_add(&y, &residual.narrow(1, t - 1, 1)?.contiguous()?)?,
+        ))
     }
 }
 
@@ -156,6 +172,15 @@ impl Block {
             self.proj.forward_add(&h, &x)
         }
     }
+
+    /// Inference for the last row alone (see [`Gpt::forward_last`]); `None` off the fast path.
+    fn forward_last(&self, x: &Tensor) -> Result<Option<Tensor>> {
+        let Some(x) = self.attn.forward_last(&self.ln_1.apply(x, true)?, x)? else {
+            return Ok(None);
+        };
+        let h = self.fc.forward_gelu(&self.ln_2.apply(&x, true)?)?;
+        Ok(Some(self.proj.forward_add(&h, &x)?))
+    }
 }
 
 pub struct Gpt {
@@ -187,23 +212,50 @@ impl Gpt {
 
     /// `x [B, T, token_dim]` → `[B, T, gpt_output_dim]` for every position.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut h = self.embed(x, train)?;
+        let mask = causal_mask(x.dim(1)?, x.device(), x.dtype())?;
+        for block in &self.blocks {
+            h = block.forward(&h, &mask, train, self.dropout)?;
+        }
+        self.lm_head.forward(&self.ln_f.apply(&h, !train)?)
+    }
+
+    /// Inference at the last position alone, `[B, 1, gpt_output_dim]`: what a policy step
+    /// reads (the current frame's action token is the last token). Under the causal mask the
+    /// earlier blocks still run on every position (the last block's keys and values), but the
+    /// last block's query, projection and MLP, `ln_f` and the head run on one row: ~1/9 of
+    /// the step's products.
+    pub fn forward_last(&self, x: &Tensor) -> Result<Tensor> {
+        let t = x.dim(1)?;
+        let mut h = self.embed(x, false)?;
+        let mask = causal_mask(t, x.device(), x.dtype())?;
+        let (last, rest) = self.blocks.split_last().expect("a GPT has at least one block");
+        for block in rest {
+            h = block.forward(&h, &mask, false, 0.0)?;
+        }
+        let h = match last.forward_last(&h)? {
+            Some(h) => h,
+            None => last.forward(&h, &mask, false, 0.0)?.narrow(1, t - 1, 1)?,
+        };
+        self.lm_head.forward(&self.ln_f.apply(&h, true)?)
+    }
+
+    /// Token embedding + learned position embedding (dropout in training).
+    fn embed(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let (_b, t, _) = x.dims3()?;
         if t > self.block_size {
             candle_core::bail!("GPT block size is {}, got {t} tokens", self.block_size);
         }
         let pos = Tensor::arange(0u32, t as u32, x.device())?;
-        let mut h = self
+        let h = self
             .wte
             .forward(x)?
             .broadcast_add(&self.wpe.forward(&pos)?)?;
         if train {
-            h = candle_nn::ops::dropout(&h, self.dropout)?;
+            candle_nn::ops::dropout(&h, self.dropout)
+        } else {
+            Ok(h)
         }
-        let mask = causal_mask(t, x.device(), x.dtype())?;
-        for block in &self.blocks {
-            h = block.forward(&h, &mask, train, self.dropout)?;
-        }
-        self.lm_head.forward(&self.ln_f.apply(&h, !train)?)
     }
 }
 
@@ -252,5 +304,10 @@ mod tests {
         let d = crate::encoders::linear::tests::max_diff(&slow, &fast);
         assert!(d <= 1e-5, "max |Δ| = {d}");
         eprintln!("fused/MKL inference vs differentiable ops: max |Δ| = {d:e}");
+        let t = cfg.block_size();
+        let last = gpt.forward_last(&x).unwrap();
+        assert_eq!(last.dims(), &[2, 1, cfg.gpt_output_dim]);
+        let dl = crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
+        assert!(dl <= 1e-5, "last position: max |Δ| = {dl}");
     }
 }

@@ -122,8 +122,13 @@ impl Policy {
 
     /// The raw chunk `[B, H, action_dim]`: normalised joint targets, then the gripper logit.
     pub fn forward(&self, x: &PolicyInputs, train: bool) -> Result<Tensor> {
-        let per_frame = self.action_token_outputs(x, train)?;
-        let h = per_frame.narrow(1, self.cfg.frames - 1, 1)?.squeeze(1)?; // the current frame's
+        let h = if train {
+            let per_frame = self.action_token_outputs(x, true)?;
+            per_frame.narrow(1, self.cfg.frames - 1, 1)?.squeeze(1)? // the current frame's
+        } else {
+            // The current frame's action token is the sequence's last token.
+            self.gpt.forward_last(&self.tokens(x)?)?.squeeze(1)?
+        };
         let b = h.dim(0)?;
         self.action_head
             .forward(&h)?
