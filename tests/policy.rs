@@ -1,6 +1,7 @@
 //! Policy parity: the candle policy against a PyTorch policy with the same weights
 //! (`tests/reference/policy.py`: LeRobot's VQ-BeT GPT names, buffers included). Tolerance:
-//! action chunk max |Δ| ≤ 1e-5 (fp32).
+//! action chunk max |Δ| ≤ 1e-5 (fp32); with bf16 dense layers, ≤ 1e-2 of the chunk's largest
+//! value.
 
 mod support;
 
@@ -56,6 +57,28 @@ fn paper_policy_without_a_goal_token_matches_pytorch() {
 #[test]
 fn paper_policy_with_the_3d_oracle_matches_pytorch() {
     check(GoalMode::ThreeDOracle, "3d-oracle");
+}
+
+/// bf16 dense layers (AMX through MKL) against PyTorch fp32: the chunk within bf16 rounding
+/// (relative to its largest value), and not the fp32 result (the bf16 path really ran).
+#[test]
+fn paper_policy_in_bf16_stays_within_bf16_tolerance_of_pytorch_fp32() {
+    let (policy, io) = reference_policy(GoalMode::TwoDExact, "2d-exact");
+    let policy = policy
+        .with_precision(slotscope_core::encoders::Precision::Bf16)
+        .unwrap();
+    let inputs = PolicyInputs {
+        visual: io["visual"].clone(),
+        proprio: io["proprio"].clone(),
+        goal: io.get("goal").cloned(),
+    };
+    let ours = policy.forward(&inputs, false).unwrap();
+    let want = &io["chunk"];
+    let scale = want.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    let rel = max_abs_diff(&ours, want) / scale;
+    eprintln!("bf16 policy vs PyTorch fp32: chunk max |Δ| / max |chunk| = {rel:e}");
+    assert!(rel <= 1e-2, "bf16 chunk: max |Δ| / max |chunk| = {rel:e}");
+    assert!(rel > 1e-6, "bf16 chunk equals fp32: the bf16 path did not run");
 }
 
 #[test]

@@ -1,6 +1,7 @@
 //! `slotscope bench encoder`: each encoder on one policy step (both 224² views, batched),
 //! against the PyTorch reference on the same machine, images and weights, in one run.
 
+use crate::bench_server::{median, TorchServer};
 use crate::cli::BenchEncoderArgs;
 use crate::encode::load_image;
 use anyhow::{bail, Context, Result};
@@ -13,11 +14,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-fn reference_dir() -> PathBuf {
+pub(crate) fn reference_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference")
 }
 
-fn python() -> PathBuf {
+pub(crate) fn python() -> PathBuf {
     crate::python::venv_dir().join("bin/python")
 }
 
@@ -69,75 +70,6 @@ fn time_step(enc: &Encoder, x: &candle_core::Tensor) -> Result<f64> {
     Ok(t0.elapsed().as_secs_f64() * 1e3)
 }
 
-/// `tests/reference/bench.py --serve`: the PyTorch encoders, one timed step per request.
-struct Server {
-    child: std::process::Child,
-    stdin: std::process::ChildStdin,
-    stdout: std::io::BufReader<std::process::ChildStdout>,
-    torch: String,
-}
-
-impl Server {
-    fn start(weights: &Path, threads: usize) -> Result<Server> {
-        use std::process::Stdio;
-        let mut child = Command::new(python())
-            .arg(reference_dir().join("bench.py"))
-            .arg("--serve")
-            .arg("--weights")
-            .arg(weights)
-            .args(["--threads", &threads.to_string()])
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .spawn()
-            .context("running tests/reference/bench.py")?;
-        let stdin = child.stdin.take().expect("piped");
-        let stdout = std::io::BufReader::new(child.stdout.take().expect("piped"));
-        let mut s = Server {
-            child,
-            stdin,
-            stdout,
-            torch: String::new(),
-        };
-        let ready = s.reply()?;
-        s.torch = ready["_torch"].as_str().unwrap_or("?").to_owned();
-        Ok(s)
-    }
-
-    fn reply(&mut self) -> Result<serde_json::Value> {
-        use std::io::BufRead;
-        let mut line = String::new();
-        self.stdout.read_line(&mut line)?;
-        if line.is_empty() {
-            let status = self.child.wait()?;
-            bail!("tests/reference/bench.py --serve exited ({status}); its traceback is above");
-        }
-        serde_json::from_str(&line).with_context(|| format!("bench.py answered {line:?}"))
-    }
-
-    fn step(&mut self, encoder: &str, mode: &str) -> Result<f64> {
-        use std::io::Write;
-        writeln!(self.stdin, "{encoder} {mode}")?;
-        self.stdin.flush()?;
-        self.reply()?["ms"]
-            .as_f64()
-            .context("bench.py: a reply without ms")
-    }
-
-    fn finish(self) -> Result<()> {
-        let Server {
-            mut child, stdin, ..
-        } = self;
-        drop(stdin);
-        child.wait()?;
-        Ok(())
-    }
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
-}
-
 pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     let (dir, weights) = fixtures(args.weights.as_deref())?;
     let images = [
@@ -159,7 +91,13 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
     // so both sides see the same machine load (this VM's speed drifts by ±30 %).
     let mut server = if big {
         bar.set_message("starting PyTorch");
-        Some(Server::start(&weights, threads)?)
+        let args = [
+            "--weights".to_owned(),
+            weights.display().to_string(),
+            "--threads".into(),
+            threads.to_string(),
+        ];
+        Some(TorchServer::start("bench.py", &args)?)
     } else {
         None
     };
@@ -187,12 +125,12 @@ pub fn run(args: &BenchEncoderArgs) -> Result<()> {
             };
             timed(0, time_step(&enc, &x)?);
             if let (Some(s), true) = (server.as_mut(), kind != EncoderKind::SpotSmall) {
-                timed(1, s.step(kind.id(), "fp32")?);
+                timed(1, s.step(&format!("{} fp32", kind.id()))?);
             }
             if let Some(e) = &enc16 {
                 timed(2, time_step(e, &x)?);
                 if let (Some(s), true) = (server.as_mut(), kind != EncoderKind::SpotSmall) {
-                    timed(3, s.step(kind.id(), "bf16")?);
+                    timed(3, s.step(&format!("{} bf16", kind.id()))?);
                 }
             }
         }

@@ -1,27 +1,24 @@
-//! `slotscope bench policy`: the paper's policy (2d-exact goal) on one policy step (batch 1)
-//! and one AdamW training step (batch 32), candle against PyTorch (`tests/reference/bench_policy.py`)
-//! on the same machine in the same run.
+//! `slotscope bench policy`: the paper's policy (2d-exact goal) on one policy step (batch 1;
+//! fp32, and with bf16 dense layers against PyTorch fp32 and PyTorch's bf16 autocast) and one
+//! AdamW training step (batch 32), candle against PyTorch (`tests/reference/bench_policy.py`,
+//! a timing server) on the same machine in the same run, alternating step by step.
 
 use crate::cli::BenchPolicyArgs;
-use anyhow::{bail, Context, Result};
+use crate::bench_server::{median, TorchServer};
+use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
+use indicatif::{ProgressBar, ProgressStyle};
+use slotscope_core::encoders::Precision;
 use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
-use std::path::Path;
 use std::time::Instant;
 
-fn median_ms(mut f: impl FnMut() -> Result<()>, warmup: u32, iters: u32) -> Result<f64> {
-    let mut t = Vec::new();
-    for i in 0..warmup + iters {
-        let t0 = Instant::now();
-        f()?;
-        if i >= warmup {
-            t.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-    }
-    t.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    Ok(t[t.len() / 2])
+/// One call of `f`, in milliseconds.
+fn time_ms(f: impl FnOnce() -> Result<()>) -> Result<f64> {
+    let t0 = Instant::now();
+    f()?;
+    Ok(t0.elapsed().as_secs_f64() * 1e3)
 }
 
 fn inputs(b: usize, dev: &Device) -> Result<PolicyInputs> {
@@ -39,20 +36,16 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
     // Inference on plain tensors, as a loaded checkpoint gives them (a Var carries a
     // gradient graph, which keeps every product on candle's differentiable path).
-    let frozen: std::collections::HashMap<String, Tensor> = varmap
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-        .collect();
-    let frozen = Policy::new(&cfg, VarBuilder::from_tensors(frozen, DType::F32, &dev))?;
+    let plain = |varmap: &VarMap| -> std::collections::HashMap<String, Tensor> {
+        let data = varmap.data().lock().unwrap();
+        data.iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect()
+    };
+    let frozen = Policy::new(&cfg, VarBuilder::from_tensors(plain(&varmap), DType::F32, &dev))?;
+    let bf16 = Policy::new(&cfg, VarBuilder::from_tensors(plain(&varmap), DType::F32, &dev))?
+        .with_precision(Precision::Bf16)?;
     let x1 = inputs(1, &dev)?;
-    let infer = median_ms(
-        || Ok(frozen.forward(&x1, false).map(|_| ())?),
-        args.warmup,
-        args.iters,
-    )?;
     let xb = inputs(args.batch, &dev)?;
     let y = Tensor::rand(0f32, 1.0, (args.batch, 10, 8), &dev)?;
     let mut opt = candle_nn::AdamW::new(
@@ -62,69 +55,90 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
             ..Default::default()
         },
     )?;
-    let train = median_ms(
-        || {
+    let threads = candle_core::utils::get_num_threads();
+    let mut torch = TorchServer::start(
+        "bench_policy.py",
+        &[
+            "--threads".to_owned(),
+            threads.to_string(),
+            "--batch".into(),
+            args.batch.to_string(),
+        ],
+    )?;
+    // Step by step, candle then PyTorch, so both see the same machine load.
+    let train_iters = (args.iters / 4).max(3);
+    let bar = ProgressBar::new(u64::from(args.warmup + args.iters + 1 + train_iters))
+        .with_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap());
+    let mut t: [Vec<f64>; 6] = Default::default();
+    bar.set_message("policy steps");
+    for i in 0..args.warmup + args.iters {
+        let ms = [
+            time_ms(|| Ok(frozen.forward(&x1, false).map(|_| ())?))?,
+            torch.step("fp32")?,
+            time_ms(|| Ok(bf16.forward(&x1, false).map(|_| ())?))?,
+            torch.step("bf16")?,
+        ];
+        if i >= args.warmup {
+            ms.iter().zip(&mut t).for_each(|(v, t)| t.push(*v));
+        }
+        bar.inc(1);
+    }
+    bar.set_message(format!("training steps, batch {}", args.batch));
+    for i in 0..1 + train_iters {
+        let ours = time_ms(|| {
             let loss = crate::train::bc_loss(&policy.forward(&xb, true)?, &y)?;
             opt.backward_step(&loss)?;
             Ok(())
-        },
-        1,
-        (args.iters / 4).max(3),
-    )?;
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference/bench_policy.py");
-    let o = std::process::Command::new(crate::python::venv_dir().join("bin/python"))
-        .arg(script)
-        .args([
-            "--iters",
-            &args.iters.to_string(),
-            "--warmup",
-            &args.warmup.to_string(),
-            "--batch",
-            &args.batch.to_string(),
-        ])
-        .args([
-            "--threads",
-            &candle_core::utils::get_num_threads().to_string(),
-        ])
-        .output()
-        .context("running tests/reference/bench_policy.py")?;
-    if !o.status.success() {
-        bail!(
-            "tests/reference/bench_policy.py failed:\n{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        })?;
+        let theirs = torch.step("train")?;
+        if i >= 1 {
+            t[4].push(ours);
+            t[5].push(theirs);
+        }
+        bar.inc(1);
     }
-    let torch: serde_json::Value = serde_json::from_slice(o.stdout.trim_ascii())?;
-    let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+    bar.finish_and_clear();
+    let version = torch.torch.clone();
+    torch.finish()?;
+    let [infer, torch_infer, infer_bf16, torch_bf16, train, torch_train] = t.map(median);
+    let mut table = Table::new();
+    table.load_preset(UTF8_FULL_CONDENSED).set_header([
         "paper policy (2d-exact)",
         "candle (ms)",
         "PyTorch (ms)",
         "candle / PyTorch",
     ]);
-    for (name, ours, key) in [
-        ("one policy step, batch 1", infer, "infer"),
+    let rows = [
+        ("one policy step, batch 1 (fp32)".to_owned(), infer, torch_infer),
         (
-            &*format!("one training step, batch {}", args.batch),
-            train,
-            "train",
+            "one policy step, batch 1: bf16 dense layers / PyTorch fp32".to_owned(),
+            infer_bf16,
+            torch_infer,
         ),
-    ] {
-        let theirs = torch[key].as_f64().unwrap_or(f64::NAN);
-        t.add_row([
-            name.to_owned(),
+        (
+            "one policy step, batch 1: bf16 dense layers / PyTorch bf16 autocast".to_owned(),
+            infer_bf16,
+            torch_bf16,
+        ),
+        (
+            format!("one training step, batch {} (fp32)", args.batch),
+            train,
+            torch_train,
+        ),
+    ];
+    for (name, ours, theirs) in rows {
+        table.add_row([
+            name,
             format!("{ours:.2}"),
             format!("{theirs:.2}"),
             format!("{:.2}", ours / theirs),
         ]);
     }
-    println!("{t}");
+    println!("{table}");
     println!(
-        "median of {} after {} warm-up; {} threads; torch {}",
-        args.iters,
-        args.warmup,
-        candle_core::utils::get_num_threads(),
-        torch["_torch"].as_str().unwrap_or("?")
+        "medians of {} policy steps after {} warm-up and of {train_iters} training steps after 1, \
+         alternating candle and PyTorch step by step; {threads} threads; torch {version}",
+        args.iters, args.warmup
     );
     Ok(())
 }

@@ -141,9 +141,9 @@ pub struct RecordArgs {
     /// With the expert: run no encoder (frames, segmentation and goal only).
     #[arg(long, conflicts_with_all = ["encoder", "weights"])]
     pub no_encoder: bool,
-    /// The encoders' arithmetic (`--encoder` and `--compare`): bf16 runs the ViT's dense layers
-    /// on the CPU's AMX units, ~2× faster; with --policy CKPT the policy then sees tokens within
-    /// bf16 tolerance (~2e-3 relative) of the fp32 ones it was trained on.
+    /// The arithmetic of the dense layers (`--encoder`, `--compare` and `--policy`): bf16 runs
+    /// them on the CPU's AMX units, ~2× faster; tokens and action chunks stay within bf16
+    /// tolerance (~2e-3 and ~4e-3 relative) of the fp32 ones the policy was trained on.
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: PrecisionArg,
     /// Also write each episode's trace (JSON lines, the `taxonomy` command's input).

@@ -5,6 +5,7 @@ pub mod bench;
 pub mod bench_encoder;
 pub mod bench_policy;
 pub mod bench_record;
+pub mod bench_server;
 pub mod bundled;
 pub mod cli;
 pub mod demos;

@@ -83,7 +83,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             None => "none".into(),
         },
         match precision {
-            slotscope_core::encoders::Precision::Bf16 => " in bf16",
+            slotscope_core::encoders::Precision::Bf16 => " · dense layers in bf16",
             slotscope_core::encoders::Precision::F32 => "",
         }
     );

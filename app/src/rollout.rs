@@ -90,7 +90,7 @@ pub struct Agent {
 
 impl Agent {
     /// Loads `ckpt` for closed-loop control with `encoder` (which must make the tokens it
-    /// was trained on).
+    /// was trained on); the policy's dense layers run at the encoder's precision.
     pub fn load(
         ckpt: &CheckpointInfo,
         encoder: &Encoder,
@@ -98,6 +98,7 @@ impl Agent {
         calibration: ApproxCalibration,
     ) -> Result<Agent> {
         let (policy, cfg, norm) = crate::train::load_checkpoint(&ckpt.dir, encoder.device())?;
+        let policy = policy.with_precision(encoder.precision())?;
         check_encoder(&cfg, encoder.kind(), &ckpt.dir)?;
         let controller = Controller::new(policy, norm, replan_every).map_err(|e| {
             anyhow::anyhow!(

@@ -1,10 +1,13 @@
-"""PyTorch half of `slotscope bench policy`: the reference policy (policy.py) timed on one
-policy step (batch 1, 85 tokens → chunk) and one training step (batch 32, AdamW), median ms."""
+"""PyTorch half of `slotscope bench policy`, as a timing server (`--serve`, see
+app/src/bench_server.rs): the reference policy (policy.py) on one policy step (batch 1,
+85 tokens → chunk) in fp32 or under bf16 autocast, or one training step (AdamW), per request.
+
+After one line {"ready": ...} it reads lines "fp32", "bf16" or "train" on stdin and answers
+each with {"ms": ...}."""
 
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 
@@ -14,22 +17,11 @@ sys.path.insert(0, os.path.dirname(__file__))
 from policy import Policy  # noqa: E402
 
 
-def median_ms(fn, warmup, iters):
-    times = []
-    for i in range(warmup + iters):
-        t0 = time.perf_counter()
-        fn()
-        if i >= warmup:
-            times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
-
-
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--iters", type=int, default=20)
-    ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--serve", action="store_true", help="time one step per stdin request (the only mode)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -37,12 +29,6 @@ def main():
     x1 = (torch.randn(1, 5, 14, 256), torch.randn(1, 5, 7), torch.rand(1, 5, 4))
     xb = (torch.randn(args.batch, 5, 14, 256), torch.randn(args.batch, 5, 7), torch.rand(args.batch, 5, 4))
     yb = torch.randn(args.batch, 10, 8)
-    p.eval()
-
-    def infer():
-        with torch.no_grad():
-            p(*x1)
-
     opt = torch.optim.AdamW(p.parameters(), lr=1e-4)
 
     def train_step():
@@ -53,10 +39,25 @@ def main():
             out[..., 7], (yb[..., 7] > 0).float())
         loss.backward()
         opt.step()
+        p.eval()
 
-    out = {"infer": median_ms(infer, args.warmup, args.iters), "train": median_ms(train_step, 1, max(3, args.iters // 4))}
-    out["_torch"] = torch.__version__
-    print(json.dumps(out))
+    p.eval()
+    print(json.dumps({"ready": True, "_torch": torch.__version__}), flush=True)
+    # One outer autocast region for the whole session, so its cache of bf16 weight copies
+    # lives across steps (as in a deployed bf16 model) instead of being rebuilt per step;
+    # fp32 and training steps switch it off inside.
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        for line in sys.stdin:
+            mode = line.strip()
+            t0 = time.perf_counter()
+            if mode == "train":
+                with torch.enable_grad(), torch.autocast("cpu", enabled=False):
+                    train_step()
+            else:
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
+                    p(*x1)
+            ms = (time.perf_counter() - t0) * 1e3
+            print(json.dumps({"ms": ms}), flush=True)
 
 
 if __name__ == "__main__":

@@ -356,3 +356,4 @@ pub fn scratch(n: usize) -> Vec<f32> {
     v
 }
 
+

@@ -134,6 +134,7 @@ pub struct Encoder {
     slots: Option<slot_attention::SlotAttentionEncoder>,
     device: Device,
     description: String,
+    precision: Precision,
 }
 
 impl Encoder {
@@ -189,6 +190,7 @@ impl Encoder {
             slots,
             device,
             description,
+            precision: Precision::F32,
         })
     }
 
@@ -201,8 +203,14 @@ impl Encoder {
                 Precision::F32 => self.description,
                 Precision::Bf16 => format!("{} (bf16 dense layers)", self.description),
             },
+            precision,
             ..self
         })
+    }
+
+    /// The arithmetic of the dense layers (see [`Encoder::with_precision`]).
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     pub fn kind(&self) -> EncoderKind {

@@ -12,6 +12,7 @@
 use super::config::PolicyConfig;
 use crate::encoders::linear::fused_attention;
 use crate::encoders::linear::{linear, linear_no_bias, Linear};
+use crate::encoders::Precision;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{embedding, Embedding, VarBuilder};
 
@@ -75,6 +76,14 @@ impl CausalSelfAttention {
             c_attn: linear(cfg.hidden, 3 * cfg.hidden, vb.pp("c_attn"))?,
             c_proj: linear(cfg.hidden, cfg.hidden, vb.pp("c_proj"))?,
             n_head: cfg.n_head,
+        })
+    }
+
+    fn with_precision(self, p: Precision) -> Result<Self> {
+        Ok(Self {
+            c_attn: self.c_attn.with_precision(p)?,
+            c_proj: self.c_proj.with_precision(p)?,
+            ..self
         })
     }
 
@@ -160,6 +169,15 @@ impl Block {
         })
     }
 
+    fn with_precision(self, p: Precision) -> Result<Self> {
+        Ok(Self {
+            attn: self.attn.with_precision(p)?,
+            fc: self.fc.with_precision(p)?,
+            proj: self.proj.with_precision(p)?,
+            ..self
+        })
+    }
+
     fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
         let fast = !train;
         let x = self
@@ -207,6 +225,21 @@ impl Gpt {
             lm_head: linear_no_bias(cfg.hidden, cfg.gpt_output_dim, vb.pp("lm_head"))?,
             block_size: cfg.block_size(),
             dropout: cfg.dropout as f32,
+        })
+    }
+
+    /// The dense layers at `p` (inference only; LayerNorms, attention products and the
+    /// position embedding stay fp32).
+    pub fn with_precision(self, p: Precision) -> Result<Self> {
+        Ok(Self {
+            wte: self.wte.with_precision(p)?,
+            blocks: self
+                .blocks
+                .into_iter()
+                .map(|b| b.with_precision(p))
+                .collect::<Result<_>>()?,
+            lm_head: self.lm_head.with_precision(p)?,
+            ..self
         })
     }
 

@@ -6,6 +6,7 @@
 use super::config::{GoalMode, PolicyConfig};
 use super::gpt::Gpt;
 use crate::encoders::linear::{linear, Linear};
+use crate::encoders::Precision;
 use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -20,6 +21,15 @@ impl Mlp {
             .windows(2)
             .enumerate()
             .map(|(i, w)| linear(w[0], w[1], vb.pp((2 * i).to_string())))
+            .collect::<Result<_>>()?;
+        Ok(Self { layers })
+    }
+
+    fn with_precision(self, p: Precision) -> Result<Self> {
+        let layers = self
+            .layers
+            .into_iter()
+            .map(|l| l.with_precision(p))
             .collect::<Result<_>>()?;
         Ok(Self { layers })
     }
@@ -78,6 +88,23 @@ impl Policy {
             )?,
             cfg: cfg.clone(),
             device: vb.device().clone(),
+        })
+    }
+
+    /// Every dense layer at `precision`, for inference (training keeps fp32 `Var`s): `Bf16`
+    /// runs them on the CPU's AMX units through MKL, ~2× faster at a policy step, the chunk
+    /// within bf16 rounding of fp32 (`tests/policy.rs`).
+    pub fn with_precision(self, precision: Precision) -> Result<Policy> {
+        Ok(Policy {
+            visual_proj: self.visual_proj.with_precision(precision)?,
+            proprio_mlp: self.proprio_mlp.with_precision(precision)?,
+            goal_mlp: self
+                .goal_mlp
+                .map(|m| m.with_precision(precision))
+                .transpose()?,
+            gpt: self.gpt.with_precision(precision)?,
+            action_head: self.action_head.with_precision(precision)?,
+            ..self
         })
     }
 
