@@ -17,6 +17,15 @@ fn check<T>(name: &str, m: Mat<T>, rows: usize, cols: usize) {
     );
 }
 
+/// CBLAS's transpose flag.
+fn op(trans: bool) -> cblas_sys::CBLAS_TRANSPOSE {
+    if trans {
+        cblas_sys::CBLAS_TRANSPOSE::CblasTrans
+    } else {
+        cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans
+    }
+}
+
 /// `c = alpha · a · op(b) + beta · c`, `a` m×k, `op(b)` k×n (`b` n×k when `trans_b`),
 /// `c` m×n with leading dimension `ldc`.
 #[allow(clippy::too_many_arguments)]
@@ -41,11 +50,7 @@ pub fn sgemm(
         check("sgemm b", b, k, n);
     }
     assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n));
-    let tb = if trans_b {
-        cblas_sys::CBLAS_TRANSPOSE::CblasTrans
-    } else {
-        cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans
-    };
+    let tb = op(trans_b);
     // SAFETY: every operand's extent was checked against its shape and leading dimension.
     unsafe {
         cblas_sys::cblas_sgemm(
@@ -131,11 +136,7 @@ pub fn sgemm_batch_strided(
         batch == 1 || stride_c >= m * ldc,
         "batch c: entries {stride_c} apart overlap {m}×{ldc} matrices"
     );
-    let tb = if trans_b {
-        cblas_sys::CBLAS_TRANSPOSE::CblasTrans
-    } else {
-        cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans
-    };
+    let tb = op(trans_b);
     // SAFETY: every entry's extent was checked above (the last one reaches furthest), and
     // the outputs are disjoint.
     unsafe {
