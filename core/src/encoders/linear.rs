@@ -5,8 +5,9 @@
 //! flattened batch through Intel MKL (~3× candle's own CPU GEMM, ~1.5× OpenBLAS on the
 //! 394×768×3072 products of a two-view ViT step; `openblas` links the system OpenBLAS
 //! instead); elsewhere it is candle's matmul. Operands that carry a gradient graph
-//! (`train-encoder`: the weights are `Var`s) take candle's differentiable ops instead: BLAS
-//! calls and candle 0.11's fused LayerNorm and softmax pass no gradient.
+//! (`train`, `train-encoder`: the weights are `Var`s) take the same BLAS products as a custom
+//! op with a backward pass ([`batched_matmul`]), and candle's composed LayerNorm and softmax
+//! (candle 0.11's fused ones pass no gradient).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -266,51 +267,121 @@ fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 }
 
 /// `a [B, m, k] · b [B, k, n]`, or `· b[i]ᵀ` for `b [B, n, k]` when `transpose_b`:
-/// the attention products, one `sgemm` per batch entry through the BLAS on the CPU.
+/// the attention products and (through [`Linear`]) the dense layers, one `sgemm` per batch
+/// entry through the BLAS on the CPU. Operands that carry a gradient graph take the same
+/// products as a custom op whose backward pass is two more of them (candle's own CPU GEMM
+/// ran a training step's products ~2× slower).
 #[cfg(any(feature = "mkl", feature = "openblas"))]
 pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
-    use super::blas::{sgemm, Mat};
     use candle_core::DType;
-    if !a.device().is_cpu()
-        || a.dtype() != DType::F32
-        || b.dtype() != DType::F32
-        || a.track_op()
-        || b.track_op()
-    {
+    if !a.device().is_cpu() || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
         return fallback(a, b, transpose_b);
     }
     let a = a.contiguous()?;
     let b = b.contiguous()?;
-    let (batch, m, k) = a.dims3()?;
-    let (bb, b1, b2) = b.dims3()?;
+    if a.track_op() || b.track_op() {
+        return a.apply_op2(&b, BlasMatmul { transpose_b });
+    }
+    let (dims, out) = with_f32(&a, |av| {
+        with_f32(&b, |bv| blas_matmul(av, a.dims(), bv, b.dims(), transpose_b))
+    })?;
+    Tensor::from_vec(out, dims, a.device())
+}
+
+/// The products of [`batched_matmul`] on contiguous values: the output's shape and values.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+fn blas_matmul(
+    av: &[f32],
+    ad: &[usize],
+    bv: &[f32],
+    bd: &[usize],
+    transpose_b: bool,
+) -> Result<((usize, usize, usize), Vec<f32>)> {
+    use super::blas::{sgemm, Mat};
+    let (&[batch, m, k], &[bb, b1, b2]) = (ad, bd) else {
+        candle_core::bail!("batched_matmul: {ad:?} · {bd:?}: rank-3 operands");
+    };
     let n = if transpose_b { b1 } else { b2 };
     let kb = if transpose_b { b2 } else { b1 };
     if bb != batch || kb != k {
-        candle_core::bail!(
-            "batched_matmul: {:?} · {:?} (transpose_b = {transpose_b})",
-            a.dims(),
-            b.dims()
-        );
+        candle_core::bail!("batched_matmul: {ad:?} · {bd:?} (transpose_b = {transpose_b})");
     }
     let mut out = vec![0f32; batch * m * n];
-    with_f32(&a, |av| {
-        with_f32(&b, |bv| {
-            let ldb = if transpose_b { k } else { n };
-            for (i, o) in out.chunks_exact_mut(m * n).enumerate() {
-                let a = Mat {
-                    data: &av[i * m * k..(i + 1) * m * k],
-                    ld: k,
-                };
-                let b = Mat {
-                    data: &bv[i * k * n..(i + 1) * k * n],
-                    ld: ldb,
-                };
-                sgemm(m, n, k, 1.0, a, b, transpose_b, 0.0, o, n);
-            }
-            Ok(())
-        })
-    })?;
-    Tensor::from_vec(out, (batch, m, n), a.device())
+    let ldb = if transpose_b { k } else { n };
+    for (i, o) in out.chunks_exact_mut(m * n).enumerate() {
+        let a = Mat {
+            data: &av[i * m * k..(i + 1) * m * k],
+            ld: k,
+        };
+        let b = Mat {
+            data: &bv[i * k * n..(i + 1) * k * n],
+            ld: ldb,
+        };
+        sgemm(m, n, k, 1.0, a, b, transpose_b, 0.0, o, n);
+    }
+    Ok(((batch, m, n), out))
+}
+
+/// [`batched_matmul`] with a gradient: `c = a·b` (or `a·bᵀ`), whose backward pass is
+/// `da = g·bᵀ, db = aᵀ·g` (or `da = g·b, db = gᵀ·a`), the same BLAS products on plain tensors.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+struct BlasMatmul {
+    transpose_b: bool,
+}
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+impl candle_core::CustomOp2 for BlasMatmul {
+    fn name(&self) -> &'static str {
+        "blas-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage;
+        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (s1, s2) else {
+            candle_core::bail!("blas-matmul: f32 operands only");
+        };
+        let (Some((a0, a1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("blas-matmul: contiguous operands only");
+        };
+        let (dims, out) = blas_matmul(
+            &a[a0..a1],
+            l1.dims(),
+            &b[b0..b1],
+            l2.dims(),
+            self.transpose_b,
+        )?;
+        Ok((CpuStorage::F32(out), dims.into()))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // Plain operands: the gradient's own products take the BLAS path, untracked.
+        let (a, b, g) = (a.detach(), b.detach(), g.detach());
+        let (da, db) = if self.transpose_b {
+            (
+                batched_matmul(&g, &b, false)?,
+                batched_matmul(&g.transpose(1, 2)?, &a, false)?,
+            )
+        } else {
+            (
+                batched_matmul(&g, &b, true)?,
+                batched_matmul(&a.transpose(1, 2)?, &g, false)?,
+            )
+        };
+        Ok((Some(da), Some(db)))
+    }
 }
 
 #[cfg(not(any(feature = "mkl", feature = "openblas")))]
@@ -666,6 +737,30 @@ pub(crate) mod tests {
         assert_eq!(ours.dims(), &[2, 5, 3]);
         let d = max_diff(&ours, &want);
         assert!(d < 1e-5, "{d}");
+    }
+
+    /// The custom op's values and gradients against candle's matmul, both layouts.
+    #[cfg(any(feature = "mkl", feature = "openblas"))]
+    #[test]
+    fn batched_matmul_gradients_match_candle() {
+        let d = Device::Cpu;
+        for transpose_b in [false, true] {
+            let a = candle_core::Var::randn(0f32, 1.0, (3, 5, 7), &d).unwrap();
+            let bshape = if transpose_b { (3, 4, 7) } else { (3, 7, 4) };
+            let b = candle_core::Var::randn(0f32, 1.0, bshape, &d).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (3, 5, 4), &d).unwrap();
+            let ours = batched_matmul(&a, &b, transpose_b).unwrap();
+            let want = fallback(&a, &b, transpose_b).unwrap();
+            assert!(max_diff(&ours, &want) < 1e-5);
+            let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (want * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&a, &b] {
+                let (x, y) = (g1.get(v).unwrap(), g2.get(v).unwrap());
+                assert_eq!(x.dims(), y.dims());
+                let dd = max_diff(x, y);
+                assert!(dd < 1e-5, "transpose_b {transpose_b}: gradient max |Δ| = {dd}");
+            }
+        }
     }
 
     #[test]

@@ -47,15 +47,8 @@ impl Module for LayerNorm {
     }
 }
 
-/// `a·b` (or `a·bᵀ`) over the leading dimension of rank-4 `[B, H, m, k]` operands.
-fn matmul4(a: &Tensor, b: &Tensor, transpose_b: bool, fast: bool) -> Result<Tensor> {
-    if !fast {
-        return if transpose_b {
-            a.matmul(&b.t()?)
-        } else {
-            a.matmul(b)
-        };
-    }
+/// `a·b` (or `a·bᵀ`) over the leading dimensions of rank-4 `[B, H, m, k]` operands.
+fn matmul4(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
     let (b0, h, m, k) = a.dims4()?;
     let bd = b.dims4()?;
     let n = if transpose_b { bd.2 } else { bd.3 };
@@ -113,7 +106,7 @@ impl CausalSelfAttention {
                 .contiguous()
         };
         let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
-        let att = (matmul4(&q, &k, true, fast)? / (hs as f64).sqrt())?.broadcast_add(mask)?;
+        let att = (matmul4(&q, &k, true)? / (hs as f64).sqrt())?.broadcast_add(mask)?;
         let att = if fast {
             candle_nn::ops::softmax_last_dim(&att)?
         } else {
@@ -124,7 +117,7 @@ impl CausalSelfAttention {
         } else {
             att
         };
-        let y = matmul4(&att, &v, false, fast)?
+        let y = matmul4(&att, &v, false)?
             .transpose(1, 2)?
             .reshape((b, t, c))?;
         if train {
