@@ -265,6 +265,29 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
     // Early in the episode (phase 0.1) the demos keep the gripper open.
     assert_eq!(actions[0][7], 1.0, "{actions:?}");
 
+    // --device cuda on a CPU-only build: one line with the fix, nothing written.
+    let elsewhere = dir.join("cuda-run");
+    let o = run(&[
+        "train",
+        "--features",
+        feats.to_str().unwrap(),
+        "--config",
+        "tiny",
+        "--device",
+        "cuda",
+        "--out",
+        elsewhere.to_str().unwrap(),
+    ]);
+    if !cfg!(feature = "cuda") {
+        assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains("--features cuda"),
+            "{}",
+            text(&o)
+        );
+        assert!(!elsewhere.exists(), "a refused run wrote {}", elsewhere.display());
+    }
+
     // The same command again would overwrite the run: refused, with the fix.
     let mut args = vec![
         "train",

@@ -381,6 +381,10 @@ pub struct TrainArgs {
     /// up to --epochs.
     #[arg(long)]
     pub resume: bool,
+    /// Where the policy trains: `cuda` (a binary built with `--features cuda`) for the
+    /// paper's scale; the checkpoints load on either device.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 #[derive(Args, Debug)]

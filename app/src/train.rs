@@ -117,6 +117,8 @@ fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64) -> Result<()> {
 }
 
 pub fn run(args: &TrainArgs) -> Result<()> {
+    // Checked first: a missing CUDA build must not leave a half-made run folder.
+    let dev = crate::encode::device(args.device)?;
     let goal = args.goal.into();
     let demos = load_features(&args.features, goal)?;
     let (_, v, d) = demos[0].tokens.dims3()?;
@@ -201,7 +203,6 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         serde_json::to_string_pretty(&run_info)?,
     )?;
 
-    let dev = Device::Cpu;
     let varmap = VarMap::new();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
     init_weights(&varmap, &cfg, args.seed)?;
@@ -467,7 +468,7 @@ fn resume(
         let w = weights
             .get(name)
             .with_context(|| format!("model.safetensors has no {name}"))?;
-        var.set(w)?;
+        var.set(&w.to_device(var.device())?)?;
     }
     let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), &Device::Cpu)?;
     opt.load_state(&moments, state.optimizer_steps)?;
