@@ -206,6 +206,33 @@ fn unknown_env_lists_the_valid_ids() {
     );
 }
 
+/// `features --device cuda` on a CPU-only build: the rebuild command, before any input is
+/// read or output written.
+#[test]
+fn features_on_cuda_without_a_cuda_build_names_the_rebuild() {
+    if cfg!(feature = "cuda") {
+        return;
+    }
+    let out = scratch("features-cuda").join("out");
+    let o = run(&[
+        "features",
+        "--frames",
+        "/nonexistent-frames",
+        "--encoder",
+        "spot",
+        "--weights",
+        "/nonexistent.pt.tar",
+        "--device",
+        "cuda",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--features cuda") && !err.contains("nonexistent"), "{err}");
+    assert!(!out.exists(), "a refused run made {}", out.display());
+}
+
 #[test]
 fn unwritable_out_fails_before_simulating() {
     // Without a venv the simulator could not even start: failing on --out proves the order.

@@ -288,6 +288,10 @@ pub struct FeaturesArgs {
     /// The approximate calibration for `2d-approx` (default: assets/config/calibration_approx.toml).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
+    /// Where the encoder runs: `cuda` (a binary built with `--features cuda`) for the paper's
+    /// 1000 demos; the shards are the same on either device.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 #[derive(Args, Debug)]

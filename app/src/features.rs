@@ -97,9 +97,11 @@ impl StepColumns {
 }
 
 pub fn run(args: &FeaturesArgs) -> Result<()> {
+    // Checked first: a missing CUDA build must not leave a half-made --out.
+    let dev = crate::encode::device(args.device)?;
     match (&args.demos, &args.frames) {
         (Some(_), None) => {}
-        (None, Some(frames)) => return run_on_frames(args, frames),
+        (None, Some(frames)) => return run_on_frames(args, frames, &dev),
         _ => bail!("features: give exactly one of --demos (replay and render) or --frames (a `slotscope frames` folder)"),
     }
     let calibration = load_calibration(
@@ -109,7 +111,7 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     )?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
-    let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &Device::Cpu)?;
+    let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &dev)?;
     let demos_dir = args.demos.as_deref().expect("checked above");
     let demos = load_demos(demos_dir)?;
     if demos.is_empty() {
@@ -144,7 +146,9 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         let mut cols = StepColumns::default();
         let mut tokens = Vec::new();
         for a in actions {
-            let t = crate::encode::encode_observation(&encoder, &obs)?.tokens; // [V, D]
+            let t = crate::encode::encode_observation(&encoder, &obs)?
+                .tokens
+                .to_device(&Device::Cpu)?; // [V, D]
             tokens.push(t.unsqueeze(0)?);
             cols.push(&obs, a, &calibration)?;
             obs = sim.step(a)?;
@@ -230,7 +234,7 @@ fn summary(
 const FRAME_BATCH: usize = 16;
 
 /// `--frames`: encode the cached renders of a `slotscope frames` folder, no simulator.
-fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
+fn run_on_frames(args: &FeaturesArgs, frames: &Path, dev: &Device) -> Result<()> {
     let mut shards = crate::frames::shards(frames)?;
     if let Some(s) = &args.shard {
         let (i, n) = crate::eval::parse_shard(s)?;
@@ -238,7 +242,7 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
-    let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &Device::Cpu)?;
+    let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, dev)?;
     let manifest: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(frames.join("frames.json")).with_context(|| {
             format!(
@@ -291,8 +295,8 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path) -> Result<()> {
         for s in (0..t).step_by(FRAME_BATCH) {
             let n = FRAME_BATCH.min(t - s);
             let chunk = rgb.narrow(0, s, n)?.flatten_to(1)?; // [n·V, 224, 224, 3]
-            let pixels = slotscope_core::encoders::preprocess_u8(&chunk)?;
-            let out = encoder.encode(&pixels)?.tokens; // [n·V, K, D]
+            let pixels = slotscope_core::encoders::preprocess_u8(&chunk)?.to_device(dev)?;
+            let out = encoder.encode(&pixels)?.tokens.to_device(&Device::Cpu)?; // [n·V, K, D]
             let (_, k, d) = out.dims3()?;
             tokens.push(out.reshape((n, v * k, d))?);
         }
