@@ -229,7 +229,10 @@ fn features_on_cuda_without_a_cuda_build_names_the_rebuild() {
     ]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--features cuda") && !err.contains("nonexistent"), "{err}");
+    assert!(
+        err.contains("--features cuda") && !err.contains("nonexistent"),
+        "{err}"
+    );
     assert!(!out.exists(), "a refused run made {}", out.display());
 }
 

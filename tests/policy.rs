@@ -74,11 +74,20 @@ fn paper_policy_in_bf16_stays_within_bf16_tolerance_of_pytorch_fp32() {
     };
     let ours = policy.forward(&inputs, false).unwrap();
     let want = &io["chunk"];
-    let scale = want.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    let scale = want
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     let rel = max_abs_diff(&ours, want) / scale;
     eprintln!("bf16 policy vs PyTorch fp32: chunk max |Δ| / max |chunk| = {rel:e}");
     assert!(rel <= 1e-2, "bf16 chunk: max |Δ| / max |chunk| = {rel:e}");
-    assert!(rel > 1e-6, "bf16 chunk equals fp32: the bf16 path did not run");
+    assert!(
+        rel > 1e-6,
+        "bf16 chunk equals fp32: the bf16 path did not run"
+    );
 }
 
 #[test]
@@ -285,7 +294,11 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
             "{}",
             text(&o)
         );
-        assert!(!elsewhere.exists(), "a refused run wrote {}", elsewhere.display());
+        assert!(
+            !elsewhere.exists(),
+            "a refused run wrote {}",
+            elsewhere.display()
+        );
     }
 
     // The same command again would overwrite the run: refused, with the fix.

@@ -3,8 +3,8 @@
 //! AdamW training step (batch 32), candle against PyTorch (`tests/reference/bench_policy.py`,
 //! a timing server) on the same machine in the same run, alternating step by step.
 
-use crate::cli::BenchPolicyArgs;
 use crate::bench_server::{median, TorchServer};
+use crate::cli::BenchPolicyArgs;
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -42,9 +42,15 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
             .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
             .collect()
     };
-    let frozen = Policy::new(&cfg, VarBuilder::from_tensors(plain(&varmap), DType::F32, &dev))?;
-    let bf16 = Policy::new(&cfg, VarBuilder::from_tensors(plain(&varmap), DType::F32, &dev))?
-        .with_precision(Precision::Bf16)?;
+    let frozen = Policy::new(
+        &cfg,
+        VarBuilder::from_tensors(plain(&varmap), DType::F32, &dev),
+    )?;
+    let bf16 = Policy::new(
+        &cfg,
+        VarBuilder::from_tensors(plain(&varmap), DType::F32, &dev),
+    )?
+    .with_precision(Precision::Bf16)?;
     let x1 = inputs(1, &dev)?;
     let xb = inputs(args.batch, &dev)?;
     let y = Tensor::rand(0f32, 1.0, (args.batch, 10, 8), &dev)?;
@@ -109,7 +115,11 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
         "candle / PyTorch",
     ]);
     let rows = [
-        ("one policy step, batch 1 (fp32)".to_owned(), infer, torch_infer),
+        (
+            "one policy step, batch 1 (fp32)".to_owned(),
+            infer,
+            torch_infer,
+        ),
         (
             "one policy step, batch 1: bf16 dense layers / PyTorch fp32".to_owned(),
             infer_bf16,

@@ -117,7 +117,10 @@ pub fn sgemm_batch_strided(
     // The last entry reaches furthest: checking it bounds them all.
     fn last<'a>(x: Mat<'a, f32>, stride: usize, batch: usize, name: &str) -> Mat<'a, f32> {
         let at = (batch - 1) * stride;
-        assert!(x.data.len() >= at, "{name}: entry {batch} starts past the slice");
+        assert!(
+            x.data.len() >= at,
+            "{name}: entry {batch} starts past the slice"
+        );
         Mat {
             data: &x.data[at..],
             ld: x.ld,

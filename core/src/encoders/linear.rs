@@ -283,7 +283,9 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tenso
         return a.apply_op2(&b, BlasMatmul { transpose_b });
     }
     let (dims, out) = with_f32(&a, |av| {
-        with_f32(&b, |bv| blas_matmul(av, a.dims(), bv, b.dims(), transpose_b))
+        with_f32(&b, |bv| {
+            blas_matmul(av, a.dims(), bv, b.dims(), transpose_b)
+        })
     })?;
     Tensor::from_vec(out, dims, a.device())
 }
@@ -451,7 +453,16 @@ fn attention_mkl(
                 data: &seq[c..],
                 ld: c3,
             };
-            sgemm_batch_strided((m, n, hd), scale, (q, hd), (k, hd), true, 0.0, (a, n, m * n), h);
+            sgemm_batch_strided(
+                (m, n, hd),
+                scale,
+                (q, hd),
+                (k, hd),
+                true,
+                0.0,
+                (a, n, m * n),
+                h,
+            );
             // A causal row sees keys up to its own position: the softmax runs over that prefix
             // and the rest is exactly 0, as exp(−∞) would give.
             softmax_rows_inplace(a, n, |i| if causal { q0 + i % m + 1 } else { n });
@@ -758,7 +769,10 @@ pub(crate) mod tests {
                 let (x, y) = (g1.get(v).unwrap(), g2.get(v).unwrap());
                 assert_eq!(x.dims(), y.dims());
                 let dd = max_diff(x, y);
-                assert!(dd < 1e-5, "transpose_b {transpose_b}: gradient max |Δ| = {dd}");
+                assert!(
+                    dd < 1e-5,
+                    "transpose_b {transpose_b}: gradient max |Δ| = {dd}"
+                );
             }
         }
     }
@@ -784,4 +798,3 @@ pub(crate) mod tests {
         }
     }
 }
-

@@ -355,5 +355,3 @@ pub fn scratch(n: usize) -> Vec<f32> {
     unsafe { v.set_len(n) };
     v
 }
-
-

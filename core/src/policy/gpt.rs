@@ -136,10 +136,10 @@ impl CausalSelfAttention {
         let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true, t - 1)? else {
             return Ok(None);
         };
-        Ok(Some(
-            self.c_proj
-                .forward_add(&y, &residual.narrow(1, t - 1, 1)?.contiguous()?)?,
-        ))
+        Ok(Some(self.c_proj.forward_add(
+            &y,
+            &residual.narrow(1, t - 1, 1)?.contiguous()?,
+        )?))
     }
 }
 
@@ -255,7 +255,10 @@ impl Gpt {
         let t = x.dim(1)?;
         let mut h = self.embed(x, false)?;
         let mask = causal_mask(t, x.device(), x.dtype())?;
-        let (last, rest) = self.blocks.split_last().expect("a GPT has at least one block");
+        let (last, rest) = self
+            .blocks
+            .split_last()
+            .expect("a GPT has at least one block");
         for block in rest {
             h = block.forward(&h, &mask, false, 0.0)?;
         }
@@ -333,7 +336,8 @@ mod tests {
         let t = cfg.block_size();
         let last = gpt.forward_last(&x).unwrap();
         assert_eq!(last.dims(), &[2, 1, cfg.gpt_output_dim]);
-        let dl = crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
+        let dl =
+            crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
         assert!(dl <= 1e-5, "last position: max |Δ| = {dl}");
     }
 }
