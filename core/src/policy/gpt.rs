@@ -81,14 +81,7 @@ impl CausalSelfAttention {
     }
 
     /// `residual` + the attention output (with dropout in training).
-    fn forward(
-        &self,
-        x: &Tensor,
-        residual: &Tensor,
-        mask: &Tensor,
-        train: bool,
-        dropout: f32,
-    ) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, residual: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
         let (b, t, c) = x.dims3()?;
         let hs = c / self.n_head;
         let fast = !train;
@@ -106,7 +99,9 @@ impl CausalSelfAttention {
                 .contiguous()
         };
         let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
-        let att = (matmul4(&q, &k, true)? / (hs as f64).sqrt())?.broadcast_add(mask)?;
+        // The mask only on this composed path (the fused one masks in place).
+        let mask = causal_mask(t, x.device(), x.dtype())?;
+        let att = (matmul4(&q, &k, true)? / (hs as f64).sqrt())?.broadcast_add(&mask)?;
         let att = if fast {
             candle_nn::ops::softmax_last_dim(&att)?
         } else {
@@ -171,11 +166,11 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor, mask: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
         let fast = !train;
         let x = self
             .attn
-            .forward(&self.ln_1.apply(x, fast)?, x, mask, train, dropout)?;
+            .forward(&self.ln_1.apply(x, fast)?, x, train, dropout)?;
         let h = self.fc.forward_gelu(&self.ln_2.apply(&x, fast)?)?;
         if train {
             &x + candle_nn::ops::dropout(&self.proj.forward(&h)?, dropout)?
@@ -239,9 +234,8 @@ impl Gpt {
     /// `x [B, T, token_dim]` → `[B, T, gpt_output_dim]` for every position.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut h = self.embed(x, train)?;
-        let mask = causal_mask(x.dim(1)?, x.device(), x.dtype())?;
         for block in &self.blocks {
-            h = block.forward(&h, &mask, train, self.dropout)?;
+            h = block.forward(&h, train, self.dropout)?;
         }
         self.lm_head.forward(&self.ln_f.apply(&h, !train)?)
     }
@@ -254,17 +248,16 @@ impl Gpt {
     pub fn forward_last(&self, x: &Tensor) -> Result<Tensor> {
         let t = x.dim(1)?;
         let mut h = self.embed(x, false)?;
-        let mask = causal_mask(t, x.device(), x.dtype())?;
         let (last, rest) = self
             .blocks
             .split_last()
             .expect("a GPT has at least one block");
         for block in rest {
-            h = block.forward(&h, &mask, false, 0.0)?;
+            h = block.forward(&h, false, 0.0)?;
         }
         let h = match last.forward_last(&h)? {
             Some(h) => h,
-            None => last.forward(&h, &mask, false, 0.0)?.narrow(1, t - 1, 1)?,
+            None => last.forward(&h, false, 0.0)?.narrow(1, t - 1, 1)?,
         };
         self.lm_head.forward(&self.ln_f.apply(&h, true)?)
     }
