@@ -15,7 +15,7 @@ use std::process::Command;
 use std::time::Instant;
 
 pub(crate) fn reference_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference")
+    crate::checkout::path("tests/reference")
 }
 
 pub(crate) fn python() -> PathBuf {

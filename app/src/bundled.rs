@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 /// `assets/models` of this source tree.
 pub fn models_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/models")
+    crate::checkout::path("assets/models")
 }
 
 /// The bundled encoder's weights (SPOT naming, `spot-small` structure).

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 pub fn default_calibration() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/config/calibration_approx.toml")
+    crate::checkout::path("assets/config/calibration_approx.toml")
 }
 
 pub fn load_calibration(path: &Path) -> Result<ApproxCalibration> {

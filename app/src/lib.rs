@@ -7,6 +7,7 @@ pub mod bench_policy;
 pub mod bench_record;
 pub mod bench_server;
 pub mod bundled;
+pub mod checkout;
 pub mod cli;
 pub mod demos;
 pub mod encode;

@@ -89,9 +89,9 @@ fn init_once() -> Result<()> {
             .cast_into::<PyList>()
             .map_err(|e| anyhow!("{e}"))?;
         path.insert(0, site.to_string_lossy().as_ref())?;
-        // The binary drives the sim_py of the checkout it was built from, whichever checkout
+        // The binary drives the sim_py of the checkout it runs from, whichever checkout
         // the venv's editable install points at.
-        let own = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim_py");
+        let own = crate::checkout::path("sim_py");
         if own.join("slotscope_sim/__init__.py").is_file() {
             path.insert(0, own.to_string_lossy().as_ref())?;
         }

@@ -19,9 +19,9 @@ use std::collections::BTreeMap;
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 
-/// `assets/config/taxonomy.toml` of the checkout this binary was built from.
+/// `assets/config/taxonomy.toml` of the checkout this binary runs from (see `checkout`).
 pub fn default_config() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/config/taxonomy.toml")
+    crate::checkout::path("assets/config/taxonomy.toml")
 }
 
 pub fn load_thresholds(path: &Path) -> Result<Thresholds> {
