@@ -132,29 +132,31 @@ impl Linear {
         let mut shape = lead.to_vec();
         shape.push(n);
         let bias = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
+        let bias = bias.as_deref().unwrap_or(&[]);
+        // The output starts as what the product adds to (`beta = 1`): the residual and the
+        // bias, except that with GELU the bias goes into the GELU pass instead.
+        let pre_bias = if gelu { &[][..] } else { bias };
         let mut out = match residual {
             Some(r) => {
                 if r.dims() != shape.as_slice() {
                     candle_core::bail!("Linear: residual {:?} for output {shape:?}", r.dims());
                 }
-                let mut o = r.flatten_all()?.to_vec1::<f32>()?;
-                if let Some(b) = &bias {
-                    for row in o.chunks_exact_mut(n) {
-                        row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+                with_f32(&r.contiguous()?, |rv| {
+                    let mut o = rv.to_vec();
+                    if !pre_bias.is_empty() {
+                        super::kernels::add_rows_inplace(&mut o, pre_bias);
                     }
-                }
+                    Ok(o)
+                })?
+            }
+            None if pre_bias.is_empty() => super::kernels::scratch(m * n),
+            None => {
+                let mut o = Vec::with_capacity(m * n);
+                (0..m).for_each(|_| o.extend_from_slice(pre_bias));
                 o
             }
-            None => match &bias {
-                Some(b) => {
-                    let mut o = Vec::with_capacity(m * n);
-                    (0..m).for_each(|_| o.extend_from_slice(b));
-                    o
-                }
-                None => mkl::scratch(m * n),
-            },
         };
-        let beta = if bias.is_some() || residual.is_some() {
+        let beta = if residual.is_some() || !pre_bias.is_empty() {
             1.0
         } else {
             0.0
@@ -178,7 +180,7 @@ impl Linear {
             Ok(())
         })?;
         if gelu {
-            mkl::gelu_inplace(&mut out);
+            super::kernels::bias_gelu_inplace(&mut out, bias);
         }
         Ok(Some(Tensor::from_vec(out, shape, x.device())?))
     }
@@ -426,7 +428,8 @@ fn attention_mkl(
     q0: usize,
 ) -> Result<(Tensor, Tensor)> {
     use super::blas::{sgemm_batch_strided, Mat};
-    use super::mkl::{scratch, softmax_rows_inplace};
+    use super::kernels::scratch;
+    use super::mkl::softmax_rows_inplace;
     let (b, n, c3) = qkv.dims3()?;
     let c = c3 / 3;
     if c3 % 3 != 0 || c % h != 0 || q0 >= n {
@@ -542,46 +545,11 @@ pub(crate) fn layer_norm_inference(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32)
         candle_core::bail!("LayerNorm({n}) on {:?}", x.dims());
     }
     let out = with_f32(&x, |xv| {
-        let mut out = vec![0f32; xv.len()];
-        for (xr, o) in xv.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
-            let mean = lanes(xr, 0.0, |a, v| a + v) / n as f32;
-            o.iter_mut().zip(xr).for_each(|(o, v)| *o = v - mean);
-            let var = sum_of_squares(o) / n as f32;
-            let inv = 1.0 / (var + eps).sqrt();
-            o.iter_mut()
-                .zip(w.iter().zip(&b))
-                .for_each(|(o, (w, b))| *o = *o * inv * w + b);
-        }
+        let mut out = super::kernels::scratch(xv.len());
+        super::kernels::layer_norm_rows(xv, &w, &b, eps, &mut out);
         Ok(out)
     })?;
     Tensor::from_vec(out, x.dims(), x.device())
-}
-
-/// A reduction over 16 independent lanes, which the compiler keeps in one vector register
-/// (a plain fold is one serial chain).
-pub(crate) fn lanes(r: &[f32], init: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
-    let mut acc = [init; 16];
-    let chunks = r.chunks_exact(16);
-    let tail = chunks.remainder();
-    for c in chunks {
-        for (a, v) in acc.iter_mut().zip(c) {
-            *a = f(*a, *v);
-        }
-    }
-    tail.iter().chain(acc.iter()).copied().fold(init, f)
-}
-
-/// `Σ v²` over 16 independent lanes (see [`lanes`]).
-fn sum_of_squares(r: &[f32]) -> f32 {
-    let mut acc = [0f32; 16];
-    let chunks = r.chunks_exact(16);
-    let tail = chunks.remainder();
-    for c in chunks {
-        for (a, v) in acc.iter_mut().zip(c) {
-            *a += v * v;
-        }
-    }
-    tail.iter().map(|v| v * v).chain(acc).sum()
 }
 
 /// Softmax over the last dimension (fused unless a gradient is needed).

@@ -1,11 +1,10 @@
 //! Intel MKL beyond the CBLAS that `cblas-sys` declares: the threading layer, the vector
-//! math (VML) behind the fused GELU and softmax, and the bf16 × bf16 → f32 product that runs
+//! math (VML) behind the softmax, and the bf16 × bf16 → f32 product that runs
 //! on the CPU's AMX units.
 //!
 //! Everything here works on plain row-major `f32` slices; `linear.rs` and `vit.rs` check
 //! shapes and wrap the results in tensors.
 
-use super::linear::lanes;
 use std::sync::Once;
 
 const MKL_THREADING_GNU: i32 = 3;
@@ -15,9 +14,7 @@ const VML_LA: u64 = 1;
 
 extern "C" {
     fn MKL_Set_Threading_Layer(code: i32) -> i32;
-    fn vmsCdfNorm(n: i64, a: *const f32, r: *mut f32, mode: u64);
     fn vmsExp(n: i64, a: *const f32, r: *mut f32, mode: u64);
-    fn vmsMul(n: i64, a: *const f32, b: *const f32, r: *mut f32, mode: u64);
     fn MKL_malloc(size: usize, align: i32) -> *mut u8;
     fn MKL_free(p: *mut u8);
     fn cblas_sgemm_pack_get_size(id: i32, m: i32, n: i32, k: i32) -> usize;
@@ -307,51 +304,14 @@ pub fn to_bf16(x: &[f32], out: &mut Vec<u16>) {
     }
 }
 
-/// `x ← x · Φ(x)`: exact-erf GELU (`Φ` the standard normal CDF, `½(1 + erf(x/√2))`),
-/// through MKL's vectorised `vsCdfNorm`.
-pub fn gelu_inplace(x: &mut [f32]) {
-    init();
-    let mut cdf = scratch(x.len());
-    // SAFETY: both buffers hold x.len() values (vsCdfNorm writes all of cdf); VML allows r == a.
-    unsafe {
-        vmsCdfNorm(x.len() as i64, x.as_ptr(), cdf.as_mut_ptr(), VML_LA);
-        vmsMul(
-            x.len() as i64,
-            x.as_ptr(),
-            cdf.as_ptr(),
-            x.as_mut_ptr(),
-            VML_LA,
-        );
-    }
-}
-
 /// Softmax of each `row`-long row of `x` in place, over its first `len(i)` entries (row `i`);
 /// the rest of the row becomes exactly 0 (a causal row's masked keys). One `vsExp` call on
 /// the whole buffer: a call per short row costs more than its exponentials.
-pub fn softmax_rows_inplace(x: &mut [f32], row: usize, len: impl Fn(usize) -> usize) {
+pub fn softmax_rows_inplace(x: &mut [f32], row: usize, len: impl Fn(usize) -> usize + Copy) {
+    use super::kernels::softmax_pass;
     init();
-    assert!(row > 0 && x.len() % row == 0);
-    for (i, r) in x.chunks_exact_mut(row).enumerate() {
-        let (live, masked) = r.split_at_mut(len(i).clamp(1, row));
-        let max = lanes(live, f32::NEG_INFINITY, f32::max);
-        live.iter_mut().for_each(|v| *v -= max);
-        masked.fill(0.0); // finite, so exp stays on its fast path; zeroed below
-    }
+    softmax_pass(x, row, len, true);
     // SAFETY: in place over x.len() values.
     unsafe { vmsExp(x.len() as i64, x.as_ptr(), x.as_mut_ptr(), VML_LA) };
-    for (i, r) in x.chunks_exact_mut(row).enumerate() {
-        let (live, masked) = r.split_at_mut(len(i).clamp(1, row));
-        let inv = 1.0 / lanes(live, 0.0, |a, b| a + b);
-        live.iter_mut().for_each(|v| *v *= inv);
-        masked.fill(0.0);
-    }
-}
-
-/// A buffer of `n` values that the next BLAS call overwrites whole (`beta = 0`): no zero-fill pass.
-pub fn scratch(n: usize) -> Vec<f32> {
-    let mut v = Vec::with_capacity(n);
-    // SAFETY: f32 has no invalid bit patterns, and every caller writes all n values (a
-    // `beta = 0` product over the whole buffer) before any is read.
-    unsafe { v.set_len(n) };
-    v
+    softmax_pass(x, row, len, false);
 }

@@ -13,6 +13,7 @@
 #[cfg(any(feature = "mkl", feature = "openblas"))]
 mod blas;
 pub mod checkpoint;
+pub(crate) mod kernels;
 pub mod linear;
 #[cfg(feature = "mkl")]
 mod mkl;

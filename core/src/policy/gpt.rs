@@ -6,7 +6,7 @@
 //! Training runs only differentiable candle ops (candle 0.11's fused LayerNorm and softmax
 //! pass no gradient). Inference (`train = false`) takes the LayerNorm, MKL products and fused
 //! attention of [`crate::encoders::linear`], and a policy step ([`Gpt::forward_last`]) runs
-//! the last block for the last token alone: the same function to ≤ 1e-5 (tested against the
+//! the last block for the last token alone: the same function to fp32 rounding (tested against the
 //! training path), several times faster at batch 1.
 
 use super::config::PolicyConfig;
@@ -306,13 +306,12 @@ mod tests {
         cfg.dropout = 0.0; // training mode without dropout: the differentiable ops alone
         let vm = VarMap::new();
         let gpt = Gpt::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-        // VarMap init leaves LayerNorms at 1 / 0: give them values so they matter.
+        // A VarMap starts every weight without an init hint at 0 (the output would be 0 on
+        // every path): random weights everywhere, LayerNorm gains around 1.
         for (name, var) in vm.data().lock().unwrap().iter() {
-            if name.contains("ln_") {
-                let t =
-                    (Tensor::randn(0f32, 0.2, var.shape(), &Device::Cpu).unwrap() + 1.0).unwrap();
-                var.set(&t).unwrap();
-            }
+            let r = Tensor::randn(0f32, 0.2, var.shape(), &Device::Cpu).unwrap();
+            let gain = name.contains("ln_") && name.ends_with("weight");
+            var.set(&if gain { (r + 1.0).unwrap() } else { r }).unwrap();
         }
         let x = Tensor::randn(
             0f32,
@@ -322,15 +321,44 @@ mod tests {
         )
         .unwrap();
         let slow = gpt.forward(&x, true).unwrap();
+        // Inference on plain tensors, as a loaded checkpoint gives them (with `Var`s every
+        // product keeps candle's differentiable path).
+        let plain = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
+        let gpt = Gpt::new(
+            &cfg,
+            VarBuilder::from_tensors(plain, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
         let fast = gpt.forward(&x, false).unwrap();
+        let scale = slow
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            scale > 0.1,
+            "an output that cannot tell the paths apart: max |y| = {scale}"
+        );
         let d = crate::encoders::linear::tests::max_diff(&slow, &fast);
-        assert!(d <= 1e-5, "max |Δ| = {d}");
-        eprintln!("fused/MKL inference vs differentiable ops: max |Δ| = {d:e}");
+        // fp32 rounding through eight blocks of a hot random network (weights of std 0.2):
+        // ~1e-5 of the output's scale, from both the kernels' and MKL's summation orders.
+        assert!(d <= 3e-5 * scale, "max |Δ| = {d} at max |y| = {scale}");
+        eprintln!(
+            "fused/MKL inference vs differentiable ops: max |Δ| = {d:e} at max |y| = {scale}"
+        );
         let t = cfg.block_size();
         let last = gpt.forward_last(&x).unwrap();
         assert_eq!(last.dims(), &[2, 1, cfg.gpt_output_dim]);
         let dl =
             crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
-        assert!(dl <= 1e-5, "last position: max |Δ| = {dl}");
+        assert!(dl <= 3e-5 * scale, "last position: max |Δ| = {dl}");
     }
 }

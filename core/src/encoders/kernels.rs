@@ -1,0 +1,268 @@
+//! Elementwise passes and short reductions on plain `f32` slices: what runs between the
+//! BLAS products at inference. The crate builds for baseline x86-64 (SSE2), so each public
+//! kernel also has copies compiled for AVX-512 and AVX2 + FMA, picked at run time
+//! ([`simd_dispatch`]); the code is plain loops that the compiler vectorises.
+
+/// The body of a public kernel: `$kernel($args)` through its widest copy the CPU runs.
+macro_rules! simd_dispatch {
+    ($kernel:ident $(<$g:ident: $b:path>)? ($($a:ident: $t:ty),*) $(-> $r:ty)?) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+            unsafe fn avx512$(<$g: $b>)?($($a: $t),*) $(-> $r)? { $kernel($($a),*) }
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2$(<$g: $b>)?($($a: $t),*) $(-> $r)? { $kernel($($a),*) }
+            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
+                // SAFETY: this CPU has the features the copy was compiled for.
+                return unsafe { avx512($($a),*) };
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: as above.
+                return unsafe { avx2($($a),*) };
+            }
+        }
+        $kernel($($a),*)
+    }};
+}
+
+/// `erf(x)` in f32: the rational minimax approximation that Eigen and XLA use for f32
+/// (odd degree-13 numerator over even degree-8 denominator, inputs clamped to ±4 where erf is
+/// ±1 in f32): 9e-8 from erf in exact arithmetic, ≤ 4e-7 evaluated in f32 (tested against
+/// f64; VML's low-accuracy CdfNorm it replaces allows 4 ulp), and branch-free, so a loop of
+/// it vectorises.
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let p = [
+        2.770_681_4e-8,
+        -2.101_024e-6,
+        -5.692_506_4e-5,
+        -7.349_906e-4,
+        -2.954_600_0e-3,
+        -1.609_603_3e-2,
+    ]
+    .iter()
+    .fold(-2.726_142_3e-10_f32, |p, c| p.mul_add(x2, *c));
+    let q = [-2.133_740_6e-4, -1.682_827e-3, -7.373_329e-3, -1.426_474e-2]
+        .iter()
+        .fold(-1.456_607_2e-5_f32, |q, c| q.mul_add(x2, *c));
+    x * p / q
+}
+
+/// `x ← gelu(x + b)` with the exact-erf GELU (`½·v·(1 + erf(v/√2))`, PyTorch's default),
+/// `b` added per column of each `b.len()`-long row (none: `b` empty): a dense layer's bias
+/// and activation in one pass over its output.
+pub fn bias_gelu_inplace(x: &mut [f32], b: &[f32]) {
+    simd_dispatch!(bias_gelu(x: &mut [f32], b: &[f32]))
+}
+
+#[inline(always)]
+fn bias_gelu(x: &mut [f32], b: &[f32]) {
+    const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
+    let g = |v: f32| 0.5 * v * (1.0 + erf(v * FRAC_1_SQRT_2));
+    if b.is_empty() {
+        x.iter_mut().for_each(|v| *v = g(*v));
+        return;
+    }
+    assert!(
+        x.len() % b.len() == 0,
+        "{} values in rows of {}",
+        x.len(),
+        b.len()
+    );
+    for row in x.chunks_exact_mut(b.len()) {
+        row.iter_mut().zip(b).for_each(|(v, b)| *v = g(*v + b));
+    }
+}
+
+/// `x ← x + b` for each `b.len()`-long row of `x` (a bias over a batch of rows).
+pub fn add_rows_inplace(x: &mut [f32], b: &[f32]) {
+    simd_dispatch!(add_rows(x: &mut [f32], b: &[f32]))
+}
+
+#[inline(always)]
+fn add_rows(x: &mut [f32], b: &[f32]) {
+    assert!(!b.is_empty() && x.len() % b.len() == 0);
+    for row in x.chunks_exact_mut(b.len()) {
+        row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+    }
+}
+
+/// LayerNorm of each `w.len()`-long row of `x` into `out` (`(v − mean) / √(var + eps) · w + b`,
+/// the biased variance as PyTorch's): the mean, then the centred variance, then the output,
+/// three passes over a row that stays in L1.
+pub fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    simd_dispatch!(layer_norm(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]))
+}
+
+#[inline(always)]
+fn layer_norm(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    let n = w.len();
+    assert!(b.len() == n && x.len() == out.len() && x.len() % n == 0);
+    for (xr, o) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
+        let mean = sum_lanes(xr, |v| v) / n as f32;
+        let var = sum_lanes(xr, |v| (v - mean) * (v - mean)) / n as f32;
+        let inv = 1.0 / (var + eps).sqrt();
+        for (o, (v, (w, b))) in o.iter_mut().zip(xr.iter().zip(w.iter().zip(b))) {
+            *o = (v - mean) * inv * w + b;
+        }
+    }
+}
+
+/// The passes around the exponentials of a softmax over each `row`-long row of `x`, over its
+/// first `len(i)` entries (row `i`; the rest become exactly 0, a causal row's masked keys).
+/// `shift`: subtract the row's maximum (the masked entries set to a finite 0, so the
+/// exponentials that follow stay on their fast path); else: divide by the row's sum.
+pub fn softmax_pass<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, shift: bool) {
+    simd_dispatch!(softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, shift: bool))
+}
+
+#[inline(always)]
+fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, shift: bool) {
+    assert!(row > 0 && x.len() % row == 0);
+    for (i, r) in x.chunks_exact_mut(row).enumerate() {
+        let len = len(i).clamp(1, row);
+        // One pass over the whole row, the masked entries selected to 0 (no split tail loops).
+        if shift {
+            let max = prefix_lanes(r, len, f32::NEG_INFINITY, |a, b| if b > a { b } else { a });
+            for (j, v) in r.iter_mut().enumerate() {
+                *v = if j < len { *v - max } else { 0.0 };
+            }
+        } else {
+            let inv = 1.0 / prefix_lanes(r, len, 0.0, |a, b| a + b);
+            for (j, v) in r.iter_mut().enumerate() {
+                *v = if j < len { *v * inv } else { 0.0 };
+            }
+        }
+    }
+}
+
+/// `Σ g(v)` over 16 independent lanes, which the compiler keeps in one vector register (a
+/// plain fold is one serial chain).
+#[inline(always)]
+fn sum_lanes(r: &[f32], g: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 16];
+    let chunks = r.chunks_exact(16);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += g(*v);
+        }
+    }
+    tail.iter().map(|v| g(*v)).chain(acc).sum()
+}
+
+/// The fold `f` over the first `len` values of `r`, in 16 lanes as [`sum_lanes`] (`neutral` for `f` standing in for the rest
+/// of the last 16-value chunk): whole chunks only, with no scalar tail, which at a causal
+/// row's few dozen values costs more than the chunks.
+#[inline(always)]
+fn prefix_lanes(r: &[f32], len: usize, neutral: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
+    let mut acc = [neutral; 16];
+    let mut start = 0;
+    for c in r.chunks(16) {
+        if start >= len {
+            break;
+        }
+        for (k, (a, v)) in acc.iter_mut().zip(c).enumerate() {
+            *a = f(*a, if start + k < len { *v } else { neutral });
+        }
+        start += 16;
+    }
+    acc.iter().copied().fold(neutral, f)
+}
+
+/// A buffer of `n` values that the next pass or BLAS call (`beta = 0`) overwrites whole: no
+/// zero-fill pass.
+pub fn scratch(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: f32 has no invalid bit patterns, and every caller writes all n values (a
+    // `beta = 0` product over the whole buffer) before any is read.
+    unsafe { v.set_len(n) };
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn erf_is_within_f32_rounding_of_f64() {
+        let mut worst = 0f64;
+        for i in -100_000..=100_000 {
+            let x = i as f32 * 6e-5; // [-6, 6]
+            let want = candle_core::cpu::erf::erf_f64(x as f64);
+            let got = erf(x) as f64;
+            worst = worst.max((got - want).abs());
+        }
+        // f32's spacing near 1 is 6e-8: a few ulp of f32 rounding in the evaluation.
+        assert!(worst < 5e-7, "max |Δ| = {worst:e}");
+    }
+
+    #[test]
+    fn layer_norm_matches_f64_on_rows_with_a_tail() {
+        let n = 37; // two 16-value chunks and a 5-value tail
+        let x: Vec<f32> = (0..3 * n)
+            .map(|i| ((i * 7919) % 113) as f32 * 0.1 + 3.0)
+            .collect();
+        let w: Vec<f32> = (0..n).map(|i| 0.5 + i as f32 * 0.03).collect();
+        let b: Vec<f32> = (0..n).map(|i| i as f32 * -0.01).collect();
+        let mut out = vec![0f32; x.len()];
+        layer_norm_rows(&x, &w, &b, 1e-5, &mut out);
+        for (xr, o) in x.chunks(n).zip(out.chunks(n)) {
+            let mean = xr.iter().map(|v| *v as f64).sum::<f64>() / n as f64;
+            let var = xr.iter().map(|v| (*v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+            for j in 0..n {
+                let want = (xr[j] as f64 - mean) / (var + 1e-5).sqrt() * w[j] as f64 + b[j] as f64;
+                assert!((o[j] as f64 - want).abs() < 1e-5, "{j}: {} vs {want}", o[j]);
+            }
+        }
+    }
+
+    #[test]
+    fn softmax_passes_shift_scale_and_mask_each_prefix() {
+        let row = 37;
+        let x: Vec<f32> = (0..4 * row)
+            .map(|i| ((i * 31) % 17) as f32 * 0.7 - 5.0)
+            .collect();
+        let len = |i: usize| [1, 16, 17, 37][i];
+        let mut y = x.clone();
+        softmax_pass(&mut y, row, len, true);
+        y.iter_mut().for_each(|v| *v = v.exp());
+        softmax_pass(&mut y, row, len, false);
+        for i in 0..4 {
+            let (r, got) = (&x[i * row..(i + 1) * row], &y[i * row..(i + 1) * row]);
+            let live = &r[..len(i)];
+            let max = live.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            let sum: f32 = live.iter().map(|v| (v - max).exp()).sum();
+            for j in 0..row {
+                let p = if j < len(i) {
+                    (r[j] - max).exp() / sum
+                } else {
+                    0.0
+                };
+                assert!(
+                    (got[j] - p).abs() < 1e-6,
+                    "row {i}, key {j}: {} vs {p}",
+                    got[j]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn bias_gelu_matches_the_formula() {
+        let x: Vec<f32> = (0..64).map(|i| (i as f32 - 32.0) * 0.21).collect();
+        let b = [0.5f32, -0.25, 0.0, 1.0];
+        let mut y = x.clone();
+        bias_gelu_inplace(&mut y, &b);
+        for (i, (x, y)) in x.iter().zip(&y).enumerate() {
+            let v = (*x + b[i % 4]) as f64;
+            let want = 0.5 * v * (1.0 + candle_core::cpu::erf::erf_f64(v / 2f64.sqrt()));
+            assert!(
+                (*y as f64 - want).abs() < 1e-6 * (1.0 + want.abs()),
+                "{v}: {y} vs {want}"
+            );
+        }
+    }
+}
