@@ -3,6 +3,9 @@
 //! kernel also has copies compiled for AVX-512 and AVX2 + FMA, picked at run time
 //! ([`simd_dispatch`]); the code is plain loops that the compiler vectorises.
 
+// Without MKL only LayerNorm and softmax take these passes (the dense layers are candle's).
+#![cfg_attr(not(feature = "mkl"), allow(dead_code))]
+
 /// The body of a public kernel: `$kernel($args)` through its widest copy the CPU runs.
 macro_rules! simd_dispatch {
     ($kernel:ident $(<$g:ident: $b:path>)? ($($a:ident: $t:ty),*) $(-> $r:ty)?) => {{
@@ -110,32 +113,59 @@ fn layer_norm(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     }
 }
 
-/// The passes around the exponentials of a softmax over each `row`-long row of `x`, over its
-/// first `len(i)` entries (row `i`; the rest become exactly 0, a causal row's masked keys).
-/// `shift`: subtract the row's maximum (the masked entries set to a finite 0, so the
-/// exponentials that follow stay on their fast path); else: divide by the row's sum.
-pub fn softmax_pass<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, shift: bool) {
-    simd_dispatch!(softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, shift: bool))
+/// Softmax of each `row`-long row of `x` in place, over its first `len(i)` entries (row `i`);
+/// the rest of the row becomes exactly 0 (a causal row's masked keys, as exp(−∞) would give).
+/// Three passes per row (max, exponentials and their sum, scale), each over the whole row
+/// with the masked entries selected away, so no pass has a scalar tail.
+pub fn softmax_rows_inplace<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F) {
+    simd_dispatch!(softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F))
 }
 
 #[inline(always)]
-fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, shift: bool) {
+fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F) {
     assert!(row > 0 && x.len() % row == 0);
     for (i, r) in x.chunks_exact_mut(row).enumerate() {
         let len = len(i).clamp(1, row);
-        // One pass over the whole row, the masked entries selected to 0 (no split tail loops).
-        if shift {
-            let max = prefix_lanes(r, len, f32::NEG_INFINITY, |a, b| if b > a { b } else { a });
-            for (j, v) in r.iter_mut().enumerate() {
-                *v = if j < len { *v - max } else { 0.0 };
-            }
-        } else {
-            let inv = 1.0 / prefix_lanes(r, len, 0.0, |a, b| a + b);
-            for (j, v) in r.iter_mut().enumerate() {
-                *v = if j < len { *v * inv } else { 0.0 };
+        let max = prefix_lanes(r, len, f32::NEG_INFINITY, |a, b| if b > a { b } else { a });
+        // Whole 16-value chunks up to the one holding the last live entry; the rest is 0.
+        let (live, masked) = r.split_at_mut(len.next_multiple_of(16).min(row));
+        masked.fill(0.0);
+        let mut acc = [0f32; 16];
+        for (c, start) in live.chunks_mut(16).zip((0..).step_by(16)) {
+            for (k, (a, v)) in acc.iter_mut().zip(c).enumerate() {
+                let e = if start + k < len { exp(*v - max) } else { 0.0 };
+                *v = e;
+                *a += e;
             }
         }
+        let inv = 1.0 / acc.iter().sum::<f32>();
+        live.iter_mut().for_each(|v| *v *= inv);
     }
+}
+
+/// `eˣ` in f32, Cephes' `expf`: `x = n·ln 2 + r` with `|r| ≤ ½ ln 2`, a degree-5 polynomial
+/// for `eʳ`, and `2ⁿ` built in the exponent bits; within 2.5 ulp on [−87, 88) (tested against
+/// f64), flushing to 0 below. Branch-free, so a loop of it vectorises.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    // ln 2 in two parts, so n·ln 2 is exact to f32 rounding.
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = [
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        5.000_000_1e-1,
+    ]
+    .iter()
+    .fold(1.987_569_1e-4_f32, |p, c| p.mul_add(r, *c));
+    let e = (p * r).mul_add(r, r) + 1.0;
+    // SAFETY: n is an integer in [−126, 127] after the clamp (no saturating cast, which
+    // does not vectorise).
+    let n: i32 = unsafe { n.to_int_unchecked() };
+    e * f32::from_bits(((n + 127) as u32) << 23)
 }
 
 /// `Σ g(v)` over 16 independent lanes, which the compiler keeps in one vector register (a
@@ -220,32 +250,48 @@ mod tests {
     }
 
     #[test]
-    fn softmax_passes_shift_scale_and_mask_each_prefix() {
+    fn exp_is_within_a_few_ulp_of_f64() {
+        for i in -87_000..=87_900 {
+            let x = i as f32 * 1e-3 + 0.000_37;
+            let want = (x as f64).exp();
+            let got = exp(x) as f64;
+            assert!(
+                (got - want).abs() <= 2.5 * want * f32::EPSILON as f64,
+                "exp({x}) = {got}, not {want}"
+            );
+        }
+        assert_eq!(exp(-200.0), exp(-87.0));
+        assert!(exp(-200.0) < 1e-37);
+    }
+
+    #[test]
+    fn softmax_masks_each_prefix() {
         let row = 37;
         let x: Vec<f32> = (0..4 * row)
             .map(|i| ((i * 31) % 17) as f32 * 0.7 - 5.0)
             .collect();
         let len = |i: usize| [1, 16, 17, 37][i];
         let mut y = x.clone();
-        softmax_pass(&mut y, row, len, true);
-        y.iter_mut().for_each(|v| *v = v.exp());
-        softmax_pass(&mut y, row, len, false);
+        softmax_rows_inplace(&mut y, row, len);
         for i in 0..4 {
             let (r, got) = (&x[i * row..(i + 1) * row], &y[i * row..(i + 1) * row]);
             let live = &r[..len(i)];
-            let max = live.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-            let sum: f32 = live.iter().map(|v| (v - max).exp()).sum();
+            let max = live.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64;
+            let sum: f64 = live.iter().map(|v| (*v as f64 - max).exp()).sum();
             for j in 0..row {
                 let p = if j < len(i) {
-                    (r[j] - max).exp() / sum
+                    (r[j] as f64 - max).exp() / sum
                 } else {
                     0.0
                 };
                 assert!(
-                    (got[j] - p).abs() < 1e-6,
+                    (got[j] as f64 - p).abs() < 1e-6,
                     "row {i}, key {j}: {} vs {p}",
                     got[j]
                 );
+                if j >= len(i) {
+                    assert_eq!(got[j], 0.0);
+                }
             }
         }
     }

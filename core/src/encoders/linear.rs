@@ -142,10 +142,13 @@ impl Linear {
                     candle_core::bail!("Linear: residual {:?} for output {shape:?}", r.dims());
                 }
                 with_f32(&r.contiguous()?, |rv| {
-                    let mut o = rv.to_vec();
-                    if !pre_bias.is_empty() {
-                        super::kernels::add_rows_inplace(&mut o, pre_bias);
-                    }
+                    let mut o = super::kernels::scratch(rv.len());
+                    par_rows(&mut o, n, |rows, o| {
+                        o.copy_from_slice(&rv[rows.start * n..rows.end * n]);
+                        if !pre_bias.is_empty() {
+                            super::kernels::add_rows_inplace(o, pre_bias);
+                        }
+                    });
                     Ok(o)
                 })?
             }
@@ -180,7 +183,9 @@ impl Linear {
             Ok(())
         })?;
         if gelu {
-            super::kernels::bias_gelu_inplace(&mut out, bias);
+            par_rows(&mut out, n, |_, o| {
+                super::kernels::bias_gelu_inplace(o, bias)
+            });
         }
         Ok(Some(Tensor::from_vec(out, shape, x.device())?))
     }
@@ -212,6 +217,19 @@ impl Linear {
         cache.push(p.clone());
         Ok(Some(p))
     }
+}
+
+/// `f(rows, chunk)` over ranges of `out`'s `row`-long rows: on MKL's threads with the `mkl`
+/// feature ([`super::mkl::rows_in_parallel`]), else in one call.
+fn par_rows<F>(out: &mut [f32], row: usize, f: F)
+where
+    F: Fn(std::ops::Range<usize>, &mut [f32]) + Sync,
+{
+    let rows = out.len() / row;
+    #[cfg(feature = "mkl")]
+    super::mkl::rows_in_parallel(rows, [out], |r, [o]| f(r, o));
+    #[cfg(not(feature = "mkl"))]
+    f(0..rows, out);
 }
 
 /// Runs `f` on the values of a contiguous f32 CPU tensor.
@@ -427,9 +445,9 @@ fn attention_mkl(
     causal: bool,
     q0: usize,
 ) -> Result<(Tensor, Tensor)> {
-    use super::blas::{sgemm_batch_strided, Mat};
-    use super::kernels::scratch;
-    use super::mkl::softmax_rows_inplace;
+    use super::blas::{sgemm, Mat};
+    use super::kernels::{scratch, softmax_rows_inplace};
+    use super::mkl::rows_in_parallel;
     let (b, n, c3) = qkv.dims3()?;
     let c = c3 / 3;
     if c3 % 3 != 0 || c % h != 0 || q0 >= n {
@@ -447,43 +465,24 @@ fn attention_mkl(
         for bi in 0..b {
             let seq = &v[bi * n * c3..(bi + 1) * n * c3];
             let a = &mut attn[bi * h * m * n..(bi + 1) * h * m * n];
-            // Every head's scores q·kᵀ in one call; head i is the column block i·hd.
-            let q = Mat {
-                data: &seq[q0 * c3..],
-                ld: c3,
-            };
-            let k = Mat {
-                data: &seq[c..],
-                ld: c3,
-            };
-            sgemm_batch_strided(
-                (m, n, hd),
-                scale,
-                (q, hd),
-                (k, hd),
-                true,
-                0.0,
-                (a, n, m * n),
-                h,
-            );
-            // A causal row sees keys up to its own position: the softmax runs over that prefix
-            // and the rest is exactly 0, as exp(−∞) would give.
-            softmax_rows_inplace(a, n, |i| if causal { q0 + i % m + 1 } else { n });
-            let p = Mat { data: &*a, ld: n };
-            let vv = Mat {
-                data: &seq[2 * c..],
-                ld: c3,
-            };
-            sgemm_batch_strided(
-                (m, hd, n),
-                1.0,
-                (p, m * n),
-                (vv, hd),
-                false,
-                0.0,
-                (&mut heads_out, hd, m * hd),
-                h,
-            );
+            // Heads split over the threads; each runs its heads' products on its own thread
+            // (MKL inside the region is sequential) with the softmax between them, so the
+            // scores never leave that core. Head i is the column block i·hd of q, k and v.
+            rows_in_parallel(h, [a, &mut heads_out], |heads, [a, o]| {
+                let (a, o) = (a.chunks_exact_mut(m * n), o.chunks_exact_mut(m * hd));
+                for ((hi, a), o) in heads.zip(a).zip(o) {
+                    let col = |part: usize, from: usize| Mat {
+                        data: &seq[from * c3 + part * c + hi * hd..],
+                        ld: c3,
+                    };
+                    sgemm(m, n, hd, scale, col(0, q0), col(1, 0), true, 0.0, a, n);
+                    // A causal row sees keys up to its own position: the softmax runs over
+                    // that prefix and the rest is exactly 0, as exp(−∞) would give.
+                    softmax_rows_inplace(a, n, |i| if causal { q0 + i + 1 } else { n });
+                    let p = Mat { data: &*a, ld: n };
+                    sgemm(m, hd, n, 1.0, p, col(2, 0), false, 0.0, o, hd);
+                }
+            });
             // Each head's [m, hd] output into its column block of the [m, c] result.
             for (hi, o) in heads_out.chunks_exact(m * hd).enumerate() {
                 for (row, src) in o.chunks_exact(hd).enumerate() {
@@ -546,7 +545,9 @@ pub(crate) fn layer_norm_inference(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32)
     }
     let out = with_f32(&x, |xv| {
         let mut out = super::kernels::scratch(xv.len());
-        super::kernels::layer_norm_rows(xv, &w, &b, eps, &mut out);
+        par_rows(&mut out, n, |rows, o| {
+            super::kernels::layer_norm_rows(&xv[rows.start * n..rows.end * n], &w, &b, eps, o)
+        });
         Ok(out)
     })?;
     Tensor::from_vec(out, x.dims(), x.device())

@@ -1,20 +1,17 @@
-//! Intel MKL beyond the CBLAS that `cblas-sys` declares: the threading layer, the vector
-//! math (VML) behind the softmax, and the bf16 × bf16 → f32 product that runs
-//! on the CPU's AMX units.
+//! Intel MKL beyond the CBLAS that `cblas-sys` declares: the threading layer, packed
+//! weights, and the bf16 × bf16 → f32 product that runs on the CPU's AMX units.
 //!
 //! Everything here works on plain row-major `f32` slices; `linear.rs` and `vit.rs` check
 //! shapes and wrap the results in tensors.
 
-use std::sync::Once;
+use std::ffi::c_void;
+use std::sync::OnceLock;
 
 const MKL_THREADING_GNU: i32 = 3;
-/// VML's "low accuracy" mode: at most 4 ulp (HA: 1 ulp) at about half the cost; far inside
-/// the parity tolerances (1e-4 on tokens, 1e-5 on masks).
-const VML_LA: u64 = 1;
 
 extern "C" {
     fn MKL_Set_Threading_Layer(code: i32) -> i32;
-    fn vmsExp(n: i64, a: *const f32, r: *mut f32, mode: u64);
+    fn MKL_Get_Max_Threads() -> i32;
     fn MKL_malloc(size: usize, align: i32) -> *mut u8;
     fn MKL_free(p: *mut u8);
     fn cblas_sgemm_pack_get_size(id: i32, m: i32, n: i32, k: i32) -> usize;
@@ -97,17 +94,123 @@ extern "C" {
 }
 
 /// GNU OpenMP (the system libgomp) instead of MKL's default Intel OpenMP: no second
-/// libiomp5 to load, and measured as fast or faster on these products here.
-pub fn init() {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        if std::env::var_os("MKL_THREADING_LAYER").is_none() {
+/// libiomp5 to load, measured as fast or faster on these products here, and a team that
+/// [`rows_in_parallel`] can run our own passes on. Returns whether MKL runs on it.
+pub fn init() -> bool {
+    static GNU: OnceLock<bool> = OnceLock::new();
+    *GNU.get_or_init(|| match std::env::var("MKL_THREADING_LAYER") {
+        Err(_) => {
             // SAFETY: a plain setter, called once before any other MKL call of ours.
-            unsafe {
-                MKL_Set_Threading_Layer(MKL_THREADING_GNU);
-            }
+            unsafe { MKL_Set_Threading_Layer(MKL_THREADING_GNU) };
+            true
         }
-    });
+        Ok(layer) => layer.eq_ignore_ascii_case("gnu"),
+    })
+}
+
+/// GNU OpenMP's entry points, looked up in the libgomp that MKL's GNU threading layer runs on
+/// (`dlopen` finds the loaded copy). Not linked: a linked libgomp starts before `main` and
+/// would miss the spin setting (`GOMP_SPINCOUNT`) that the binary sets first.
+struct Gomp {
+    parallel: unsafe extern "C" fn(extern "C" fn(*mut c_void), *mut c_void, u32, u32),
+    thread_num: unsafe extern "C" fn() -> i32,
+    num_threads: unsafe extern "C" fn() -> i32,
+}
+
+fn gomp() -> Option<&'static Gomp> {
+    static GOMP: OnceLock<Option<Gomp>> = OnceLock::new();
+    GOMP.get_or_init(|| {
+        // SAFETY: dlopen/dlsym on a C library by name; each symbol is cast to the signature
+        // libgomp declares for it (GOMP_parallel since GOMP_4.0).
+        unsafe {
+            let lib = libc::dlopen(c"libgomp.so.1".as_ptr(), libc::RTLD_NOW);
+            if lib.is_null() {
+                return None;
+            }
+            let sym = |name: &std::ffi::CStr| {
+                let p = libc::dlsym(lib, name.as_ptr());
+                (!p.is_null()).then_some(p)
+            };
+            Some(Gomp {
+                parallel: std::mem::transmute::<*mut c_void, _>(sym(c"GOMP_parallel")?),
+                thread_num: std::mem::transmute::<*mut c_void, _>(sym(c"omp_get_thread_num")?),
+                num_threads: std::mem::transmute::<*mut c_void, _>(sym(c"omp_get_num_threads")?),
+            })
+        }
+    })
+    .as_ref()
+}
+
+/// `f(range, chunks)` over `rows` rows of each buffer in `outs` (a buffer's rows are its
+/// length / `rows` long), split in contiguous ranges over the threads of MKL's OpenMP team
+/// (the calling thread takes the first): the passes between products (LayerNorm, bias +
+/// GELU, softmax, attention heads) on the threads that run the products, which are still
+/// spinning from the last one — no second pool, no wake-up. MKL called inside runs on its
+/// calling thread. Serial when the work is small, MKL runs one thread, or MKL is on another
+/// OpenMP than GNU's.
+pub fn rows_in_parallel<const N: usize, F>(rows: usize, outs: [&mut [f32]; N], f: F)
+where
+    F: Fn(std::ops::Range<usize>, [&mut [f32]; N]) + Sync,
+{
+    if rows == 0 {
+        return f(0..0, outs);
+    }
+    assert!(outs.iter().all(|o| o.len() % rows == 0));
+    let values: usize = outs.iter().map(|o| o.len()).sum();
+    let gomp = if init() { gomp() } else { None };
+    // SAFETY: a plain getter.
+    let threads = gomp.map_or(1, |_| unsafe { MKL_Get_Max_Threads() }.max(1) as usize);
+    // Under ~4k values a thread, a fork costs more than the pass it splits.
+    let threads = threads.min(rows).min(values / 4096).max(1);
+    let Some(gomp) = gomp.filter(|_| threads > 1) else {
+        return f(0..rows, outs);
+    };
+    struct Job<'a, F, const N: usize> {
+        gomp: &'static Gomp,
+        f: &'a F,
+        outs: [(*mut f32, usize); N],
+        rows: usize,
+    }
+    extern "C" fn run<const N: usize, F>(data: *mut c_void)
+    where
+        F: Fn(std::ops::Range<usize>, [&mut [f32]; N]) + Sync,
+    {
+        // SAFETY: `data` is the `Job` below, alive until GOMP_parallel returns.
+        let job = unsafe { &*(data as *const Job<F, N>) };
+        // SAFETY: plain getters inside the region.
+        let (i, n) = unsafe {
+            (
+                (job.gomp.thread_num)() as usize,
+                (job.gomp.num_threads)() as usize,
+            )
+        };
+        let range = job.rows * i / n..job.rows * (i + 1) / n;
+        // SAFETY: each thread's rows are disjoint and inside their buffer, which outlives
+        // the region.
+        let chunks = job.outs.map(|(p, row)| unsafe {
+            std::slice::from_raw_parts_mut(p.add(range.start * row), range.len() * row)
+        });
+        // A panic must not unwind into C.
+        let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| (job.f)(range, chunks)));
+        if ok.is_err() {
+            std::process::abort();
+        }
+    }
+    let job = Job {
+        gomp,
+        f: &f,
+        outs: outs.map(|o| (o.as_mut_ptr(), o.len() / rows)),
+        rows,
+    };
+    // SAFETY: `run` reads `job` only during the call, which joins every thread.
+    unsafe {
+        (gomp.parallel)(
+            run::<N, F>,
+            &job as *const Job<F, N> as *mut c_void,
+            threads as u32,
+            0,
+        );
+    }
 }
 
 const CBLAS_B_MATRIX: i32 = 162;
@@ -304,14 +407,40 @@ pub fn to_bf16(x: &[f32], out: &mut Vec<u16>) {
     }
 }
 
-/// Softmax of each `row`-long row of `x` in place, over its first `len(i)` entries (row `i`);
-/// the rest of the row becomes exactly 0 (a causal row's masked keys). One `vsExp` call on
-/// the whole buffer: a call per short row costs more than its exponentials.
-pub fn softmax_rows_inplace(x: &mut [f32], row: usize, len: impl Fn(usize) -> usize + Copy) {
-    use super::kernels::softmax_pass;
-    init();
-    softmax_pass(x, row, len, true);
-    // SAFETY: in place over x.len() values.
-    unsafe { vmsExp(x.len() as i64, x.as_ptr(), x.as_mut_ptr(), VML_LA) };
-    softmax_pass(x, row, len, false);
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_in_parallel_hands_every_row_to_one_thread() {
+        // 101 rows over however many threads MKL runs (uneven ranges), two buffers.
+        let (rows, wa, wb) = (101, 256, 3); // enough values to split
+        let mut a = vec![0f32; rows * wa];
+        let mut b = vec![0f32; rows * wb];
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        rows_in_parallel(rows, [&mut a, &mut b], |range, [a, b]| {
+            calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            assert_eq!((a.len(), b.len()), (range.len() * wa, range.len() * wb));
+            for (i, r) in range.enumerate() {
+                a[i * wa..(i + 1) * wa]
+                    .iter_mut()
+                    .for_each(|v| *v += r as f32);
+                b[i * wb..(i + 1) * wb].iter_mut().for_each(|v| *v += 1.0);
+            }
+        });
+        for r in 0..rows {
+            assert!(
+                a[r * wa..(r + 1) * wa].iter().all(|v| *v == r as f32),
+                "row {r}"
+            );
+            assert!(b[r * wb..(r + 1) * wb].iter().all(|v| *v == 1.0), "row {r}");
+        }
+        let threads = unsafe { MKL_Get_Max_Threads() } as usize;
+        let expect = if gomp().is_some() {
+            threads.min(rows)
+        } else {
+            1
+        };
+        assert_eq!(calls.into_inner(), expect.max(1));
+    }
 }
