@@ -42,7 +42,7 @@ pub fn erf(x: f32) -> f32 {
         -2.101_024e-6,
         -5.692_506_4e-5,
         -7.349_906e-4,
-        -2.954_600_0e-3,
+        -2.954_6e-3,
         -1.609_603_3e-2,
     ]
     .iter()
@@ -69,7 +69,7 @@ fn bias_gelu(x: &mut [f32], b: &[f32]) {
         return;
     }
     assert!(
-        x.len() % b.len() == 0,
+        x.len().is_multiple_of(b.len()),
         "{} values in rows of {}",
         x.len(),
         b.len()
@@ -86,7 +86,7 @@ pub fn add_rows_inplace(x: &mut [f32], b: &[f32]) {
 
 #[inline(always)]
 fn add_rows(x: &mut [f32], b: &[f32]) {
-    assert!(!b.is_empty() && x.len() % b.len() == 0);
+    assert!(!b.is_empty() && x.len().is_multiple_of(b.len()));
     for row in x.chunks_exact_mut(b.len()) {
         row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
     }
@@ -102,7 +102,7 @@ pub fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32
 #[inline(always)]
 fn layer_norm(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     let n = w.len();
-    assert!(b.len() == n && x.len() == out.len() && x.len() % n == 0);
+    assert!(b.len() == n && x.len() == out.len() && x.len().is_multiple_of(n));
     for (xr, o) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
         let mean = sum_lanes(xr, |v| v) / n as f32;
         let var = sum_lanes(xr, |v| (v - mean) * (v - mean)) / n as f32;
@@ -123,7 +123,7 @@ pub fn softmax_rows_inplace<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, le
 
 #[inline(always)]
 fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F) {
-    assert!(row > 0 && x.len() % row == 0);
+    assert!(row > 0 && x.len().is_multiple_of(row));
     for (i, r) in x.chunks_exact_mut(row).enumerate() {
         let len = len(i).clamp(1, row);
         let max = prefix_lanes(r, len, f32::NEG_INFINITY, |a, b| if b > a { b } else { a });
@@ -157,7 +157,7 @@ pub fn exp(x: f32) -> f32 {
         8.333_452e-3,
         4.166_579_6e-2,
         1.666_666_5e-1,
-        5.000_000_1e-1,
+        5e-1,
     ]
     .iter()
     .fold(1.987_569_1e-4_f32, |p, c| p.mul_add(r, *c));
@@ -204,6 +204,7 @@ fn prefix_lanes(r: &[f32], len: usize, neutral: f32, f: impl Fn(f32, f32) -> f32
 
 /// A buffer of `n` values that the next pass or BLAS call (`beta = 0`) overwrites whole: no
 /// zero-fill pass.
+#[allow(clippy::uninit_vec)] // see the SAFETY note
 pub fn scratch(n: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(n);
     // SAFETY: f32 has no invalid bit patterns, and every caller writes all n values (a

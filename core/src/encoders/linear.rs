@@ -110,16 +110,10 @@ impl Linear {
         gelu: bool,
         residual: Option<&Tensor>,
     ) -> Result<Option<Tensor>> {
-        use super::blas::{sgemm, Mat};
-        use super::mkl;
         let plain = |t: &Tensor| {
             t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && !t.track_op()
         };
-        if !plain(x)
-            || !plain(&self.weight)
-            || self.bias.as_ref().is_some_and(|b| !plain(b))
-            || residual.is_some_and(|r| !plain(r))
-        {
+        if !plain(x) || !self.is_plain() || residual.is_some_and(|r| !plain(r)) {
             return Ok(None);
         }
         let dims = x.dims().to_vec();
@@ -131,8 +125,8 @@ impl Linear {
         }
         let mut shape = lead.to_vec();
         shape.push(n);
-        let bias = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
-        let bias = bias.as_deref().unwrap_or(&[]);
+        let bias = self.bias_values()?;
+        let bias = bias.as_slice();
         // The output starts as what the product adds to (`beta = 1`): the residual and the
         // bias, except that with GELU the bias goes into the GELU pass instead.
         let pre_bias = if gelu { &[][..] } else { bias };
@@ -164,24 +158,8 @@ impl Linear {
         } else {
             0.0
         };
-        let packed = self.packed_for(m, n, k)?;
         let x = x.contiguous()?;
-        with_f32(&x, |xv| {
-            let mut xb = Vec::new();
-            if self.weight_bf16.is_some() {
-                mkl::to_bf16(xv, &mut xb);
-            }
-            match (&packed, &self.weight_bf16) {
-                (Some(p), _) => p.compute(xv, &xb, beta, &mut out),
-                (None, Some(wb)) => mkl::gemm_bf16_wt(m, n, k, &xb, wb, beta, &mut out),
-                (None, None) => with_f32(&self.weight.contiguous()?, |wv| {
-                    let (a, b) = (Mat { data: xv, ld: k }, Mat { data: wv, ld: k });
-                    sgemm(m, n, k, 1.0, a, b, true, beta, &mut out, n);
-                    Ok(())
-                })?,
-            }
-            Ok(())
-        })?;
+        with_f32(&x, |xv| self.product_into(xv, m, beta, &mut out))?;
         if gelu {
             par_rows(&mut out, n, |_, o| {
                 super::kernels::bias_gelu_inplace(o, bias)
@@ -193,6 +171,65 @@ impl Linear {
 
 #[cfg(feature = "mkl")]
 impl Linear {
+    /// Whether [`Self::product_into`] applies: plain f32 CPU weights (no gradient to keep).
+    pub(crate) fn is_plain(&self) -> bool {
+        let plain = |t: &Tensor| {
+            t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && !t.track_op()
+        };
+        plain(&self.weight) && self.bias.as_ref().is_none_or(plain)
+    }
+
+    /// `(out, in)`.
+    pub(crate) fn dims(&self) -> Result<(usize, usize)> {
+        self.weight.dims2()
+    }
+
+    /// The bias values (empty without one).
+    pub(crate) fn bias_values(&self) -> Result<Vec<f32>> {
+        Ok(self
+            .bias
+            .as_ref()
+            .map(|b| b.to_vec1())
+            .transpose()?
+            .unwrap_or_default())
+    }
+
+    /// `out = x·Wᵀ + beta·out` for `m` rows of `x [m, in]` into `out [m, out]`: the packed
+    /// MKL product in f32 or bf16 (plain weights: see [`Self::is_plain`]).
+    pub(crate) fn product_into(
+        &self,
+        x: &[f32],
+        m: usize,
+        beta: f32,
+        out: &mut [f32],
+    ) -> Result<()> {
+        use super::blas::{sgemm, Mat};
+        use super::mkl;
+        let (n, k) = self.weight.dims2()?;
+        if x.len() != m * k || out.len() != m * n {
+            candle_core::bail!(
+                "Linear [{n}, {k}]: {} inputs, {} outputs for {m} rows",
+                x.len(),
+                out.len()
+            );
+        }
+        let packed = self.packed_for(m, n, k)?;
+        let mut xb = Vec::new();
+        if self.weight_bf16.is_some() {
+            mkl::to_bf16(x, &mut xb);
+        }
+        match (&packed, &self.weight_bf16) {
+            (Some(p), _) => p.compute(x, &xb, beta, out),
+            (None, Some(wb)) => mkl::gemm_bf16_wt(m, n, k, &xb, wb, beta, out),
+            (None, None) => with_f32(&self.weight.contiguous()?, |wv| {
+                let (a, b) = (Mat { data: x, ld: k }, Mat { data: wv, ld: k });
+                sgemm(m, n, k, 1.0, a, b, true, beta, out, n);
+                Ok(())
+            })?,
+        }
+        Ok(())
+    }
+
     /// This layer's weights packed for `m`-row products, packed now if it is a new row
     /// count and there is room.
     fn packed_for(
@@ -283,7 +320,7 @@ impl Module for Linear {
 
 /// `x [m, k] · wᵀ` for `w [n, k]`.
 fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    Ok(batched_matmul(&x.unsqueeze(0)?, &w.unsqueeze(0)?, true)?.squeeze(0)?)
+    batched_matmul(&x.unsqueeze(0)?, &w.unsqueeze(0)?, true)?.squeeze(0)
 }
 
 /// `a [B, m, k] · b [B, k, n]`, or `· b[i]ᵀ` for `b [B, n, k]` when `transpose_b`:
@@ -445,9 +482,7 @@ fn attention_mkl(
     causal: bool,
     q0: usize,
 ) -> Result<(Tensor, Tensor)> {
-    use super::blas::{sgemm, Mat};
-    use super::kernels::{scratch, softmax_rows_inplace};
-    use super::mkl::rows_in_parallel;
+    use super::kernels::scratch;
     let (b, n, c3) = qkv.dims3()?;
     let c = c3 / 3;
     if c3 % 3 != 0 || c % h != 0 || q0 >= n {
@@ -456,40 +491,23 @@ fn attention_mkl(
             qkv.dims()
         );
     }
-    let (hd, m) = (c / h, n - q0);
+    let m = n - q0;
     let qkv = qkv.contiguous()?;
     let mut attn = scratch(b * h * m * n);
     let mut out = scratch(b * m * c);
-    let mut heads_out = scratch(h * m * hd);
     with_f32(&qkv, |v| {
-        for bi in 0..b {
-            let seq = &v[bi * n * c3..(bi + 1) * n * c3];
-            let a = &mut attn[bi * h * m * n..(bi + 1) * h * m * n];
-            // Heads split over the threads; each runs its heads' products on its own thread
-            // (MKL inside the region is sequential) with the softmax between them, so the
-            // scores never leave that core. Head i is the column block i·hd of q, k and v.
-            rows_in_parallel(h, [a, &mut heads_out], |heads, [a, o]| {
-                let (a, o) = (a.chunks_exact_mut(m * n), o.chunks_exact_mut(m * hd));
-                for ((hi, a), o) in heads.zip(a).zip(o) {
-                    let col = |part: usize, from: usize| Mat {
-                        data: &seq[from * c3 + part * c + hi * hd..],
-                        ld: c3,
-                    };
-                    sgemm(m, n, hd, scale, col(0, q0), col(1, 0), true, 0.0, a, n);
-                    // A causal row sees keys up to its own position: the softmax runs over
-                    // that prefix and the rest is exactly 0, as exp(−∞) would give.
-                    softmax_rows_inplace(a, n, |i| if causal { q0 + i + 1 } else { n });
-                    let p = Mat { data: &*a, ld: n };
-                    sgemm(m, hd, n, 1.0, p, col(2, 0), false, 0.0, o, hd);
-                }
-            });
-            // Each head's [m, hd] output into its column block of the [m, c] result.
-            for (hi, o) in heads_out.chunks_exact(m * hd).enumerate() {
-                for (row, src) in o.chunks_exact(hd).enumerate() {
-                    let at = (bi * m + row) * c + hi * hd;
-                    out[at..at + hd].copy_from_slice(src);
-                }
-            }
+        let seqs = v.chunks_exact(n * c3);
+        let probs = attn.chunks_exact_mut(h * m * n);
+        let at = Attention {
+            n,
+            c,
+            h,
+            scale,
+            causal,
+            q0,
+        };
+        for ((seq, p), o) in seqs.zip(probs).zip(out.chunks_exact_mut(m * c)) {
+            attention_into(at, seq, p, o);
         }
         Ok(())
     })?;
@@ -498,6 +516,76 @@ fn attention_mkl(
         Tensor::from_vec(out, (b, m, c), dev)?,
         Tensor::from_vec(attn, (b, h, m, n), dev)?,
     ))
+}
+
+/// The attention of one sequence: `n` tokens of width `c` in `h` heads, the queries from row
+/// `q0` on, scores scaled by `scale`, keys after each query masked when `causal`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Attention {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub scale: f32,
+    pub causal: bool,
+    pub q0: usize,
+}
+
+/// One sequence's attention on the fast path: `seq [n, 3c]` (q, k and v side by side, head i
+/// at columns i·hd of each) → the `[m, c]` output `out` of the `m = n − q0` queries and their
+/// `[h, m, n]` probabilities `probs`.
+///
+/// The heads are split over MKL's threads; each runs its heads' products on its own thread
+/// (MKL inside the region is sequential) with the softmax between them, so the scores never
+/// leave that core; the scale rides in the first product's alpha.
+#[cfg(feature = "mkl")]
+pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out: &mut [f32]) {
+    use super::blas::{sgemm, Mat};
+    use super::kernels::{scratch, softmax_rows_inplace};
+    use super::mkl::rows_in_parallel;
+    let Attention {
+        n,
+        c,
+        h,
+        scale,
+        causal,
+        q0,
+    } = at;
+    let (hd, m, c3) = (c / h, n - q0, 3 * c);
+    assert!(seq.len() == n * c3 && probs.len() == h * m * n && out.len() == m * c);
+    /// `out`, written by every thread at its own heads' column blocks.
+    struct Columns(*mut f32);
+    // SAFETY: each thread writes only the columns of its own heads (disjoint).
+    unsafe impl Sync for Columns {}
+    impl Columns {
+        fn at(&self, i: usize) -> *mut f32 {
+            self.0.wrapping_add(i)
+        }
+    }
+    let columns = Columns(out.as_mut_ptr());
+    let mut heads_out = scratch(h * m * hd);
+    rows_in_parallel(h, [probs, &mut heads_out], |heads, [a, o]| {
+        let (a, o) = (a.chunks_exact_mut(m * n), o.chunks_exact_mut(m * hd));
+        for ((hi, a), o) in heads.zip(a).zip(o) {
+            let col = |part: usize, from: usize| Mat {
+                data: &seq[from * c3 + part * c + hi * hd..],
+                ld: c3,
+            };
+            sgemm(m, n, hd, scale, col(0, q0), col(1, 0), true, 0.0, a, n);
+            // A causal row sees keys up to its own position: the softmax runs over that
+            // prefix and the rest is exactly 0, as exp(−∞) would give.
+            softmax_rows_inplace(a, n, |i| if causal { q0 + i + 1 } else { n });
+            let p = Mat { data: &*a, ld: n };
+            sgemm(m, hd, n, 1.0, p, col(2, 0), false, 0.0, o, hd);
+            // This head's [m, hd] output into its column block of the [m, c] result.
+            for (row, src) in o.chunks_exact(hd).enumerate() {
+                // SAFETY: row < m and hi·hd + hd ≤ c, inside `out` (m·c values, checked
+                // above); no other thread writes head hi's columns.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(src.as_ptr(), columns.at(row * c + hi * hd), hd)
+                };
+            }
+        }
+    });
 }
 
 /// PyTorch's `nn.LayerNorm` over the last dimension: candle's fused kernel at inference,

@@ -112,10 +112,13 @@ pub fn init() -> bool {
 /// (`dlopen` finds the loaded copy). Not linked: a linked libgomp starts before `main` and
 /// would miss the spin setting (`GOMP_SPINCOUNT`) that the binary sets first.
 struct Gomp {
-    parallel: unsafe extern "C" fn(extern "C" fn(*mut c_void), *mut c_void, u32, u32),
-    thread_num: unsafe extern "C" fn() -> i32,
-    num_threads: unsafe extern "C" fn() -> i32,
+    parallel: GompParallel,
+    thread_num: OmpGetter,
+    num_threads: OmpGetter,
 }
+
+type GompParallel = unsafe extern "C" fn(extern "C" fn(*mut c_void), *mut c_void, u32, u32);
+type OmpGetter = unsafe extern "C" fn() -> i32;
 
 fn gomp() -> Option<&'static Gomp> {
     static GOMP: OnceLock<Option<Gomp>> = OnceLock::new();
@@ -132,9 +135,13 @@ fn gomp() -> Option<&'static Gomp> {
                 (!p.is_null()).then_some(p)
             };
             Some(Gomp {
-                parallel: std::mem::transmute::<*mut c_void, _>(sym(c"GOMP_parallel")?),
-                thread_num: std::mem::transmute::<*mut c_void, _>(sym(c"omp_get_thread_num")?),
-                num_threads: std::mem::transmute::<*mut c_void, _>(sym(c"omp_get_num_threads")?),
+                parallel: std::mem::transmute::<*mut c_void, GompParallel>(sym(c"GOMP_parallel")?),
+                thread_num: std::mem::transmute::<*mut c_void, OmpGetter>(sym(
+                    c"omp_get_thread_num",
+                )?),
+                num_threads: std::mem::transmute::<*mut c_void, OmpGetter>(sym(
+                    c"omp_get_num_threads",
+                )?),
             })
         }
     })

@@ -16,7 +16,7 @@ pub mod checkpoint;
 pub(crate) mod kernels;
 pub mod linear;
 #[cfg(feature = "mkl")]
-mod mkl;
+pub(crate) mod mkl;
 pub mod slot_attention;
 pub mod supervision;
 pub mod vit;

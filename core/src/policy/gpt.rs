@@ -9,6 +9,9 @@
 //! the last block for the last token alone: the same function to fp32 rounding (tested against the
 //! training path), several times faster at batch 1.
 
+#[cfg(feature = "mkl")]
+mod cpu;
+
 use super::config::PolicyConfig;
 use crate::encoders::linear::fused_attention;
 use crate::encoders::linear::{linear, linear_no_bias, Linear};
@@ -121,21 +124,6 @@ impl CausalSelfAttention {
             self.c_proj.forward_add(&y, residual)
         }
     }
-
-    /// Inference for the last query alone: `residual`'s last row + its attention output,
-    /// `[B, 1, C]` (keys and values still from every row); `None` off the fast path.
-    fn forward_last(&self, x: &Tensor, residual: &Tensor) -> Result<Option<Tensor>> {
-        let (_, t, c) = x.dims3()?;
-        let qkv = self.c_attn.forward(x)?;
-        let scale = ((c / self.n_head) as f64).powf(-0.5);
-        let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true, t - 1)? else {
-            return Ok(None);
-        };
-        Ok(Some(self.c_proj.forward_add(
-            &y,
-            &residual.narrow(1, t - 1, 1)?.contiguous()?,
-        )?))
-    }
 }
 
 struct Block {
@@ -177,15 +165,6 @@ impl Block {
         } else {
             self.proj.forward_add(&h, &x)
         }
-    }
-
-    /// Inference for the last row alone (see [`Gpt::forward_last`]); `None` off the fast path.
-    fn forward_last(&self, x: &Tensor) -> Result<Option<Tensor>> {
-        let Some(x) = self.attn.forward_last(&self.ln_1.apply(x, true)?, x)? else {
-            return Ok(None);
-        };
-        let h = self.fc.forward_gelu(&self.ln_2.apply(&x, true)?)?;
-        Ok(Some(self.proj.forward_add(&h, &x)?))
     }
 }
 
@@ -241,25 +220,18 @@ impl Gpt {
     }
 
     /// Inference at the last position alone, `[B, 1, gpt_output_dim]`: what a policy step
-    /// reads (the current frame's action token is the last token). Under the causal mask the
-    /// earlier blocks still run on every position (the last block's keys and values), but the
-    /// last block's query, projection and MLP, `ln_f` and the head run on one row: ~1/9 of
-    /// the step's products.
+    /// reads (the current frame's action token is the last token). With MKL on the CPU this
+    /// is [`cpu`]'s buffer path: under the causal mask the earlier blocks still run on every
+    /// position (the last block's keys and values), but the last block's query, projections
+    /// and MLP, `ln_f` and the head run on one row (~1/9 of the step's products), and the
+    /// residual stream is updated in place. Elsewhere, the full forward's last row.
     pub fn forward_last(&self, x: &Tensor) -> Result<Tensor> {
-        let t = x.dim(1)?;
-        let mut h = self.embed(x, false)?;
-        let (last, rest) = self
-            .blocks
-            .split_last()
-            .expect("a GPT has at least one block");
-        for block in rest {
-            h = block.forward(&h, false, 0.0)?;
+        #[cfg(feature = "mkl")]
+        if let Some(y) = self.forward_last_cpu(x)? {
+            return Ok(y);
         }
-        let h = match last.forward_last(&h)? {
-            Some(h) => h,
-            None => last.forward(&h, false, 0.0)?.narrow(1, t - 1, 1)?,
-        };
-        self.lm_head.forward(&self.ln_f.apply(&h, true)?)
+        let t = x.dim(1)?;
+        self.forward(x, false)?.narrow(1, t - 1, 1)
     }
 
     /// Token embedding + learned position embedding (dropout in training).
