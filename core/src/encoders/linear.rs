@@ -520,6 +520,7 @@ fn attention_mkl(
 
 /// The attention of one sequence: `n` tokens of width `c` in `h` heads, the queries from row
 /// `q0` on, scores scaled by `scale`, keys after each query masked when `causal`.
+#[cfg(feature = "mkl")]
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Attention {
     pub n: usize,
