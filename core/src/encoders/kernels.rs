@@ -113,6 +113,71 @@ fn layer_norm(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     }
 }
 
+/// The gradients of [`layer_norm_rows`] for the output gradient `g` (rows of `w.len()`):
+/// `dx` per row, and `dw`, `db` summed over the rows (added to what they hold). With
+/// `x̂ = (x − mean)·r`, `r = 1/√(var + eps)`: `dx = r·(g·w − mean(g·w) − x̂·mean(g·w·x̂))`,
+/// `dw = Σ g·x̂`, `db = Σ g`.
+pub fn layer_norm_backward_rows(
+    x: &[f32],
+    g: &[f32],
+    w: &[f32],
+    eps: f32,
+    grads: (&mut [f32], &mut [f32], &mut [f32]),
+) {
+    simd_dispatch!(layer_norm_backward(
+        x: &[f32],
+        g: &[f32],
+        w: &[f32],
+        eps: f32,
+        grads: (&mut [f32], &mut [f32], &mut [f32])
+    ))
+}
+
+#[inline(always)]
+fn layer_norm_backward(
+    x: &[f32],
+    g: &[f32],
+    w: &[f32],
+    eps: f32,
+    (dx, dw, db): (&mut [f32], &mut [f32], &mut [f32]),
+) {
+    let n = w.len();
+    assert!(x.len() == g.len() && x.len() == dx.len() && x.len().is_multiple_of(n));
+    assert!(dw.len() == n && db.len() == n);
+    for ((xr, gr), dr) in x
+        .chunks_exact(n)
+        .zip(g.chunks_exact(n))
+        .zip(dx.chunks_exact_mut(n))
+    {
+        let mean = sum_lanes(xr, |v| v) / n as f32;
+        let var = sum_lanes(xr, |v| (v - mean) * (v - mean)) / n as f32;
+        let r = 1.0 / (var + eps).sqrt();
+        // dr holds g·w for the two means, then the gradient.
+        for ((d, g), w) in dr.iter_mut().zip(gr).zip(w) {
+            *d = g * w;
+        }
+        let a = sum_lanes(dr, |v| v) / n as f32;
+        let mut acc = [0f32; 16];
+        for (cx, cd) in xr.chunks(16).zip(dr.chunks(16)) {
+            for ((a, x), d) in acc.iter_mut().zip(cx).zip(cd) {
+                *a += d * (x - mean) * r;
+            }
+        }
+        let b = acc.iter().sum::<f32>() / n as f32;
+        for (((d, x), g), (dw, db)) in dr
+            .iter_mut()
+            .zip(xr)
+            .zip(gr)
+            .zip(dw.iter_mut().zip(db.iter_mut()))
+        {
+            let xh = (x - mean) * r;
+            *d = r * (*d - a - xh * b);
+            *dw += g * xh;
+            *db += g;
+        }
+    }
+}
+
 /// Softmax of each `row`-long row of `x` in place, over its first `len(i)` entries (row `i`);
 /// the rest of the row becomes exactly 0 (a causal row's masked keys, as exp(−∞) would give).
 /// Three passes per row (max, exponentials and their sum, scale), each over the whole row
@@ -140,6 +205,45 @@ fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F) {
         }
         let inv = 1.0 / acc.iter().sum::<f32>();
         live.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// The gradient of [`softmax_rows_inplace`] in place of its output gradient `g`, from the
+/// probabilities `y` (rows of `row`): `g ← y·(g − Σ g·y)`, 0 at the masked entries.
+pub fn softmax_backward_rows(y: &[f32], g: &mut [f32], row: usize) {
+    simd_dispatch!(softmax_backward(y: &[f32], g: &mut [f32], row: usize))
+}
+
+#[inline(always)]
+fn softmax_backward(y: &[f32], g: &mut [f32], row: usize) {
+    assert!(row > 0 && y.len() == g.len() && y.len().is_multiple_of(row));
+    for (yr, gr) in y.chunks_exact(row).zip(g.chunks_exact_mut(row)) {
+        let mut acc = [0f32; 16];
+        for (cy, cg) in yr.chunks(16).zip(gr.chunks(16)) {
+            for ((a, y), g) in acc.iter_mut().zip(cy).zip(cg) {
+                *a += y * g;
+            }
+        }
+        let dot = acc.iter().sum::<f32>();
+        gr.iter_mut().zip(yr).for_each(|(g, y)| *g = y * (*g - dot));
+    }
+}
+
+/// `x ← g·gelu′(x)` for the exact-erf GELU: `gelu′(v) = Φ(v) + v·φ(v)`, in place of the
+/// input `x` with the output gradient `g`.
+pub fn gelu_backward_inplace(x: &mut [f32], g: &[f32]) {
+    simd_dispatch!(gelu_backward(x: &mut [f32], g: &[f32]))
+}
+
+#[inline(always)]
+fn gelu_backward(x: &mut [f32], g: &[f32]) {
+    use std::f32::consts::{FRAC_1_SQRT_2, PI};
+    let inv_sqrt_2pi = 1.0 / (2.0 * PI).sqrt();
+    assert_eq!(x.len(), g.len());
+    for (v, g) in x.iter_mut().zip(g) {
+        let cdf = 0.5 * (1.0 + erf(*v * FRAC_1_SQRT_2));
+        let pdf = exp(-0.5 * *v * *v) * inv_sqrt_2pi;
+        *v = g * (cdf + *v * pdf);
     }
 }
 

@@ -87,7 +87,7 @@ impl Linear {
         if let Some(y) = self.forward_mkl(x, true, None)? {
             return Ok(y);
         }
-        self.forward(x)?.gelu_erf()
+        super::train_ops::gelu(&self.forward(x)?)
     }
 
     /// `residual + self(x)` (a pre-norm block's skip connection), the residual preloaded
@@ -610,7 +610,7 @@ pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.track_op() || self.weight.track_op() {
-            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
+            super::train_ops::layer_norm(x, &self.weight, &self.bias, self.eps as f32)
         } else {
             layer_norm_inference(x, &self.weight, &self.bias, self.eps as f32)
         }

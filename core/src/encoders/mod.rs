@@ -19,6 +19,7 @@ pub mod linear;
 pub(crate) mod mkl;
 pub mod slot_attention;
 pub mod supervision;
+pub mod train_ops;
 pub mod vit;
 
 use candle_core::{bail, DType, Device, Result, Tensor};

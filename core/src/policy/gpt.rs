@@ -16,7 +16,7 @@ use super::config::PolicyConfig;
 use crate::encoders::linear::fused_attention;
 use crate::encoders::linear::{linear, linear_no_bias, Linear};
 use crate::encoders::Precision;
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{embedding, Embedding, VarBuilder};
 
 /// LayerNorm from tensor ops (PyTorch default eps 1e-5).
@@ -39,7 +39,7 @@ impl LayerNorm {
         if fast {
             crate::encoders::linear::layer_norm_inference(x, &self.weight, &self.bias, 1e-5)
         } else {
-            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+            crate::encoders::train_ops::layer_norm(x, &self.weight, &self.bias, 1e-5)
         }
     }
 }
@@ -102,14 +102,10 @@ impl CausalSelfAttention {
                 .contiguous()
         };
         let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
-        // The mask only on this composed path (the fused one masks in place).
-        let mask = causal_mask(t, x.device(), x.dtype())?;
-        let att = (matmul4(&q, &k, true)? / (hs as f64).sqrt())?.broadcast_add(&mask)?;
-        let att = if fast {
-            candle_nn::ops::softmax_last_dim(&att)?
-        } else {
-            candle_nn::ops::softmax(&att, D::Minus1)?
-        };
+        // The token-level causal mask inside the softmax (a fused op with its gradient on the
+        // CPU; candle's ops with an additive mask elsewhere).
+        let scores = (matmul4(&q, &k, true)? / (hs as f64).sqrt())?;
+        let att = crate::encoders::train_ops::softmax(&scores, true)?;
         let att = if train {
             candle_nn::ops::dropout(&att, dropout)?
         } else {
@@ -251,18 +247,6 @@ impl Gpt {
             Ok(h)
         }
     }
-}
-
-/// Additive token-level lower-triangular mask `[t, t]`: 0 where visible, −∞ above the diagonal.
-pub fn causal_mask(
-    t: usize,
-    device: &candle_core::Device,
-    dtype: candle_core::DType,
-) -> Result<Tensor> {
-    let v: Vec<f32> = (0..t)
-        .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY }))
-        .collect();
-    Tensor::from_vec(v, (t, t), device)?.to_dtype(dtype)
 }
 
 #[cfg(test)]
