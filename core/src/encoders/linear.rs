@@ -307,10 +307,9 @@ impl Module for Linear {
         let m: usize = lead.iter().product();
         let n = self.weight.dim(0)?;
         let x2 = x.reshape((m, k))?;
-        let y = matmul_wt(&x2, &self.weight)?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+            Some(b) => super::train_ops::linear(&x2, &self.weight, b)?,
+            None => matmul_wt(&x2, &self.weight)?,
         };
         let mut out = lead.to_vec();
         out.push(n);
@@ -319,7 +318,7 @@ impl Module for Linear {
 }
 
 /// `x [m, k] · wᵀ` for `w [n, k]`.
-fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+pub(crate) fn matmul_wt(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     batched_matmul(&x.unsqueeze(0)?, &w.unsqueeze(0)?, true)?.squeeze(0)
 }
 

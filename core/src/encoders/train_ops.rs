@@ -85,6 +85,88 @@ impl CustomOp3 for LayerNormOp {
     }
 }
 
+/// `x [m, k] · wᵀ + b` for `w [n, k]`, with gradients: on the CPU with a BLAS one op whose
+/// forward is one product with the bias preloaded and whose backward is two products and the
+/// bias's column sums (candle's broadcast addition and its reduction are two more passes over
+/// the output).
+pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+    #[cfg(any(feature = "mkl", feature = "openblas"))]
+    if cpu_f32(x) && cpu_f32(w) && cpu_f32(b) {
+        return x
+            .contiguous()?
+            .apply_op3(&w.contiguous()?, &b.contiguous()?, LinearOp);
+    }
+    let _ = cpu_f32;
+    super::linear::matmul_wt(x, w)?.broadcast_add(b)
+}
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+struct LinearOp;
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        use super::blas::{sgemm, Mat};
+        let (x, w, b) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let (&[m, k], &[n, kw]) = (l1.dims(), l2.dims()) else {
+            candle_core::bail!(
+                "linear: {:?} · {:?}ᵀ: rank-2 operands",
+                l1.dims(),
+                l2.dims()
+            );
+        };
+        if kw != k || b.len() != n {
+            candle_core::bail!("linear: {:?} · {:?}ᵀ + [{}]", l1.dims(), l2.dims(), b.len());
+        }
+        let mut out = Vec::with_capacity(m * n);
+        (0..m).for_each(|_| out.extend_from_slice(b));
+        let (a, bm) = (Mat { data: x, ld: k }, Mat { data: w, ld: k });
+        sgemm(m, n, k, 1.0, a, bm, true, 1.0, &mut out, n);
+        Ok((CpuStorage::F32(out), (m, n).into()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        use super::linear::batched_matmul;
+        let (x, w, g) = (x.detach(), w.detach(), g.detach().contiguous()?);
+        // dx = g·w, dw = gᵀ·x (plain operands: the BLAS path), db = Σ rows of g.
+        let dx = batched_matmul(&g.unsqueeze(0)?, &w.unsqueeze(0)?, false)?.squeeze(0)?;
+        let dw = batched_matmul(&g.t()?.unsqueeze(0)?, &x.unsqueeze(0)?, false)?.squeeze(0)?;
+        let n = w.dim(0)?;
+        let mut db = vec![0f32; n];
+        with_f32(&g, |gv| {
+            for row in gv.chunks_exact(n) {
+                db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
+            }
+            Ok(())
+        })?;
+        Ok((
+            Some(dx),
+            Some(dw),
+            Some(Tensor::from_vec(db, n, g.device())?),
+        ))
+    }
+}
+
 /// Softmax over the last dimension, each row's keys after its own position masked (exactly 0)
 /// when `causal` (square `[.., t, t]` scores: the GPT's token-level mask), with a gradient.
 pub fn softmax(x: &Tensor, causal: bool) -> Result<Tensor> {
@@ -148,6 +230,58 @@ impl CustomOp1 for SoftmaxOp {
             Ok(())
         })?;
         Ok(Some(Tensor::from_vec(dx, y.shape(), y.device())?))
+    }
+}
+
+/// Inverted dropout: each value zeroed with probability `p`, the rest scaled by `1/(1 − p)`,
+/// with a gradient. On the CPU one op (the mask drawn from a small fast generator and kept for
+/// the backward pass); candle's own composes five passes over the input.
+pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
+    if p <= 0.0 {
+        return Ok(x.clone());
+    }
+    if !(x.device().is_cpu() && x.dtype() == DType::F32) || p >= 1.0 {
+        return candle_nn::ops::dropout(x, p);
+    }
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::SmallRng::from_rng(&mut rand::rng());
+    let scale = 1.0 / (1.0 - p);
+    let mask: Vec<f32> = (0..x.elem_count())
+        .map(|_| if rng.random::<f32>() < p { 0.0 } else { scale })
+        .collect();
+    x.contiguous()?.apply_op1(DropoutOp {
+        mask: std::sync::Arc::new(mask),
+    })
+}
+
+struct DropoutOp {
+    /// 0 or `1/(1 − p)` per value.
+    mask: std::sync::Arc<Vec<f32>>,
+}
+
+impl DropoutOp {
+    fn apply(&self, v: &[f32]) -> Vec<f32> {
+        v.iter().zip(self.mask.iter()).map(|(v, m)| v * m).collect()
+    }
+}
+
+impl CustomOp1 for DropoutOp {
+    fn name(&self) -> &'static str {
+        "dropout"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = values(s, l)?;
+        if x.len() != self.mask.len() {
+            candle_core::bail!("dropout: a mask of {} for {:?}", self.mask.len(), l.dims());
+        }
+        Ok((CpuStorage::F32(self.apply(x)), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let g = g.detach().contiguous()?;
+        let dx = with_f32(&g, |gv| Ok(self.apply(gv)))?;
+        Ok(Some(Tensor::from_vec(dx, g.shape(), g.device())?))
     }
 }
 
@@ -268,5 +402,68 @@ mod tests {
         let d = Device::Cpu;
         let x = Var::randn(0f32, 2.0, (4, 301), &d).unwrap();
         grads_match(&gelu(&x).unwrap(), &x.gelu_erf().unwrap(), &x, "gelu");
+    }
+
+    #[test]
+    fn linear_values_and_gradients_match_the_composed_ops() {
+        let d = Device::Cpu;
+        let x = Var::randn(0f32, 1.0, (13, 7), &d).unwrap();
+        let w = Var::randn(0f32, 1.0, (5, 7), &d).unwrap();
+        let b = Var::randn(0f32, 1.0, 5, &d).unwrap();
+        let ours = linear(&x, &w, &b).unwrap();
+        let want = x
+            .matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap();
+        let m = Tensor::randn(0f32, 1.0, (13, 5), &d).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert!(diff(&ours, &want) < 1e-5);
+        let g1 = (ours * &m).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (want * &m).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
+            let dd = diff(g1.get(v).unwrap(), g2.get(v).unwrap());
+            assert!(dd < 1e-4, "d{name}: max |Δ| = {dd}");
+        }
+    }
+
+    #[test]
+    fn dropout_keeps_its_mask_for_the_gradient() {
+        let d = Device::Cpu;
+        let x = Var::randn(0f32, 1.0, (64, 100), &d).unwrap();
+        let y = dropout(&x, 0.25).unwrap();
+        let (xv, yv) = (
+            x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        let kept: Vec<bool> = yv.iter().map(|v| *v != 0.0).collect();
+        let share = kept.iter().filter(|k| **k).count() as f64 / kept.len() as f64;
+        assert!((share - 0.75).abs() < 0.03, "kept {share}");
+        for ((x, y), k) in xv.iter().zip(&yv).zip(&kept) {
+            if *k {
+                assert!((y - x / 0.75).abs() < 1e-6);
+            }
+        }
+        // d(sum y)/dx is the mask: 1/(1 − p) where kept, 0 where dropped.
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let gx = g
+            .get(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for (g, k) in gx.iter().zip(&kept) {
+            assert_eq!(*g, if *k { 1.0 / 0.75 } else { 0.0 });
+        }
     }
 }

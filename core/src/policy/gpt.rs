@@ -107,7 +107,7 @@ impl CausalSelfAttention {
         let scores = (matmul4(&q, &k, true)? / (hs as f64).sqrt())?;
         let att = crate::encoders::train_ops::softmax(&scores, true)?;
         let att = if train {
-            candle_nn::ops::dropout(&att, dropout)?
+            crate::encoders::train_ops::dropout(&att, dropout)?
         } else {
             att
         };
@@ -115,7 +115,7 @@ impl CausalSelfAttention {
             .transpose(1, 2)?
             .reshape((b, t, c))?;
         if train {
-            residual + candle_nn::ops::dropout(&self.c_proj.forward(&y)?, dropout)?
+            residual + crate::encoders::train_ops::dropout(&self.c_proj.forward(&y)?, dropout)?
         } else {
             self.c_proj.forward_add(&y, residual)
         }
@@ -157,7 +157,7 @@ impl Block {
             .forward(&self.ln_1.apply(x, fast)?, x, train, dropout)?;
         let h = self.fc.forward_gelu(&self.ln_2.apply(&x, fast)?)?;
         if train {
-            &x + candle_nn::ops::dropout(&self.proj.forward(&h)?, dropout)?
+            &x + crate::encoders::train_ops::dropout(&self.proj.forward(&h)?, dropout)?
         } else {
             self.proj.forward_add(&h, &x)
         }
@@ -242,7 +242,7 @@ impl Gpt {
             .forward(x)?
             .broadcast_add(&self.wpe.forward(&pos)?)?;
         if train {
-            candle_nn::ops::dropout(&h, self.dropout)
+            crate::encoders::train_ops::dropout(&h, self.dropout)
         } else {
             Ok(h)
         }
