@@ -41,22 +41,42 @@ pub fn sgemm(
     c: &mut [f32],
     ldc: usize,
 ) {
+    sgemm_t(m, n, k, alpha, (a, false), (b, trans_b), beta, c, ldc)
+}
+
+/// [`sgemm`] with `op(a)` too: `a` k×m when its flag is set (a gradient's `gᵀ·x` without a
+/// transposed copy of `g`).
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_t(
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    (a, trans_a): (Mat<f32>, bool),
+    (b, trans_b): (Mat<f32>, bool),
+    beta: f32,
+    c: &mut [f32],
+    ldc: usize,
+) {
     #[cfg(feature = "mkl")]
     super::mkl::init();
-    check("sgemm a", a, m, k);
+    if trans_a {
+        check("sgemm a", a, k, m);
+    } else {
+        check("sgemm a", a, m, k);
+    }
     if trans_b {
         check("sgemm b", b, n, k);
     } else {
         check("sgemm b", b, k, n);
     }
     assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n));
-    let tb = op(trans_b);
     // SAFETY: every operand's extent was checked against its shape and leading dimension.
     unsafe {
         cblas_sys::cblas_sgemm(
             cblas_sys::CBLAS_LAYOUT::CblasRowMajor,
-            cblas_sys::CBLAS_TRANSPOSE::CblasNoTrans,
-            tb,
+            op(trans_a),
+            op(trans_b),
             m as i32,
             n as i32,
             k as i32,

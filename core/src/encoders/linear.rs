@@ -425,20 +425,62 @@ impl candle_core::CustomOp2 for BlasMatmul {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        // Plain operands: the gradient's own products take the BLAS path, untracked.
-        let (a, b, g) = (a.detach(), b.detach(), g.detach());
-        let (da, db) = if self.transpose_b {
-            (
-                batched_matmul(&g, &b, false)?,
-                batched_matmul(&g.transpose(1, 2)?, &a, false)?,
-            )
-        } else {
-            (
-                batched_matmul(&g, &b, true)?,
-                batched_matmul(&a.transpose(1, 2)?, &g, false)?,
-            )
-        };
-        Ok((Some(da), Some(db)))
+        // c = a·b: da = g·bᵀ, db = aᵀ·g; c = a·bᵀ: da = g·b, db = gᵀ·a — each entry's
+        // products on plain values, the transposes as BLAS flags (no transposed copies).
+        use super::blas::{sgemm_t, Mat};
+        let (a, b, g) = (a.detach(), b.detach(), g.detach().contiguous()?);
+        let ((batch, m, k), n) = (a.dims3()?, g.dim(2)?);
+        let (mut da, mut db) = (vec![0f32; batch * m * k], vec![0f32; batch * k * n]);
+        with_f32(&a, |av| {
+            with_f32(&b, |bv| {
+                with_f32(&g, |gv| {
+                    for i in 0..batch {
+                        let ai = Mat {
+                            data: &av[i * m * k..(i + 1) * m * k],
+                            ld: k,
+                        };
+                        let gi = Mat {
+                            data: &gv[i * m * n..(i + 1) * m * n],
+                            ld: n,
+                        };
+                        let b_ld = if self.transpose_b { k } else { n };
+                        let bi = Mat {
+                            data: &bv[i * k * n..(i + 1) * k * n],
+                            ld: b_ld,
+                        };
+                        let (dai, dbi) = (
+                            &mut da[i * m * k..(i + 1) * m * k],
+                            &mut db[i * k * n..(i + 1) * k * n],
+                        );
+                        // da [m, k] = g [m, n] · op(b): b is [n, k] (transpose_b) or [k, n].
+                        sgemm_t(
+                            m,
+                            k,
+                            n,
+                            1.0,
+                            (gi, false),
+                            (bi, !self.transpose_b),
+                            0.0,
+                            dai,
+                            k,
+                        );
+                        if self.transpose_b {
+                            // db [n, k] = gᵀ · a
+                            sgemm_t(n, k, m, 1.0, (gi, true), (ai, false), 0.0, dbi, k);
+                        } else {
+                            // db [k, n] = aᵀ · g
+                            sgemm_t(k, n, m, 1.0, (ai, true), (gi, false), 0.0, dbi, n);
+                        }
+                    }
+                    Ok(())
+                })
+            })
+        })?;
+        let dev = a.device();
+        Ok((
+            Some(Tensor::from_vec(da, a.shape(), dev)?),
+            Some(Tensor::from_vec(db, b.shape(), dev)?),
+        ))
     }
 }
 

@@ -146,19 +146,28 @@ impl CustomOp3 for LinearOp {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        use super::linear::batched_matmul;
+        use super::blas::{sgemm, sgemm_t, Mat};
         let (x, w, g) = (x.detach(), w.detach(), g.detach().contiguous()?);
-        // dx = g·w, dw = gᵀ·x (plain operands: the BLAS path), db = Σ rows of g.
-        let dx = batched_matmul(&g.unsqueeze(0)?, &w.unsqueeze(0)?, false)?.squeeze(0)?;
-        let dw = batched_matmul(&g.t()?.unsqueeze(0)?, &x.unsqueeze(0)?, false)?.squeeze(0)?;
-        let n = w.dim(0)?;
-        let mut db = vec![0f32; n];
-        with_f32(&g, |gv| {
-            for row in gv.chunks_exact(n) {
-                db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
-            }
-            Ok(())
+        let ((m, k), n) = (x.dims2()?, w.dim(0)?);
+        // dx = g·w, dw = gᵀ·x (no transposed copy of g), db = Σ rows of g.
+        let (mut dx, mut dw, mut db) = (scratch(m * k), scratch(n * k), vec![0f32; n]);
+        with_f32(&x, |xv| {
+            with_f32(&w, |wv| {
+                with_f32(&g, |gv| {
+                    let gm = Mat { data: gv, ld: n };
+                    let (wm, xm) = (Mat { data: wv, ld: k }, Mat { data: xv, ld: k });
+                    sgemm(m, k, n, 1.0, gm, wm, false, 0.0, &mut dx, k);
+                    sgemm_t(n, k, m, 1.0, (gm, true), (xm, false), 0.0, &mut dw, k);
+                    for row in gv.chunks_exact(n) {
+                        db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
+                    }
+                    Ok(())
+                })
+            })
         })?;
+        let dev = g.device();
+        let dx = Tensor::from_vec(dx, (m, k), dev)?;
+        let dw = Tensor::from_vec(dw, (n, k), dev)?;
         Ok((
             Some(dx),
             Some(dw),
