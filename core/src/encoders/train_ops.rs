@@ -330,57 +330,54 @@ impl CustomOp1 for GeluOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::encoders::linear::tests::max_diff;
     use candle_core::{Device, Var};
 
-    /// Values and all three gradients against candle's composed LayerNorm.
+    /// Our op's values and its gradients for each of `vars` against the composed ops, under
+    /// a random linear loss.
+    fn grads_match(ours: &Tensor, want: &Tensor, vars: &[(&str, &Var)], what: &str) {
+        let m = Tensor::randn(0f32, 1.0, ours.shape(), ours.device()).unwrap();
+        let dv = max_diff(ours, want);
+        assert!(dv < 1e-5, "{what}: values max |Δ| = {dv}");
+        let g1 = (ours * &m).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (want * &m).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in vars {
+            let (a, b) = (g1.get(v).unwrap(), g2.get(v).unwrap());
+            assert_eq!(a.dims(), b.dims());
+            let dg = max_diff(a, b);
+            assert!(dg < 1e-4, "{what}: d{name} max |Δ| = {dg}");
+        }
+    }
+
     #[test]
-    fn layer_norm_gradients_match_the_composed_ops() {
+    fn layer_norm_values_and_gradients_match_the_composed_ops() {
         let d = Device::Cpu;
         let x = Var::randn(0f32, 2.0, (3, 5, 37), &d).unwrap(); // rows with a 5-value tail
         let w = Var::randn(1f32, 0.3, 37, &d).unwrap();
         let b = Var::randn(0f32, 0.3, 37, &d).unwrap();
-        let m = Tensor::randn(0f32, 1.0, (3, 5, 37), &d).unwrap();
         let ours = layer_norm(&x, &w, &b, 1e-5).unwrap();
         let want = candle_nn::ops::layer_norm_slow(&x, &w, &b, 1e-5).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        assert!(diff(&ours, &want) < 1e-5);
-        let g1 = (ours * &m).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (want * &m).unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
-            let (a, b) = (g1.get(v).unwrap(), g2.get(v).unwrap());
-            assert_eq!(a.dims(), b.dims());
-            let dd = diff(a, b);
-            assert!(dd < 1e-4, "d{name}: max |Δ| = {dd}");
-        }
+        grads_match(
+            &ours,
+            &want,
+            &[("x", &x), ("w", &w), ("b", &b)],
+            "layer norm",
+        );
     }
 
-    fn grads_match(ours: &Tensor, want: &Tensor, x: &Var, what: &str) {
-        let m = Tensor::randn(0f32, 1.0, ours.shape(), ours.device()).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        let dv = diff(ours, want);
-        assert!(dv < 1e-5, "{what}: values max |Δ| = {dv}");
-        let g1 = (ours * &m).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (want * &m).unwrap().sum_all().unwrap().backward().unwrap();
-        let dg = diff(g1.get(x).unwrap(), g2.get(x).unwrap());
-        assert!(dg < 1e-5, "{what}: gradient max |Δ| = {dg}");
+    #[test]
+    fn linear_values_and_gradients_match_the_composed_ops() {
+        let d = Device::Cpu;
+        let x = Var::randn(0f32, 1.0, (13, 7), &d).unwrap();
+        let w = Var::randn(0f32, 1.0, (5, 7), &d).unwrap();
+        let b = Var::randn(0f32, 1.0, 5, &d).unwrap();
+        let ours = linear(&x, &w, &b).unwrap();
+        let want = x
+            .matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap();
+        grads_match(&ours, &want, &[("x", &x), ("w", &w), ("b", &b)], "linear");
     }
 
     #[test]
@@ -398,51 +395,28 @@ mod tests {
             })
             .collect();
         let mask = Tensor::from_vec(mask, (t, t), &d).unwrap();
-        let composed =
-            candle_nn::ops::softmax(&x.broadcast_add(&mask).unwrap(), candle_core::D::Minus1)
-                .unwrap();
-        grads_match(&softmax(&x, true).unwrap(), &composed, &x, "causal");
-        let plain = candle_nn::ops::softmax(&x, candle_core::D::Minus1).unwrap();
-        grads_match(&softmax(&x, false).unwrap(), &plain, &x, "full");
+        let last = candle_core::D::Minus1;
+        let composed = candle_nn::ops::softmax(&x.broadcast_add(&mask).unwrap(), last).unwrap();
+        grads_match(
+            &softmax(&x, true).unwrap(),
+            &composed,
+            &[("x", &x)],
+            "causal",
+        );
+        let plain = candle_nn::ops::softmax(&x, last).unwrap();
+        grads_match(&softmax(&x, false).unwrap(), &plain, &[("x", &x)], "full");
     }
 
     #[test]
     fn gelu_values_and_gradients_match_candle() {
         let d = Device::Cpu;
         let x = Var::randn(0f32, 2.0, (4, 301), &d).unwrap();
-        grads_match(&gelu(&x).unwrap(), &x.gelu_erf().unwrap(), &x, "gelu");
-    }
-
-    #[test]
-    fn linear_values_and_gradients_match_the_composed_ops() {
-        let d = Device::Cpu;
-        let x = Var::randn(0f32, 1.0, (13, 7), &d).unwrap();
-        let w = Var::randn(0f32, 1.0, (5, 7), &d).unwrap();
-        let b = Var::randn(0f32, 1.0, 5, &d).unwrap();
-        let ours = linear(&x, &w, &b).unwrap();
-        let want = x
-            .matmul(&w.t().unwrap())
-            .unwrap()
-            .broadcast_add(&b)
-            .unwrap();
-        let m = Tensor::randn(0f32, 1.0, (13, 5), &d).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        assert!(diff(&ours, &want) < 1e-5);
-        let g1 = (ours * &m).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (want * &m).unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
-            let dd = diff(g1.get(v).unwrap(), g2.get(v).unwrap());
-            assert!(dd < 1e-4, "d{name}: max |Δ| = {dd}");
-        }
+        grads_match(
+            &gelu(&x).unwrap(),
+            &x.gelu_erf().unwrap(),
+            &[("x", &x)],
+            "gelu",
+        );
     }
 
     #[test]
