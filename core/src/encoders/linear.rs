@@ -81,6 +81,18 @@ impl Linear {
         }
     }
 
+    /// The layer of output rows `start..start + len` (views of the weights and bias, so a
+    /// gradient flows back to this layer's).
+    pub fn rows(&self, start: usize, len: usize) -> Result<Linear> {
+        Ok(Linear::new(
+            self.weight.narrow(0, start, len)?,
+            self.bias
+                .as_ref()
+                .map(|b| b.narrow(0, start, len))
+                .transpose()?,
+        ))
+    }
+
     /// `gelu_erf(self(x))`, fused into the product's output on the fast path.
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
         #[cfg(feature = "mkl")]

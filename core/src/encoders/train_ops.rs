@@ -176,12 +176,14 @@ impl CustomOp3 for LinearOp {
     }
 }
 
-/// Softmax over the last dimension, each row's keys after its own position masked (exactly 0)
-/// when `causal` (square `[.., t, t]` scores: the GPT's token-level mask), with a gradient.
-pub fn softmax(x: &Tensor, causal: bool) -> Result<Tensor> {
+/// Softmax of `scale · x` over the last dimension, each row's keys after its own position
+/// masked (exactly 0) when `causal` (square `[.., t, t]` scores: the GPT's token-level mask),
+/// with a gradient.
+pub fn softmax(x: &Tensor, scale: f32, causal: bool) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == DType::F32 {
-        return x.contiguous()?.apply_op1(SoftmaxOp { causal });
+        return x.contiguous()?.apply_op1(SoftmaxOp { causal, scale });
     }
+    let x = (x * scale as f64)?;
     let x = if causal {
         let t = x.dim(candle_core::D::Minus1)?;
         let mask: Vec<f32> = (0..t * t)
@@ -203,6 +205,7 @@ pub fn softmax(x: &Tensor, causal: bool) -> Result<Tensor> {
 
 struct SoftmaxOp {
     causal: bool,
+    scale: f32,
 }
 
 impl CustomOp1 for SoftmaxOp {
@@ -224,7 +227,7 @@ impl CustomOp1 for SoftmaxOp {
         if self.causal && t != row {
             candle_core::bail!("causal softmax on {:?}: square scores only", l.dims());
         }
-        let mut y = x.to_vec();
+        let mut y: Vec<f32> = x.iter().map(|v| v * self.scale).collect();
         let causal = self.causal;
         softmax_rows_inplace(&mut y, row, |i| if causal { i % t + 1 } else { row });
         Ok((CpuStorage::F32(y), l.shape().clone()))
@@ -238,6 +241,8 @@ impl CustomOp1 for SoftmaxOp {
             softmax_backward_rows(yv, &mut dx, row);
             Ok(())
         })?;
+        // d(scale · x) / dx.
+        dx.iter_mut().for_each(|v| *v *= self.scale);
         Ok(Some(Tensor::from_vec(dx, y.shape(), y.device())?))
     }
 }
@@ -396,15 +401,22 @@ mod tests {
             .collect();
         let mask = Tensor::from_vec(mask, (t, t), &d).unwrap();
         let last = candle_core::D::Minus1;
-        let composed = candle_nn::ops::softmax(&x.broadcast_add(&mask).unwrap(), last).unwrap();
+        let scaled = (&*x * 0.7).unwrap();
+        let composed =
+            candle_nn::ops::softmax(&scaled.broadcast_add(&mask).unwrap(), last).unwrap();
         grads_match(
-            &softmax(&x, true).unwrap(),
+            &softmax(&x, 0.7, true).unwrap(),
             &composed,
             &[("x", &x)],
             "causal",
         );
         let plain = candle_nn::ops::softmax(&x, last).unwrap();
-        grads_match(&softmax(&x, false).unwrap(), &plain, &[("x", &x)], "full");
+        grads_match(
+            &softmax(&x, 1.0, false).unwrap(),
+            &plain,
+            &[("x", &x)],
+            "full",
+        );
     }
 
     #[test]

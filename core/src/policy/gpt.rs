@@ -88,24 +88,33 @@ impl CausalSelfAttention {
         let (b, t, c) = x.dims3()?;
         let hs = c / self.n_head;
         let fast = !train;
-        let qkv = self.c_attn.forward(x)?;
-        if fast {
+        let qkv = if fast {
+            Some(self.c_attn.forward(x)?)
+        } else {
+            None
+        };
+        if let Some(qkv) = &qkv {
             let scale = (hs as f64).powf(-0.5);
-            if let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true, 0)? {
+            if let Some((y, _)) = fused_attention(qkv, self.n_head, scale, true, 0)? {
                 return self.c_proj.forward_add(&y, residual);
             }
         }
+        // In training q, k and v each come from its slice of c_attn's weights: what the
+        // gradient then splits is the small weight, not the [B, T, 3C] activations.
         let heads = |i: usize| {
-            qkv.narrow(2, i * c, c)?
-                .reshape((b, t, self.n_head, hs))?
-                .transpose(1, 2)?
-                .contiguous()
+            match &qkv {
+                Some(qkv) => qkv.narrow(2, i * c, c)?,
+                None => self.c_attn.rows(i * c, c)?.forward(x)?,
+            }
+            .reshape((b, t, self.n_head, hs))?
+            .transpose(1, 2)?
+            .contiguous()
         };
         let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
         // The token-level causal mask inside the softmax (a fused op with its gradient on the
         // CPU; candle's ops with an additive mask elsewhere).
-        let scores = (matmul4(&q, &k, true)? / (hs as f64).sqrt())?;
-        let att = crate::encoders::train_ops::softmax(&scores, true)?;
+        let scale = (hs as f32).powf(-0.5);
+        let att = crate::encoders::train_ops::softmax(&matmul4(&q, &k, true)?, scale, true)?;
         let att = if train {
             crate::encoders::train_ops::dropout(&att, dropout)?
         } else {
