@@ -6,8 +6,9 @@
 //! 394×768×3072 products of a two-view ViT step; `openblas` links the system OpenBLAS
 //! instead); elsewhere it is candle's matmul. Operands that carry a gradient graph
 //! (`train`, `train-encoder`: the weights are `Var`s) take the same BLAS products as a custom
-//! op with a backward pass ([`batched_matmul`]), and candle's composed LayerNorm and softmax
-//! (candle 0.11's fused ones pass no gradient).
+//! op with a backward pass ([`batched_matmul`]), and the dense layer with a bias, LayerNorm,
+//! softmax and GELU take [`super::train_ops`]' ops (candle 0.11's fused LayerNorm and softmax
+//! pass no gradient).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -442,7 +443,9 @@ impl candle_core::CustomOp2 for BlasMatmul {
         use super::blas::{sgemm_t, Mat};
         let (a, b, g) = (a.detach(), b.detach(), g.detach().contiguous()?);
         let ((batch, m, k), n) = (a.dims3()?, g.dim(2)?);
-        let (mut da, mut db) = (vec![0f32; batch * m * k], vec![0f32; batch * k * n]);
+        use super::kernels::scratch;
+        // Both written whole by beta = 0 products.
+        let (mut da, mut db) = (scratch(batch * m * k), scratch(batch * k * n));
         with_f32(&a, |av| {
             with_f32(&b, |bv| {
                 with_f32(&g, |gv| {
@@ -642,8 +645,8 @@ pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out:
     });
 }
 
-/// PyTorch's `nn.LayerNorm` over the last dimension: candle's fused kernel at inference,
-/// composed ops when a gradient is needed.
+/// PyTorch's `nn.LayerNorm` over the last dimension: [`layer_norm_inference`] at inference,
+/// [`super::train_ops::layer_norm`] when a gradient is needed.
 #[derive(Clone, Debug)]
 pub struct LayerNorm {
     weight: Tensor,
@@ -695,10 +698,11 @@ pub(crate) fn layer_norm_inference(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32)
     Tensor::from_vec(out, x.dims(), x.device())
 }
 
-/// Softmax over the last dimension (fused unless a gradient is needed).
+/// Softmax over the last dimension: candle's fused kernel at inference, the op with a
+/// gradient ([`super::train_ops::softmax`]) when one is needed.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if x.track_op() {
-        candle_nn::ops::softmax(x, candle_core::D::Minus1)
+        super::train_ops::softmax(x, 1.0, false)
     } else {
         candle_nn::ops::softmax_last_dim(&x.contiguous()?)
     }

@@ -13,7 +13,7 @@
 //! Weights with a gradient (`Var`s) or on another device take the tensor path.
 
 use super::{Block, Gpt, LayerNorm};
-use crate::encoders::kernels::{bias_gelu_inplace, layer_norm_rows, scratch};
+use crate::encoders::kernels::{add_rows_inplace, bias_gelu_inplace, layer_norm_rows, scratch};
 use crate::encoders::linear::{attention_into, with_f32, Attention};
 use crate::encoders::mkl::rows_in_parallel;
 use candle_core::{bail, DType, Result, Tensor};
@@ -22,6 +22,13 @@ const EPS: f32 = 1e-5;
 
 fn plain(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op()
+}
+
+/// `rows += b` for each row (nothing without a bias).
+fn add(rows: &mut [f32], b: &[f32]) {
+    if !b.is_empty() {
+        add_rows_inplace(rows, b);
+    }
 }
 
 impl LayerNorm {
@@ -74,11 +81,7 @@ impl Gpt {
         let c = self.wte.dims()?.0;
         // h = wpe + b + x·Wᵀ: the embedding's bias and the positions preloaded.
         let mut h = wpe.to_vec();
-        let b = self.wte.bias_values()?;
-        if !b.is_empty() {
-            h.chunks_exact_mut(c)
-                .for_each(|r| r.iter_mut().zip(&b).for_each(|(v, b)| *v += b));
-        }
+        add(&mut h, &self.wte.bias_values()?);
         self.wte.product_into(x, t, 1.0, &mut h)?;
         let (last, rest) = self.blocks.split_last().expect("a GPT has a block");
         for block in rest {
@@ -89,10 +92,8 @@ impl Gpt {
         let mut n = scratch(c);
         layer_norm_rows(&h, &w, &b, EPS, &mut n);
         let mut y = scratch(self.lm_head.dims()?.0);
+        // lm_head has no bias (LeRobot's GPT).
         self.lm_head.product_into(&n, 1, 0.0, &mut y)?;
-        if !self.lm_head.bias_values()?.is_empty() {
-            bail!("lm_head has no bias in LeRobot's GPT");
-        }
         Ok(y)
     }
 }
@@ -105,12 +106,6 @@ impl Block {
         let ((w1, b1), (w2, b2)) = (self.ln_1.values()?, self.ln_2.values()?);
         let (b_attn, b_cproj) = (c_attn.bias_values()?, c_proj.bias_values()?);
         let (b_fc, b_proj) = (self.fc.bias_values()?, self.proj.bias_values()?);
-        let add = |r: &mut [f32], b: &[f32]| {
-            if !b.is_empty() {
-                r.chunks_exact_mut(c)
-                    .for_each(|r| r.iter_mut().zip(b).for_each(|(v, b)| *v += b));
-            }
-        };
         // ln_1, the qkv bias preloaded, and the attention projection's bias into the stream
         // (which that projection then accumulates into).
         let mut n = scratch(t * c);
