@@ -243,6 +243,57 @@ impl Linear {
         Ok(())
     }
 
+    /// Whether the products run in bf16 ([`Precision::Bf16`]).
+    pub(crate) fn is_bf16(&self) -> bool {
+        self.weight_bf16.is_some()
+    }
+
+    /// The weights of the output rows in `rows` (ranges, in order) and the input columns
+    /// `cols`, packed for `m`-row products at this layer's precision: one thread's share
+    /// when a team splits the layer (the policy step, `policy::gpt::cpu`).
+    pub(crate) fn packed_part(
+        &self,
+        m: usize,
+        rows: &[std::ops::Range<usize>],
+        cols: std::ops::Range<usize>,
+    ) -> Result<super::mkl::PackedB> {
+        use super::mkl::PackedB;
+        fn gather<T: Copy>(
+            w: &[T],
+            k: usize,
+            rows: &[std::ops::Range<usize>],
+            cols: &std::ops::Range<usize>,
+        ) -> Vec<T> {
+            rows.iter()
+                .flat_map(|r| r.clone())
+                .flat_map(|r| w[r * k + cols.start..r * k + cols.end].iter().copied())
+                .collect()
+        }
+        let (out, k) = self.weight.dims2()?;
+        let n: usize = rows.iter().map(|r| r.len()).sum();
+        if n == 0 || cols.is_empty() || cols.end > k || rows.iter().any(|r| r.end > out) {
+            candle_core::bail!("Linear [{out}, {k}]: no part {rows:?} × {cols:?}");
+        }
+        Ok(match &self.weight_bf16 {
+            Some(wb) => PackedB::bf16(&gather(wb, k, rows, &cols), m, n, cols.len()),
+            None => with_f32(&self.weight.contiguous()?, |w| {
+                Ok(PackedB::f32(&gather(w, k, rows, &cols), m, n, cols.len()))
+            })?,
+        })
+    }
+
+    /// The bias values of the output rows in `rows` (empty without a bias).
+    pub(crate) fn bias_part(&self, rows: &[std::ops::Range<usize>]) -> Result<Vec<f32>> {
+        let b = self.bias_values()?;
+        if b.is_empty() {
+            return Ok(b);
+        }
+        Ok(rows
+            .iter()
+            .flat_map(|r| b[r.clone()].iter().copied())
+            .collect())
+    }
+
     /// This layer's weights packed for `m`-row products, packed now if it is a new row
     /// count and there is room.
     fn packed_for(
@@ -596,17 +647,9 @@ pub(crate) struct Attention {
 /// leave that core; the scale rides in the first product's alpha.
 #[cfg(feature = "mkl")]
 pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out: &mut [f32]) {
-    use super::blas::{sgemm, Mat};
-    use super::kernels::{scratch, softmax_rows_inplace};
+    use super::kernels::scratch;
     use super::mkl::rows_in_parallel;
-    let Attention {
-        n,
-        c,
-        h,
-        scale,
-        causal,
-        q0,
-    } = at;
+    let Attention { n, c, h, q0, .. } = at;
     let (hd, m, c3) = (c / h, n - q0, 3 * c);
     assert!(seq.len() == n * c3 && probs.len() == h * m * n && out.len() == m * c);
     /// `out`, written by every thread at its own heads' column blocks.
@@ -623,16 +666,8 @@ pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out:
     rows_in_parallel(h, [probs, &mut heads_out], |heads, [a, o]| {
         let (a, o) = (a.chunks_exact_mut(m * n), o.chunks_exact_mut(m * hd));
         for ((hi, a), o) in heads.zip(a).zip(o) {
-            let col = |part: usize, from: usize| Mat {
-                data: &seq[from * c3 + part * c + hi * hd..],
-                ld: c3,
-            };
-            sgemm(m, n, hd, scale, col(0, q0), col(1, 0), true, 0.0, a, n);
-            // A causal row sees keys up to its own position: the softmax runs over that
-            // prefix and the rest is exactly 0, as exp(−∞) would give.
-            softmax_rows_inplace(a, n, |i| if causal { q0 + i + 1 } else { n });
-            let p = Mat { data: &*a, ld: n };
-            sgemm(m, hd, n, 1.0, p, col(2, 0), false, 0.0, o, hd);
+            let col = |part: usize| part * c + hi * hd;
+            head_attention(at, seq, c3, [col(0), col(1), col(2)], a, o, hd);
             // This head's [m, hd] output into its column block of the [m, c] result.
             for (row, src) in o.chunks_exact(hd).enumerate() {
                 // SAFETY: row < m and hi·hd + hd ≤ c, inside `out` (m·c values, checked
@@ -643,6 +678,42 @@ pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out:
             }
         }
     });
+}
+
+/// One head of [`attention_into`]: its queries, keys and values at columns `qkv` of `seq`
+/// (`n` rows, leading dimension `ld`), its `[m, n]` probabilities into `a` and its `[m, hd]`
+/// output into `out` (leading dimension `ldo`), on the calling thread.
+#[cfg(feature = "mkl")]
+pub(crate) fn head_attention(
+    at: Attention,
+    seq: &[f32],
+    ld: usize,
+    qkv: [usize; 3],
+    a: &mut [f32],
+    out: &mut [f32],
+    ldo: usize,
+) {
+    use super::blas::{sgemm, Mat};
+    use super::kernels::softmax_rows_inplace;
+    let Attention {
+        n,
+        c,
+        h,
+        scale,
+        causal,
+        q0,
+    } = at;
+    let (hd, m) = (c / h, n - q0);
+    let col = |i: usize, from: usize| Mat {
+        data: &seq[from * ld + qkv[i]..],
+        ld,
+    };
+    sgemm(m, n, hd, scale, col(0, q0), col(1, 0), true, 0.0, a, n);
+    // A causal row sees keys up to its own position: the softmax runs over that prefix and
+    // the rest is exactly 0, as exp(−∞) would give.
+    softmax_rows_inplace(a, n, |i| if causal { q0 + i + 1 } else { n });
+    let p = Mat { data: &*a, ld: n };
+    sgemm(m, hd, n, 1.0, p, col(2, 0), false, 0.0, out, ldo);
 }
 
 /// PyTorch's `nn.LayerNorm` over the last dimension: [`layer_norm_inference`] at inference,

@@ -113,6 +113,7 @@ pub fn init() -> bool {
 /// would miss the spin setting (`GOMP_SPINCOUNT`) that the binary sets first.
 struct Gomp {
     parallel: GompParallel,
+    barrier: unsafe extern "C" fn(),
     thread_num: OmpGetter,
     num_threads: OmpGetter,
 }
@@ -136,6 +137,9 @@ fn gomp() -> Option<&'static Gomp> {
             };
             Some(Gomp {
                 parallel: std::mem::transmute::<*mut c_void, GompParallel>(sym(c"GOMP_parallel")?),
+                barrier: std::mem::transmute::<*mut c_void, unsafe extern "C" fn()>(sym(
+                    c"GOMP_barrier",
+                )?),
                 thread_num: std::mem::transmute::<*mut c_void, OmpGetter>(sym(
                     c"omp_get_thread_num",
                 )?),
@@ -220,6 +224,60 @@ where
     }
 }
 
+/// The threads [`on_team`] runs on: MKL's, where MKL runs on GNU OpenMP; else 1.
+pub fn team_size() -> usize {
+    match init().then(gomp).flatten() {
+        // SAFETY: a plain getter.
+        Some(_) => unsafe { MKL_Get_Max_Threads() }.max(1) as usize,
+        None => 1,
+    }
+}
+
+/// `f(i, n)` on each thread `i` of `n` (≤ `threads`; the caller is thread 0) of MKL's OpenMP
+/// team, which may call [`barrier`] between phases: one fork for work that would otherwise
+/// fork once per pass. MKL called inside runs on its calling thread. Without the team,
+/// `f(0, 1)` on the caller.
+pub fn on_team<F: Fn(usize, usize) + Sync>(threads: usize, f: F) {
+    let Some(gomp) = init().then(gomp).flatten().filter(|_| threads > 1) else {
+        return f(0, 1);
+    };
+    struct Job<'a, F> {
+        gomp: &'static Gomp,
+        f: &'a F,
+    }
+    extern "C" fn run<F: Fn(usize, usize) + Sync>(data: *mut c_void) {
+        // SAFETY: `data` is the `Job` below, alive until GOMP_parallel returns.
+        let job = unsafe { &*(data as *const Job<F>) };
+        // SAFETY: plain getters inside the region.
+        let (i, n) = unsafe { ((job.gomp.thread_num)(), (job.gomp.num_threads)()) };
+        // A panic must not unwind into C.
+        let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            (job.f)(i as usize, n as usize)
+        }));
+        if ok.is_err() {
+            std::process::abort();
+        }
+    }
+    let job = Job { gomp, f: &f };
+    // SAFETY: `run` reads `job` only during the call, which joins every thread.
+    unsafe {
+        (gomp.parallel)(
+            run::<F>,
+            &job as *const Job<F> as *mut c_void,
+            threads as u32,
+            0,
+        )
+    };
+}
+
+/// Waits for every thread of the [`on_team`] region it is called in (nothing outside one).
+pub fn barrier() {
+    if let Some(gomp) = init().then(gomp).flatten() {
+        // SAFETY: GOMP_barrier outside a region is a team of one: it returns at once.
+        unsafe { (gomp.barrier)() }
+    }
+}
+
 const CBLAS_B_MATRIX: i32 = 162;
 const CBLAS_NO_TRANS: i32 = 111;
 const CBLAS_PACKED: i32 = 151;
@@ -268,6 +326,11 @@ fn alloc(size: usize) -> *mut u8 {
 impl PackedB {
     pub fn rows(&self) -> usize {
         self.m
+    }
+
+    /// `n`: the product's output columns.
+    pub fn cols(&self) -> usize {
+        self.n
     }
 
     /// Packs f32 weights `w [n, k]` for products with `m` rows.
@@ -408,6 +471,12 @@ pub fn gemm_bf16_wt(m: usize, n: usize, k: usize, a: &[u16], b: &[u16], beta: f3
 /// values). A plain loop over bits that the compiler vectorises.
 pub fn to_bf16(x: &[f32], out: &mut Vec<u16>) {
     out.resize(x.len(), 0);
+    to_bf16_into(x, out);
+}
+
+/// [`to_bf16`] into a slice of `x`'s length.
+pub fn to_bf16_into(x: &[f32], out: &mut [u16]) {
+    assert_eq!(x.len(), out.len());
     for (o, v) in out.iter_mut().zip(x) {
         let b = v.to_bits();
         *o = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;

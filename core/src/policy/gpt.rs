@@ -182,6 +182,9 @@ pub struct Gpt {
     lm_head: Linear,
     block_size: usize,
     dropout: f32,
+    /// The blocks packed for the policy step's team ([`cpu`]), built at its first step.
+    #[cfg(feature = "mkl")]
+    plan: std::sync::Mutex<Option<std::sync::Arc<cpu::Plan>>>,
 }
 
 impl Gpt {
@@ -198,6 +201,8 @@ impl Gpt {
             lm_head: linear_no_bias(cfg.hidden, cfg.gpt_output_dim, vb.pp("lm_head"))?,
             block_size: cfg.block_size(),
             dropout: cfg.dropout as f32,
+            #[cfg(feature = "mkl")]
+            plan: Default::default(),
         })
     }
 
@@ -212,6 +217,8 @@ impl Gpt {
                 .map(|b| b.with_precision(p))
                 .collect::<Result<_>>()?,
             lm_head: self.lm_head.with_precision(p)?,
+            #[cfg(feature = "mkl")]
+            plan: Default::default(),
             ..self
         })
     }
@@ -229,8 +236,9 @@ impl Gpt {
     /// reads (the current frame's action token is the last token). With MKL on the CPU this
     /// is [`cpu`]'s buffer path: under the causal mask the earlier blocks still run on every
     /// position (the last block's keys and values), but the last block's query, projections
-    /// and MLP, `ln_f` and the head run on one row (~1/9 of the step's products), and the
-    /// residual stream is updated in place. Elsewhere, the full forward's last row.
+    /// and MLP, `ln_f` and the head run on one row (~1/9 of the step's products), and each
+    /// block's heads and hidden units are split over MKL's threads in one fork for the whole
+    /// step. Elsewhere, the full forward's last row.
     pub fn forward_last(&self, x: &Tensor) -> Result<Tensor> {
         #[cfg(feature = "mkl")]
         if let Some(y) = self.forward_last_cpu(x)? {
@@ -326,5 +334,14 @@ mod tests {
         let dl =
             crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
         assert!(dl <= 3e-5 * scale, "last position: max |Δ| = {dl}");
+        // The step's blocks split over teams of other sizes: one part, heads split unevenly
+        // (3), a head each (8).
+        #[cfg(feature = "mkl")]
+        for parts in [1, 3, 8] {
+            let last = gpt.forward_last_team(&x, parts).unwrap().unwrap();
+            let dl =
+                crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
+            assert!(dl <= 3e-5 * scale, "{parts} parts: max |Δ| = {dl}");
+        }
     }
 }
