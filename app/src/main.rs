@@ -16,5 +16,12 @@ fn main() -> std::process::ExitCode {
     {
         unsafe { std::env::set_var("GOMP_SPINCOUNT", "10000") };
     }
+    // Likewise candle's own pool (its elementwise ops): 25k spins by default after each op,
+    // a core taken from MKL's products in a training step's backward pass (its gradient
+    // sums); 1k measured 6 % faster at a paper-policy training step here.
+    // SAFETY: as above; candle reads it when its pool starts.
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        unsafe { std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "1000") };
+    }
     slotscope::cli::main()
 }

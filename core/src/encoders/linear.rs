@@ -322,7 +322,7 @@ impl Linear {
 
 /// `f(rows, chunk)` over ranges of `out`'s `row`-long rows: on MKL's threads with the `mkl`
 /// feature ([`super::mkl::rows_in_parallel`]), else in one call.
-fn par_rows<F>(out: &mut [f32], row: usize, f: F)
+pub(crate) fn par_rows<F>(out: &mut [f32], row: usize, f: F)
 where
     F: Fn(std::ops::Range<usize>, &mut [f32]) + Sync,
 {

@@ -7,7 +7,7 @@ use super::kernels::{
     bias_gelu_inplace, gelu_backward_inplace, layer_norm_backward_rows, layer_norm_rows, scratch,
     softmax_backward_rows, softmax_rows_inplace,
 };
-use super::linear::with_f32;
+use super::linear::{par_rows, with_f32};
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
 /// PyTorch's LayerNorm over the last dimension with gradients for `x`, `w` and `b`.
@@ -248,8 +248,9 @@ impl CustomOp1 for SoftmaxOp {
 }
 
 /// Inverted dropout: each value zeroed with probability `p`, the rest scaled by `1/(1 − p)`,
-/// with a gradient. On the CPU one op (the mask drawn from a small fast generator and kept for
-/// the backward pass); candle's own composes five passes over the input.
+/// with a gradient. On the CPU one op, the mask kept for the backward pass and drawn on
+/// MKL's threads (each range of values from its own small fast generator, two draws per
+/// 64-bit output); candle's own composes five passes over the input.
 pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
     if p <= 0.0 {
         return Ok(x.clone());
@@ -257,12 +258,26 @@ pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
     if !(x.device().is_cpu() && x.dtype() == DType::F32) || p >= 1.0 {
         return candle_nn::ops::dropout(x, p);
     }
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand::rngs::SmallRng::from_rng(&mut rand::rng());
+    use rand::{Rng, RngCore, SeedableRng};
+    let seed: u64 = rand::rng().random();
     let scale = 1.0 / (1.0 - p);
-    let mask: Vec<f32> = (0..x.elem_count())
-        .map(|_| if rng.random::<f32>() < p { 0.0 } else { scale })
-        .collect();
+    // A value is kept where its 32-bit draw is at least p · 2³².
+    let threshold = (f64::from(p) * 4294967296.0).round() as u32;
+    let keep = |r: u32| if r >= threshold { scale } else { 0.0 };
+    let mut mask = scratch(x.elem_count());
+    par_rows(&mut mask, 1, |range, m| {
+        let stream = (range.start as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed ^ stream);
+        let mut pairs = m.chunks_exact_mut(2);
+        for pair in &mut pairs {
+            let r = rng.next_u64();
+            pair[0] = keep(r as u32);
+            pair[1] = keep((r >> 32) as u32);
+        }
+        for v in pairs.into_remainder() {
+            *v = keep(rng.next_u32());
+        }
+    });
     x.contiguous()?.apply_op1(DropoutOp {
         mask: std::sync::Arc::new(mask),
     })
@@ -275,7 +290,14 @@ struct DropoutOp {
 
 impl DropoutOp {
     fn apply(&self, v: &[f32]) -> Vec<f32> {
-        v.iter().zip(self.mask.iter()).map(|(v, m)| v * m).collect()
+        let mut out = scratch(v.len());
+        par_rows(&mut out, 1, |range, o| {
+            let (v, m) = (&v[range.clone()], &self.mask[range]);
+            for ((o, v), m) in o.iter_mut().zip(v).zip(m) {
+                *o = v * m;
+            }
+        });
+        out
     }
 }
 
@@ -434,7 +456,8 @@ mod tests {
     #[test]
     fn dropout_keeps_its_mask_for_the_gradient() {
         let d = Device::Cpu;
-        let x = Var::randn(0f32, 1.0, (64, 100), &d).unwrap();
+        // Large enough that the mask is drawn on several threads.
+        let x = Var::randn(0f32, 1.0, (640, 500), &d).unwrap();
         let y = dropout(&x, 0.25).unwrap();
         let (xv, yv) = (
             x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
@@ -442,7 +465,8 @@ mod tests {
         );
         let kept: Vec<bool> = yv.iter().map(|v| *v != 0.0).collect();
         let share = kept.iter().filter(|k| **k).count() as f64 / kept.len() as f64;
-        assert!((share - 0.75).abs() < 0.03, "kept {share}");
+        // 320k draws: the kept share within ~10 standard deviations (7.7e-4) of 1 − p.
+        assert!((share - 0.75).abs() < 0.008, "kept {share}");
         for ((x, y), k) in xv.iter().zip(&yv).zip(&kept) {
             if *k {
                 assert!((y - x / 0.75).abs() < 1e-6);
