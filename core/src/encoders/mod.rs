@@ -19,6 +19,8 @@ pub mod linear;
 pub(crate) mod mkl;
 pub mod slot_attention;
 pub mod supervision;
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+pub mod train_attention;
 pub mod train_ops;
 pub mod vit;
 

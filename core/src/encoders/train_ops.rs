@@ -248,9 +248,8 @@ impl CustomOp1 for SoftmaxOp {
 }
 
 /// Inverted dropout: each value zeroed with probability `p`, the rest scaled by `1/(1 − p)`,
-/// with a gradient. On the CPU one op, the mask kept for the backward pass and drawn on
-/// MKL's threads (each range of values from its own small fast generator, two draws per
-/// 64-bit output); candle's own composes five passes over the input.
+/// with a gradient. On the CPU one op, the mask ([`dropout_mask`]) kept for the backward
+/// pass; candle's own composes five passes over the input.
 pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
     if p <= 0.0 {
         return Ok(x.clone());
@@ -258,13 +257,23 @@ pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
     if !(x.device().is_cpu() && x.dtype() == DType::F32) || p >= 1.0 {
         return candle_nn::ops::dropout(x, p);
     }
+    let mask = dropout_mask(x.elem_count(), p);
+    x.contiguous()?.apply_op1(DropoutOp {
+        mask: std::sync::Arc::new(mask),
+    })
+}
+
+/// `n` inverted-dropout multipliers for `0 < p < 1`: each 0 with probability `p`, else
+/// `1/(1 − p)`, drawn on MKL's threads (each range from its own small fast generator, two
+/// 32-bit draws per 64-bit output).
+pub(crate) fn dropout_mask(n: usize, p: f32) -> Vec<f32> {
     use rand::{Rng, RngCore, SeedableRng};
     let seed: u64 = rand::rng().random();
     let scale = 1.0 / (1.0 - p);
     // A value is kept where its 32-bit draw is at least p · 2³².
     let threshold = (f64::from(p) * 4294967296.0).round() as u32;
     let keep = |r: u32| if r >= threshold { scale } else { 0.0 };
-    let mut mask = scratch(x.elem_count());
+    let mut mask = scratch(n);
     par_rows(&mut mask, 1, |range, m| {
         let stream = (range.start as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
         let mut rng = rand::rngs::SmallRng::seed_from_u64(seed ^ stream);
@@ -278,9 +287,7 @@ pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
             *v = keep(rng.next_u32());
         }
     });
-    x.contiguous()?.apply_op1(DropoutOp {
-        mask: std::sync::Arc::new(mask),
-    })
+    mask
 }
 
 struct DropoutOp {

@@ -102,6 +102,16 @@ impl CausalSelfAttention {
         }
         // In training q, k and v each come from its slice of c_attn's weights: what the
         // gradient then splits is the small weight, not the [B, T, 3C] activations.
+        #[cfg(any(feature = "mkl", feature = "openblas"))]
+        if train {
+            let [q, k, v] = [0, 1, 2].map(|i| self.c_attn.rows(i * c, c)?.forward(x));
+            let p = dropout;
+            let attention = crate::encoders::train_attention::attention;
+            if let Some(y) = attention(&q?, &k?, &v?, self.n_head, true, p)? {
+                return residual
+                    + crate::encoders::train_ops::dropout(&self.c_proj.forward(&y)?, p)?;
+            }
+        }
         let heads = |i: usize| {
             match &qkv {
                 Some(qkv) => qkv.narrow(2, i * c, c)?,
