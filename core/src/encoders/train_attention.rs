@@ -12,7 +12,7 @@
 use super::blas::{sgemm, sgemm_t, Mat};
 use super::kernels::{scratch, softmax_backward_rows, softmax_rows_inplace};
 use super::linear::{par_rows, with_f32};
-use super::train_ops::dropout_mask;
+use super::train_ops::{dropout_mask, values};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
 
@@ -138,13 +138,6 @@ impl AttentionOp {
             }
         }
     }
-}
-
-fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
-        bail!("attention: contiguous f32 operands only");
-    };
-    Ok(&v[a..b])
 }
 
 impl CustomOp3 for AttentionOp {

@@ -26,9 +26,9 @@ struct LayerNormOp {
 }
 
 /// The contiguous f32 values behind a storage and layout.
-fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+pub(crate) fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
-        candle_core::bail!("layer-norm: contiguous f32 operands only");
+        candle_core::bail!("a training op takes contiguous f32 operands only");
     };
     Ok(&v[a..b])
 }
