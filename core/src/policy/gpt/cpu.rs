@@ -153,7 +153,8 @@ impl Gpt {
         self.forward_last_team(x, team_size())
     }
 
-    /// [`Self::forward_last_cpu`] with the blocks split in `parts` (at most one per head).
+    /// [`Self::forward_last_cpu`] with the blocks split in `parts` (at most one per head and
+    /// per 16 hidden units).
     pub(super) fn forward_last_team(&self, x: &Tensor, parts: usize) -> Result<Option<Tensor>> {
         let wpe = self.wpe.embeddings();
         let lns = |b: &Block| [&b.ln_1, &b.ln_2].map(|l| plain(&l.weight) && plain(&l.bias));
@@ -169,14 +170,16 @@ impl Gpt {
                 .blocks
                 .iter()
                 .all(|b| lns(b).iter().chain(&linears(b)).all(|ok| *ok));
-        if !ready {
+        let Some(first) = self.blocks.first().filter(|_| ready) else {
             return Ok(None);
-        }
+        };
         let (b, t, d) = x.dims3()?;
-        if t > self.block_size {
+        if t == 0 || t > self.block_size {
             bail!("GPT block size is {}, got {t} tokens", self.block_size);
         }
-        let plan = self.plan(t, parts.clamp(1, self.blocks[0].attn.n_head))?;
+        // At most a part per head, and per 16 hidden units.
+        let most = first.attn.n_head.min(first.fc.dims()?.0 / 16);
+        let plan = self.plan(t, parts.clamp(1, most.max(1)))?;
         let x = x.contiguous()?;
         let wpe = wpe.narrow(0, 0, t)?.contiguous()?;
         let out_dim = self.lm_head.dims()?.0;
