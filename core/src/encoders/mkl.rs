@@ -519,4 +519,25 @@ mod tests {
         };
         assert_eq!(calls.into_inner(), expect.max(1));
     }
+
+    #[test]
+    fn a_team_barrier_orders_its_phases() {
+        use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+        // Three threads (more than this machine's cores, if it must): each writes its slot,
+        // waits, then must see every other thread's write; 50 rounds to give a race a chance.
+        let slots: Vec<AtomicUsize> = (0..3).map(|_| AtomicUsize::new(0)).collect();
+        let seen = AtomicUsize::new(0);
+        on_team(3, |i, n| {
+            for round in 1..=50 {
+                slots[i].store(round, Relaxed);
+                barrier();
+                if (0..n).all(|j| slots[j].load(Relaxed) >= round) {
+                    seen.fetch_add(1, Relaxed);
+                }
+                barrier();
+            }
+        });
+        let threads = if gomp().is_some() { 3 } else { 1 };
+        assert_eq!(seen.into_inner(), 50 * threads);
+    }
 }
