@@ -474,6 +474,9 @@ mod tests {
         let share = kept.iter().filter(|k| **k).count() as f64 / kept.len() as f64;
         // 320k draws: the kept share within ~10 standard deviations (7.7e-4) of 1 − p.
         assert!((share - 0.75).abs() < 0.008, "kept {share}");
+        // Each thread's range from its own stream: the halves' masks differ.
+        let half = kept.len() / 2;
+        assert_ne!(kept[..half], kept[half..2 * half]);
         for ((x, y), k) in xv.iter().zip(&yv).zip(&kept) {
             if *k {
                 assert!((y - x / 0.75).abs() < 1e-6);
