@@ -127,6 +127,58 @@ impl AttentionOp {
         })
     }
 
+    /// Pair `u`'s share of the backward pass, from its probabilities `p` and the `[B, T, C]`
+    /// values `[dY, q, k, v]`, into its columns of `[dq, dk, dv]`; `ds` (`[T, T]`), `buf` and
+    /// `o` (`[T, hd]`) are scratch.
+    ///
+    /// # Safety
+    /// `outs` hold `[B, T, C]` values each, and only this thread writes pair `u`'s columns.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn pair_backward(
+        &self,
+        d: Dims,
+        u: usize,
+        p: &[f32],
+        ds: &mut [f32],
+        [g, q, k, v]: [&[f32]; 4],
+        buf: &mut Vec<f32>,
+        o: &mut [f32],
+        outs: &[Columns; 3],
+    ) {
+        let (t, hd) = (d.t, d.hd);
+        let gy = d.head(g, u);
+        // dV = P_droppedᵀ · dY.
+        let pd = Mat {
+            data: self.dropped(p, u, buf),
+            ld: t,
+        };
+        sgemm_t(t, hd, t, 1.0, (pd, true), (gy, false), 0.0, o, hd);
+        d.put(&outs[2], u, o);
+        // dS = softmax′((dY · Vᵀ) ⊙ mask); dQ = scale · dS · K, dK = scale · dSᵀ · Q.
+        sgemm(t, t, hd, 1.0, gy, d.head(v, u), true, 0.0, ds, t);
+        if let Some(m) = &self.mask {
+            ds.iter_mut()
+                .zip(&m[u * t * t..])
+                .for_each(|(g, m)| *g *= m);
+        }
+        softmax_backward_rows(p, ds, t);
+        let ds = Mat { data: &*ds, ld: t };
+        sgemm(t, hd, t, self.scale, ds, d.head(k, u), false, 0.0, o, hd);
+        d.put(&outs[0], u, o);
+        sgemm_t(
+            t,
+            hd,
+            t,
+            self.scale,
+            (ds, true),
+            (d.head(q, u), false),
+            0.0,
+            o,
+            hd,
+        );
+        d.put(&outs[1], u, o);
+    }
+
     /// Probabilities after dropout, of pair `u`.
     fn dropped<'a>(&self, p: &'a [f32], u: usize, buf: &'a mut Vec<f32>) -> &'a [f32] {
         match &self.mask {
@@ -216,62 +268,12 @@ impl CustomOp3 for AttentionOp {
                             let (mut buf, mut o) = (Vec::new(), scratch(t * d.hd));
                             for (u, ds) in units.zip(ds.chunks_exact_mut(t * t)) {
                                 let p = &probs[u * t * t..][..t * t];
-                                // dV = P_droppedᵀ · dY.
-                                let pd = Mat {
-                                    data: self.dropped(p, u, &mut buf),
-                                    ld: t,
-                                };
-                                let gy = d.head(g, u);
-                                sgemm_t(
-                                    t,
-                                    d.hd,
-                                    t,
-                                    1.0,
-                                    (pd, true),
-                                    (gy, false),
-                                    0.0,
-                                    &mut o,
-                                    d.hd,
-                                );
-                                // SAFETY (each put): a [B, T, C] buffer; pair u is this
+                                let xs = [g, q, k, v];
+                                // SAFETY: dq, dk, dv hold [B, T, C]; pair u is this
                                 // thread's alone.
-                                unsafe { d.put(&outs[2], u, &o) };
-                                // dP = (dY · Vᵀ) ⊙ mask, then through the softmax and scale.
-                                sgemm(t, t, d.hd, 1.0, gy, d.head(v, u), true, 0.0, ds, t);
-                                if let Some(m) = &self.mask {
-                                    ds.iter_mut()
-                                        .zip(&m[u * t * t..])
-                                        .for_each(|(g, m)| *g *= m);
-                                }
-                                softmax_backward_rows(p, ds, t);
-                                let dsm = Mat { data: &*ds, ld: t };
-                                // dQ = scale · dS · K, dK = scale · dSᵀ · Q.
-                                sgemm(
-                                    t,
-                                    d.hd,
-                                    t,
-                                    self.scale,
-                                    dsm,
-                                    d.head(k, u),
-                                    false,
-                                    0.0,
-                                    &mut o,
-                                    d.hd,
-                                );
-                                unsafe { d.put(&outs[0], u, &o) };
-                                let dst = (dsm, true);
-                                sgemm_t(
-                                    t,
-                                    d.hd,
-                                    t,
-                                    self.scale,
-                                    dst,
-                                    (d.head(q, u), false),
-                                    0.0,
-                                    &mut o,
-                                    d.hd,
-                                );
-                                unsafe { d.put(&outs[1], u, &o) };
+                                unsafe {
+                                    self.pair_backward(d, u, p, ds, xs, &mut buf, &mut o, &outs)
+                                };
                             }
                         });
                         Ok(())
