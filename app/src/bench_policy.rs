@@ -54,8 +54,9 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let x1 = inputs(1, &dev)?;
     let xb = inputs(args.batch, &dev)?;
     let y = Tensor::rand(0f32, 1.0, (args.batch, 10, 8), &dev)?;
-    let mut opt = candle_nn::AdamW::new(
-        varmap.all_vars(),
+    // The optimizer `train` runs (candle-nn's AdamW formula, in place on the CPU).
+    let mut opt = slotscope_core::policy::optim::AdamW::new(
+        &varmap.data().lock().unwrap(),
         candle_nn::ParamsAdamW {
             lr: 1e-4,
             ..Default::default()

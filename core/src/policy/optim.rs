@@ -5,7 +5,11 @@
 //! reason this exists. Moments are keyed by the `VarMap` names, so a saved state loads
 //! into a freshly built model.
 
-use candle_core::{backprop::GradStore, bail, Result, Tensor, Var};
+use crate::encoders::linear::par_rows;
+use candle_core::{
+    backprop::GradStore, bail, CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Result, Tensor,
+    Var,
+};
 use candle_nn::{Optimizer, ParamsAdamW};
 use std::collections::HashMap;
 
@@ -119,6 +123,35 @@ impl Optimizer for AdamW {
             let Some(g) = grads.get(&s.var) else {
                 continue;
             };
+            if s.var.device().is_cpu() && s.var.dtype() == DType::F32 {
+                // In place, in three passes, no temporaries (candle's composed step below
+                // makes ten tensors the size of the parameter).
+                let g = g.contiguous()?;
+                s.m.inplace_op2(
+                    &g,
+                    &Moment {
+                        beta: beta1,
+                        square: false,
+                    },
+                )?;
+                s.v.inplace_op2(
+                    &g,
+                    &Moment {
+                        beta: beta2,
+                        square: true,
+                    },
+                )?;
+                let update = Update {
+                    decay: (1f64 - lr_lambda) as f32,
+                    scale_m: scale_m as f32,
+                    scale_v: scale_v as f32,
+                    eps: p.eps as f32,
+                    lr: lr as f32,
+                };
+                s.var
+                    .inplace_op3(s.m.as_tensor(), s.v.as_tensor(), &update)?;
+                continue;
+            }
             let next_m = ((s.m.as_tensor() * beta1)? + (g * (1.0 - beta1))?)?;
             let next_v = ((s.v.as_tensor() * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
             let m_hat = (&next_m * scale_m)?;
@@ -130,6 +163,100 @@ impl Optimizer for AdamW {
             s.v.set(&next_v)?;
             s.var.set(&next_theta)?;
         }
+        Ok(())
+    }
+}
+
+/// The contiguous f32 values of an in-place op's operand.
+fn f32s<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => bail!("AdamW: contiguous f32 values only"),
+    }
+}
+
+fn f32s_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
+        _ => bail!("AdamW: contiguous f32 values only"),
+    }
+}
+
+/// `m ← m·β + g·(1 − β)`, or with `square` `v ← v·β + g²·(1 − β)`, in place: candle's ops
+/// and their order (`affine` is `x·mul + add` in f32), so the same numbers.
+struct Moment {
+    beta: f64,
+    square: bool,
+}
+
+impl InplaceOp2 for Moment {
+    fn name(&self) -> &'static str {
+        "adamw-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let (m, g) = (f32s_mut(s1, l1)?, f32s(s2, l2)?);
+        if m.len() != g.len() {
+            bail!("AdamW: a gradient of {} values for {}", g.len(), m.len());
+        }
+        let (b, ob, square) = (self.beta as f32, (1.0 - self.beta) as f32, self.square);
+        par_rows(m, 1, |r, m| {
+            for (m, g) in m.iter_mut().zip(&g[r]) {
+                let g = if square { g * g } else { *g };
+                *m = (*m * b + 0.0) + (g * ob + 0.0);
+            }
+        });
+        Ok(())
+    }
+}
+
+/// `θ ← θ·(1 − lr·λ) − lr · (m·ŝ_m) / (√(v·ŝ_v) + ε)`, in place, in candle's order.
+struct Update {
+    decay: f32,
+    scale_m: f32,
+    scale_v: f32,
+    eps: f32,
+    lr: f32,
+}
+
+impl InplaceOp3 for Update {
+    fn name(&self) -> &'static str {
+        "adamw-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<()> {
+        let (theta, m, v) = (f32s_mut(s1, l1)?, f32s(s2, l2)?, f32s(s3, l3)?);
+        if m.len() != theta.len() || v.len() != theta.len() {
+            bail!(
+                "AdamW: moments of {} and {} values for {}",
+                m.len(),
+                v.len(),
+                theta.len()
+            );
+        }
+        let u = self;
+        par_rows(theta, 1, |r, theta| {
+            for ((t, m), v) in theta.iter_mut().zip(&m[r.clone()]).zip(&v[r]) {
+                let m_hat = *m * u.scale_m + 0.0;
+                let v_hat = *v * u.scale_v + 0.0;
+                let adjusted = m_hat / (v_hat.sqrt() * 1.0 + u.eps);
+                *t = (*t * u.decay + 0.0) - (adjusted * u.lr + 0.0);
+            }
+        });
         Ok(())
     }
 }
@@ -186,6 +313,33 @@ mod tests {
             c.backward_step(&loss(&theirs, &x, &y)).unwrap();
         }
         assert_eq!(values(&ours), values(&theirs));
+    }
+
+    #[test]
+    fn same_numbers_as_candle_adamw_on_a_layer_split_over_threads() {
+        // 9600 weights: enough for the in-place passes to split over MKL's threads.
+        let dev = Device::Cpu;
+        let init = Tensor::randn(0f32, 0.1, (96, 100), &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (32, 100), &dev).unwrap();
+        let y = Tensor::randn(0f32, 1.0, (32, 96), &dev).unwrap();
+        let [ours, theirs] = [0, 1].map(|_| Var::from_tensor(&init.copy().unwrap()).unwrap());
+        let loss = |w: &Var| {
+            let pred = x.matmul(&w.as_tensor().t().unwrap()).unwrap();
+            (pred - &y).unwrap().sqr().unwrap().mean_all().unwrap()
+        };
+        let vars = HashMap::from([("w".to_owned(), ours.clone())]);
+        let mut a = AdamW::new(&vars, params()).unwrap();
+        let mut c = candle_nn::AdamW::new(vec![theirs.clone()], params()).unwrap();
+        for _ in 0..5 {
+            a.backward_step(&loss(&ours)).unwrap();
+            c.backward_step(&loss(&theirs)).unwrap();
+        }
+        let v = |w: &Var| w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_ne!(
+            v(&ours),
+            init.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+        assert_eq!(v(&ours), v(&theirs));
     }
 
     #[test]
