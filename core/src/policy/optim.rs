@@ -6,6 +6,7 @@
 //! into a freshly built model.
 
 use crate::encoders::linear::par_rows;
+use crate::encoders::train_ops::values;
 use candle_core::{
     backprop::GradStore, bail, CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Result, Tensor,
     Var,
@@ -167,14 +168,7 @@ impl Optimizer for AdamW {
     }
 }
 
-/// The contiguous f32 values of an in-place op's operand.
-fn f32s<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => bail!("AdamW: contiguous f32 values only"),
-    }
-}
-
+/// [`values`] of the operand an in-place op writes.
 fn f32s_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [f32]> {
     match (s, l.contiguous_offsets()) {
         (CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
@@ -201,7 +195,7 @@ impl InplaceOp2 for Moment {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        let (m, g) = (f32s_mut(s1, l1)?, f32s(s2, l2)?);
+        let (m, g) = (f32s_mut(s1, l1)?, values(s2, l2)?);
         if m.len() != g.len() {
             bail!("AdamW: a gradient of {} values for {}", g.len(), m.len());
         }
@@ -239,7 +233,7 @@ impl InplaceOp3 for Update {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<()> {
-        let (theta, m, v) = (f32s_mut(s1, l1)?, f32s(s2, l2)?, f32s(s3, l3)?);
+        let (theta, m, v) = (f32s_mut(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
         if m.len() != theta.len() || v.len() != theta.len() {
             bail!(
                 "AdamW: moments of {} and {} values for {}",
