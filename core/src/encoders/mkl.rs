@@ -168,60 +168,25 @@ where
     }
     assert!(outs.iter().all(|o| o.len() % rows == 0));
     let values: usize = outs.iter().map(|o| o.len()).sum();
-    let gomp = if init() { gomp() } else { None };
-    // SAFETY: a plain getter.
-    let threads = gomp.map_or(1, |_| unsafe { MKL_Get_Max_Threads() }.max(1) as usize);
     // Under ~4k values a thread, a fork costs more than the pass it splits.
-    let threads = threads.min(rows).min(values / 4096).max(1);
-    let Some(gomp) = gomp.filter(|_| threads > 1) else {
+    let threads = team_size().min(rows).min(values / 4096).max(1);
+    if threads == 1 {
         return f(0..rows, outs);
-    };
-    struct Job<'a, F, const N: usize> {
-        gomp: &'static Gomp,
-        f: &'a F,
-        outs: [(*mut f32, usize); N],
-        rows: usize,
     }
-    extern "C" fn run<const N: usize, F>(data: *mut c_void)
-    where
-        F: Fn(std::ops::Range<usize>, [&mut [f32]; N]) + Sync,
-    {
-        // SAFETY: `data` is the `Job` below, alive until GOMP_parallel returns.
-        let job = unsafe { &*(data as *const Job<F, N>) };
-        // SAFETY: plain getters inside the region.
-        let (i, n) = unsafe {
-            (
-                (job.gomp.thread_num)() as usize,
-                (job.gomp.num_threads)() as usize,
-            )
-        };
-        let range = job.rows * i / n..job.rows * (i + 1) / n;
+    /// Each buffer's start and row length, shared by the team's threads.
+    struct Outs<const N: usize>([(*mut f32, usize); N]);
+    // SAFETY: each thread makes slices of its own rows only (below).
+    unsafe impl<const N: usize> Sync for Outs<N> {}
+    let ptrs = &Outs(outs.map(|o| (o.as_mut_ptr(), o.len() / rows)));
+    on_team(threads, |i, n| {
+        let range = rows * i / n..rows * (i + 1) / n;
         // SAFETY: each thread's rows are disjoint and inside their buffer, which outlives
         // the region.
-        let chunks = job.outs.map(|(p, row)| unsafe {
+        let chunks = ptrs.0.map(|(p, row)| unsafe {
             std::slice::from_raw_parts_mut(p.add(range.start * row), range.len() * row)
         });
-        // A panic must not unwind into C.
-        let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| (job.f)(range, chunks)));
-        if ok.is_err() {
-            std::process::abort();
-        }
-    }
-    let job = Job {
-        gomp,
-        f: &f,
-        outs: outs.map(|o| (o.as_mut_ptr(), o.len() / rows)),
-        rows,
-    };
-    // SAFETY: `run` reads `job` only during the call, which joins every thread.
-    unsafe {
-        (gomp.parallel)(
-            run::<N, F>,
-            &job as *const Job<F, N> as *mut c_void,
-            threads as u32,
-            0,
-        );
-    }
+        f(range, chunks)
+    });
 }
 
 /// The threads [`on_team`] runs on: MKL's, where MKL runs on GNU OpenMP; else 1.
