@@ -652,16 +652,7 @@ pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out:
     let Attention { n, c, h, q0, .. } = at;
     let (hd, m, c3) = (c / h, n - q0, 3 * c);
     assert!(seq.len() == n * c3 && probs.len() == h * m * n && out.len() == m * c);
-    /// `out`, written by every thread at its own heads' column blocks.
-    struct Columns(*mut f32);
-    // SAFETY: each thread writes only the columns of its own heads (disjoint).
-    unsafe impl Sync for Columns {}
-    impl Columns {
-        fn at(&self, i: usize) -> *mut f32 {
-            self.0.wrapping_add(i)
-        }
-    }
-    let columns = Columns(out.as_mut_ptr());
+    let columns = Columns::new(out);
     let mut heads_out = scratch(h * m * hd);
     rows_in_parallel(h, [probs, &mut heads_out], |heads, [a, o]| {
         let (a, o) = (a.chunks_exact_mut(m * n), o.chunks_exact_mut(m * hd));
@@ -669,15 +660,38 @@ pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out:
             let col = |part: usize| part * c + hi * hd;
             head_attention(at, seq, c3, [col(0), col(1), col(2)], a, o, hd);
             // This head's [m, hd] output into its column block of the [m, c] result.
-            for (row, src) in o.chunks_exact(hd).enumerate() {
-                // SAFETY: row < m and hi·hd + hd ≤ c, inside `out` (m·c values, checked
-                // above); no other thread writes head hi's columns.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(src.as_ptr(), columns.at(row * c + hi * hd), hd)
-                };
-            }
+            // SAFETY: no other thread writes head hi's columns.
+            unsafe { columns.put(hi * hd, c, o, hd) };
         }
     });
+}
+
+/// A buffer that several threads write in disjoint column blocks (one per attention head),
+/// through a pointer: each would otherwise need a `&mut` to rows the others write too.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+pub(crate) struct Columns(*mut f32, usize);
+
+// SAFETY: writes go through `put`, whose callers keep the threads' blocks disjoint.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+unsafe impl Sync for Columns {}
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+impl Columns {
+    pub(crate) fn new(out: &mut [f32]) -> Columns {
+        Columns(out.as_mut_ptr(), out.len())
+    }
+
+    /// `src`'s rows of `width` values at `at`, `at + ld`, `at + 2·ld`, ….
+    ///
+    /// # Safety
+    /// No other thread writes those values during the call, and the buffer outlives it.
+    pub(crate) unsafe fn put(&self, at: usize, ld: usize, src: &[f32], width: usize) {
+        let rows = src.len() / width;
+        assert!(rows == 0 || at + (rows - 1) * ld + width <= self.1);
+        for (i, row) in src.chunks_exact(width).enumerate() {
+            std::ptr::copy_nonoverlapping(row.as_ptr(), self.0.add(at + i * ld), width);
+        }
+    }
 }
 
 /// One head of [`attention_into`]: its queries, keys and values at columns `qkv` of `seq`

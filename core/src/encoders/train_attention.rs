@@ -11,7 +11,7 @@
 
 use super::blas::{sgemm, sgemm_t, Mat};
 use super::kernels::{scratch, softmax_backward_rows, softmax_rows_inplace};
-use super::linear::{par_rows, with_f32};
+use super::linear::{par_rows, with_f32, Columns};
 use super::train_ops::{dropout_mask, values};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
@@ -77,13 +77,6 @@ struct AttentionOp {
     probs: Mutex<Option<Vec<f32>>>,
 }
 
-/// A `[B, T, C]` buffer that each (batch, head) pair writes at its own columns.
-struct Columns(*mut f32);
-
-// SAFETY: the pairs' column blocks are disjoint; each is written by the one thread that
-// runs its pair.
-unsafe impl Sync for Columns {}
-
 /// Shape of one op call: `t` tokens of width `c` in `heads` heads of `hd`.
 #[derive(Clone, Copy)]
 struct Dims {
@@ -109,10 +102,7 @@ impl Dims {
     /// `out` holds `[B, T, C]` values and only this thread writes pair `u`'s columns.
     unsafe fn put(&self, out: &Columns, u: usize, src: &[f32]) {
         let (b, h) = (u / self.heads, u % self.heads);
-        for (i, row) in src.chunks_exact(self.hd).enumerate() {
-            let at = (b * self.t + i) * self.c + h * self.hd;
-            std::ptr::copy_nonoverlapping(row.as_ptr(), out.0.add(at), self.hd);
-        }
+        out.put(b * self.t * self.c + h * self.hd, self.c, src, self.hd);
     }
 }
 
@@ -211,7 +201,7 @@ impl CustomOp3 for AttentionOp {
         let (t, causal) = (d.t, self.causal);
         let mut probs = scratch(q.len() / d.c * d.heads * t);
         let mut y = scratch(q.len());
-        let out = Columns(y.as_mut_ptr());
+        let out = Columns::new(&mut y);
         par_rows(&mut probs, t * t, |units, p| {
             let (mut buf, mut o) = (Vec::new(), scratch(t * d.hd));
             for (u, p) in units.zip(p.chunks_exact_mut(t * t)) {
@@ -258,7 +248,7 @@ impl CustomOp3 for AttentionOp {
         let t = d.t;
         let n = g.elem_count();
         let (mut dq, mut dk, mut dv) = (scratch(n), scratch(n), scratch(n));
-        let outs = [&mut dq, &mut dk, &mut dv].map(|o| Columns(o.as_mut_ptr()));
+        let outs = [&mut dq, &mut dk, &mut dv].map(|o| Columns::new(o));
         let mut ds = scratch(probs.len());
         with_f32(&g, |g| {
             with_f32(q, |q| {
