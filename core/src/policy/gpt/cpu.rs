@@ -72,6 +72,8 @@ pub(super) struct Plan {
     t: usize,
     blocks: Vec<BlockPlan>,
     bf16: bool,
+    wte_bias: Vec<f32>,
+    ln_f: (Vec<f32>, Vec<f32>),
 }
 
 impl LayerNorm {
@@ -213,6 +215,8 @@ impl Gpt {
             t,
             blocks,
             bf16: self.blocks[0].fc.is_bf16(),
+            wte_bias: self.wte.bias_values()?,
+            ln_f: self.ln_f.values()?,
         });
         *cache = Some(p.clone());
         Ok(p)
@@ -223,7 +227,7 @@ impl Gpt {
         let (c, t) = (self.wte.dims()?.0, plan.t);
         // h = wpe + b + x·Wᵀ: the embedding's bias and the positions preloaded.
         let mut h = wpe.to_vec();
-        add(&mut h, &self.wte.bias_values()?);
+        add(&mut h, &plan.wte_bias);
         self.wte.product_into(x, t, 1.0, &mut h)?;
         let parts = plan.blocks[0].parts.len();
         let heads = self.blocks[0].attn.n_head;
@@ -295,9 +299,8 @@ impl Gpt {
         for p in 1..parts {
             add_rows_inplace(last, &acc[(p - 1) * t * c + (t - 1) * c..][..c]);
         }
-        let (w, b) = self.ln_f.values()?;
         let mut n = scratch(c);
-        layer_norm_rows(last, &w, &b, EPS, &mut n);
+        layer_norm_rows(last, &plan.ln_f.0, &plan.ln_f.1, EPS, &mut n);
         let mut y = scratch(self.lm_head.dims()?.0);
         self.lm_head.product_into(&n, 1, 0.0, &mut y)?;
         Ok(y)
@@ -337,6 +340,16 @@ struct PartScratch {
 fn sized<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
     v.resize(len, T::default());
     &mut v[..len]
+}
+
+/// `x` rounded to bf16 in `buf` for a bf16 product (`wanted`), else nothing.
+fn bf16_of<'a>(buf: &'a mut Vec<u16>, x: &[f32], wanted: bool) -> &'a [u16] {
+    if !wanted {
+        return &[];
+    }
+    let b = sized(buf, x.len());
+    to_bf16_into(x, b);
+    b
 }
 
 impl PartScratch {
@@ -385,14 +398,8 @@ impl PartScratch {
                 w,
             );
         }
-        let yb = if nb.is_empty() {
-            &mut [][..]
-        } else {
-            let yb = sized(&mut self.bf16, m * w);
-            to_bf16_into(y, yb);
-            yb
-        };
-        part.c_proj.compute(y, yb, 1.0, out);
+        part.c_proj
+            .compute(y, bf16_of(&mut self.bf16, y, !nb.is_empty()), 1.0, out);
     }
 
     /// Part `p`'s MLP slice on `m` rows of the normalised stream `n [m, c]`, its share of
@@ -402,13 +409,7 @@ impl PartScratch {
         let f = sized(&mut self.f, m * units);
         part.fc.compute(n, nb, 0.0, f);
         bias_gelu_inplace(f, &part.fc_bias);
-        let fb = if nb.is_empty() {
-            &mut [][..]
-        } else {
-            let fb = sized(&mut self.bf16, m * units);
-            to_bf16_into(f, fb);
-            fb
-        };
-        part.proj.compute(f, fb, 1.0, out);
+        part.proj
+            .compute(f, bf16_of(&mut self.bf16, f, !nb.is_empty()), 1.0, out);
     }
 }
