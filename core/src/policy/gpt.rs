@@ -88,40 +88,34 @@ impl CausalSelfAttention {
     fn forward(&self, x: &Tensor, residual: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
         let (b, t, c) = x.dims3()?;
         let hs = c / self.n_head;
-        let fast = !train;
-        let qkv = if fast {
-            Some(self.c_attn.forward(x)?)
+        // q, k, v as [B, T, C] each: at inference slices of one product; in training each
+        // from its slice of c_attn's weights, so that what the gradient splits is the small
+        // weight, not the [B, T, 3C] activations.
+        let [q, k, v] = if train {
+            [0, 1, 2].map(|i| self.c_attn.rows(i * c, c)?.forward(x))
         } else {
-            None
-        };
-        if let Some(qkv) = &qkv {
+            let qkv = self.c_attn.forward(x)?;
             let scale = (hs as f64).powf(-0.5);
-            if let Some((y, _)) = fused_attention(qkv, self.n_head, scale, true, 0)? {
+            if let Some((y, _)) = fused_attention(&qkv, self.n_head, scale, true, 0)? {
                 return self.c_proj.forward_add(&y, residual);
             }
-        }
-        // In training q, k and v each come from its slice of c_attn's weights: what the
-        // gradient then splits is the small weight, not the [B, T, 3C] activations.
+            [0, 1, 2].map(|i| qkv.narrow(2, i * c, c))
+        };
+        let (q, k, v) = (q?, k?, v?);
         #[cfg(any(feature = "mkl", feature = "openblas"))]
         if train {
-            let [q, k, v] = [0, 1, 2].map(|i| self.c_attn.rows(i * c, c)?.forward(x));
-            let p = dropout;
             let attention = crate::encoders::train_attention::attention;
-            if let Some(y) = attention(&q?, &k?, &v?, self.n_head, true, p)? {
+            if let Some(y) = attention(&q, &k, &v, self.n_head, true, dropout)? {
                 return residual
-                    + crate::encoders::train_ops::dropout(&self.c_proj.forward(&y)?, p)?;
+                    + crate::encoders::train_ops::dropout(&self.c_proj.forward(&y)?, dropout)?;
             }
         }
-        let heads = |i: usize| {
-            match &qkv {
-                Some(qkv) => qkv.narrow(2, i * c, c)?,
-                None => self.c_attn.rows(i * c, c)?.forward(x)?,
-            }
-            .reshape((b, t, self.n_head, hs))?
-            .transpose(1, 2)?
-            .contiguous()
+        let heads = |x: &Tensor| {
+            x.reshape((b, t, self.n_head, hs))?
+                .transpose(1, 2)?
+                .contiguous()
         };
-        let (q, k, v) = (heads(0)?, heads(1)?, heads(2)?);
+        let (q, k, v) = (heads(&q)?, heads(&k)?, heads(&v)?);
         // The token-level causal mask inside the softmax (a fused op with its gradient on the
         // CPU; candle's ops with an additive mask elsewhere).
         let scale = (hs as f32).powf(-0.5);
