@@ -843,6 +843,7 @@ fn episodes(report: &std::path::Path) -> Vec<serde_json::Value> {
             b["episodes"].as_array().unwrap().iter().map(move |e| {
                 let mut e = e.clone();
                 e["block"] = name.clone();
+                e.as_object_mut().unwrap().remove("seconds"); // wall time
                 e
             })
         })
@@ -877,6 +878,8 @@ fn eval_runs_held_out_episodes_and_shards_merge_to_the_same_report() {
         assert_eq!(e["seed"], seed);
         assert_eq!(e["steps"], 12, "a 2-epoch policy does not succeed: {e}");
         assert_eq!(e["success"], false);
+        // Only the frames of the coming windows are rendered: steps 0 and 6–10 of 12.
+        assert_eq!(e["renders"], 6, "{e}");
         for key in [
             "label",
             "min_tcp_to_goal",

@@ -438,6 +438,7 @@ fn checkpoint_save_load_gives_identical_outputs() {
             mean: vec![0.0; 7],
             std: vec![1.0; 7],
         },
+        visual: None,
     };
     let dir = scratch("ckpt-roundtrip");
     slotscope::train::save_checkpoint(&dir.join("ckpt"), &varmap, &cfg, &norm).unwrap();

@@ -1,4 +1,4 @@
-//! `slotscope bench policy`: the paper's policy (2d-exact goal) on one policy step (batch 1;
+//! `slotscope bench policy`: a policy preset (`--config`, 2d-exact goal) on one policy step (batch 1;
 //! fp32, and with bf16 dense layers against PyTorch fp32 and PyTorch's bf16 autocast) and one
 //! AdamW training step (batch 32), candle against PyTorch (`tests/reference/bench_policy.py`,
 //! a timing server) on the same machine in the same run, alternating step by step.
@@ -21,9 +21,9 @@ fn time_ms(f: impl FnOnce() -> Result<()>) -> Result<f64> {
     Ok(t0.elapsed().as_secs_f64() * 1e3)
 }
 
-fn inputs(b: usize, dev: &Device) -> Result<PolicyInputs> {
+fn inputs(b: usize, cfg: &PolicyConfig, dev: &Device) -> Result<PolicyInputs> {
     Ok(PolicyInputs {
-        visual: Tensor::randn(0f32, 1.0, (b, 5, 14, 256), dev)?,
+        visual: Tensor::randn(0f32, 1.0, (b, 5, cfg.visual_tokens, cfg.visual_dim), dev)?,
         proprio: Tensor::randn(0f32, 1.0, (b, 5, 7), dev)?,
         goal: Some(Tensor::rand(0f32, 1.0, (b, 5, 4), dev)?),
     })
@@ -31,7 +31,11 @@ fn inputs(b: usize, dev: &Device) -> Result<PolicyInputs> {
 
 pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let dev = Device::Cpu;
-    let cfg = PolicyConfig::paper(GoalMode::TwoDExact);
+    let mut cfg = args.config.config(GoalMode::TwoDExact);
+    if args.config != crate::cli::PolicyPreset::Paper {
+        cfg.visual_dim = 64; // spot-small's slots
+    }
+    let preset = format!("{:?}", args.config).to_lowercase();
     let varmap = VarMap::new();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
     // Inference on plain tensors, as a loaded checkpoint gives them (a Var carries a
@@ -51,8 +55,8 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
         VarBuilder::from_tensors(plain(&varmap), DType::F32, &dev),
     )?
     .with_precision(Precision::Bf16)?;
-    let x1 = inputs(1, &dev)?;
-    let xb = inputs(args.batch, &dev)?;
+    let x1 = inputs(1, &cfg, &dev)?;
+    let xb = inputs(args.batch, &cfg, &dev)?;
     let y = Tensor::rand(0f32, 1.0, (args.batch, 10, 8), &dev)?;
     // The optimizer `train` runs (candle-nn's AdamW formula, in place on the CPU).
     let mut opt = slotscope_core::policy::optim::AdamW::new(
@@ -70,6 +74,8 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
             threads.to_string(),
             "--batch".into(),
             args.batch.to_string(),
+            "--config".into(),
+            preset.clone(),
         ],
     )?;
     // Step by step, candle then PyTorch, so both see the same machine load.
@@ -110,10 +116,10 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let [infer, torch_infer, infer_bf16, torch_bf16, train, torch_train] = t.map(median);
     let mut table = Table::new();
     table.load_preset(UTF8_FULL_CONDENSED).set_header([
-        "paper policy (2d-exact)",
-        "candle (ms)",
-        "PyTorch (ms)",
-        "candle / PyTorch",
+        format!("{preset} policy (2d-exact)"),
+        "candle (ms)".into(),
+        "PyTorch (ms)".into(),
+        "candle / PyTorch".into(),
     ]);
     let rows = [
         (
@@ -146,10 +152,31 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
         ]);
     }
     println!("{table}");
+    let per_s = |ms: f64| args.batch as f64 * 1e3 / ms;
+    println!(
+        "training throughput, batch {}: candle {:.0} samples/s, PyTorch {:.0} samples/s; CPU: {}",
+        args.batch,
+        per_s(train),
+        per_s(torch_train),
+        cpu_model()
+    );
     println!(
         "medians of {} policy steps after {} warm-up and of {train_iters} training steps after 1, \
          alternating candle and PyTorch step by step; {threads} threads; torch {version}",
         args.iters, args.warmup
     );
     Ok(())
+}
+
+/// The CPU's model name (`/proc/cpuinfo`), for every benchmark table.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
 }

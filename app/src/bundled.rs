@@ -84,7 +84,12 @@ pub fn default_policy(env: crate::sim::EnvId) -> Result<crate::cli::PolicySource
 
 /// The weights an encoder takes when none are given: the bundled file for `spot-small`.
 pub fn default_weights(kind: slotscope_core::encoders::EncoderKind) -> Option<PathBuf> {
-    (kind == slotscope_core::encoders::EncoderKind::SpotSmall).then(encoder_weights)
+    use slotscope_core::encoders::EncoderKind as K;
+    match kind {
+        K::SpotSmall => Some(encoder_weights()),
+        K::State => Some(PathBuf::new()), // no weights: the simulator's poses
+        _ => None,
+    }
 }
 
 #[cfg(test)]

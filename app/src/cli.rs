@@ -175,6 +175,10 @@ pub enum EncoderArg {
     /// The bundled small model (assets/models/spot-small), SPOT's structure at 1/60 the cost.
     #[value(name = "spot-small")]
     SpotSmall,
+    /// Ground-truth object tokens from the simulator (cube, goal, TCP poses): the control
+    /// experiment, no pixels and no weights.
+    #[value(name = "state")]
+    State,
 }
 
 impl From<EncoderArg> for slotscope_core::encoders::EncoderKind {
@@ -186,6 +190,7 @@ impl From<EncoderArg> for slotscope_core::encoders::EncoderKind {
             EncoderArg::Dino4x4 => K::Dino4x4,
             EncoderArg::DinoDense => K::DinoDense,
             EncoderArg::SpotSmall => K::SpotSmall,
+            EncoderArg::State => K::State,
         }
     }
 }
@@ -280,8 +285,9 @@ pub struct FeaturesArgs {
     pub env: EnvId,
     #[arg(long, value_enum)]
     pub encoder: EncoderArg,
+    /// The encoder's checkpoint (not for `--encoder state`).
     #[arg(long)]
-    pub weights: PathBuf,
+    pub weights: Option<PathBuf>,
     /// Output folder (one safetensors shard per demo; existing shards are kept).
     #[arg(long)]
     pub out: PathBuf,
@@ -349,6 +355,20 @@ pub enum PolicyPreset {
     Small,
     /// 2 layers, 4 heads, 64 wide: for tests.
     Tiny,
+}
+
+impl PolicyPreset {
+    pub fn config(
+        self,
+        goal: slotscope_core::policy::GoalMode,
+    ) -> slotscope_core::policy::PolicyConfig {
+        use slotscope_core::policy::PolicyConfig as C;
+        match self {
+            PolicyPreset::Paper => C::paper(goal),
+            PolicyPreset::Small => C::small(goal),
+            PolicyPreset::Tiny => C::tiny(goal),
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -597,6 +617,10 @@ pub struct BenchPolicyArgs {
     /// Batch of the training step.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
+    /// The policy preset (`small`: 14 visual tokens of 64 per frame, spot-small's shape;
+    /// `paper`: 14 of 256, SPOT's).
+    #[arg(long, value_enum, default_value = "paper")]
+    pub config: PolicyPreset,
 }
 
 #[derive(Args, Debug)]

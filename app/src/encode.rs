@@ -69,6 +69,19 @@ pub struct Encoded {
 /// Encodes every camera of one observation as one batch. Renders that are not 224² are
 /// resized (triangle filter) for the encoder.
 pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) -> Result<Encoded> {
+    if !encoder.kind().needs_pixels() {
+        return Ok(Encoded {
+            tokens: state_tokens(obs, encoder.device())?,
+            cameras: Vec::new(),
+        });
+    }
+    if let Some(c) = obs.cameras.iter().find(|c| !c.is_rendered()) {
+        bail!(
+            "{}: this step was not rendered, the {} encoder needs its pixels",
+            c.name,
+            encoder.kind()
+        );
+    }
     let images: Vec<Cow<[u8]>> = obs.cameras.iter().map(encoder_input).collect();
     let refs: Vec<&[u8]> = images.iter().map(|v| v.as_ref()).collect();
     let out = encoder.encode(&preprocess(&refs, encoder.device())?)?;
@@ -111,6 +124,14 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
         })
         .collect();
     Ok(Encoded { tokens, cameras })
+}
+
+/// The `state` tokenizer's `[3, 7]` tokens of one observation (no pixels).
+pub fn state_tokens(obs: &slotscope_core::Observation, device: &Device) -> Result<Tensor> {
+    use slotscope_core::state_tokens::{tokens, StateInputs, TOKENS, TOKEN_DIM};
+    let rows = tokens(&StateInputs::of(obs)).map_err(anyhow::Error::msg)?;
+    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+    Ok(Tensor::from_vec(flat, (TOKENS, TOKEN_DIM), device)?)
 }
 
 /// The `--compare` encoders, all from one `--weights` file (a SPOT checkpoint serves the

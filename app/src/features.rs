@@ -3,7 +3,8 @@
 //! demo: `tokens [T, V, D]` (both cameras' visual tokens), `proprio [T, 7]`,
 //! `goal_2d_exact [T, 4]`, `goal_2d_approx [T, 4]`, `goal_3d [T, 3]`, `actions [T, 8]`.
 //! Frame t is the observation the action at t was taken from. Existing shards are kept, so
-//! an interrupted run continues.
+//! an interrupted run continues. `--encoder state` renders nothing: it sets each recorded
+//! env state and reads the object poses (`tokens [T, 3, 7]`, see `state_tokens`).
 
 use crate::cli::FeaturesArgs;
 use crate::python::{self, PyResultExt};
@@ -96,13 +97,33 @@ impl StepColumns {
     }
 }
 
+/// `--weights`: required by every encoder but `state`, which has none.
+fn weights(args: &FeaturesArgs) -> Result<&Path> {
+    match (&args.weights, args.encoder) {
+        (Some(w), _) => Ok(w),
+        (None, crate::cli::EncoderArg::State) => Ok(Path::new("")),
+        (None, e) => bail!(
+            "features --encoder {}: pass --weights with its checkpoint (e.g. assets/models/spot-small/encoder.safetensors)",
+            slotscope_core::encoders::EncoderKind::from(e)
+        ),
+    }
+}
+
 pub fn run(args: &FeaturesArgs) -> Result<()> {
     // Checked first: a missing CUDA build must not leave a half-made --out.
     let dev = crate::encode::device(args.device)?;
+    let state = args.encoder == crate::cli::EncoderArg::State;
+    weights(args)?;
     match (&args.demos, &args.frames) {
         (Some(_), None) => {}
+        (None, Some(_)) if state => bail!(
+            "features --encoder state reads the demos' env states: pass --demos (the `slotscope demos` folder), not --frames"
+        ),
         (None, Some(frames)) => return run_on_frames(args, frames, &dev),
         _ => bail!("features: give exactly one of --demos (replay and render) or --frames (a `slotscope frames` folder)"),
+    }
+    if state {
+        return run_on_states(args);
     }
     let calibration = load_calibration(
         args.calibration
@@ -111,7 +132,7 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     )?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
-    let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, &dev)?;
+    let encoder = crate::encode::load_encoder(args.encoder.into(), weights(args)?, &dev)?;
     let demos_dir = args.demos.as_deref().expect("checked above");
     let demos = load_demos(demos_dir)?;
     if demos.is_empty() {
@@ -177,6 +198,62 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--encoder state`: tokens from the demos' recorded env states, nothing rendered.
+fn run_on_states(args: &FeaturesArgs) -> Result<()> {
+    let calibration = load_calibration(
+        args.calibration
+            .as_deref()
+            .unwrap_or(&default_calibration()),
+    )?;
+    let demos_dir = args.demos.as_deref().expect("checked by run");
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let encoder = slotscope_core::encoders::Encoder::state(&Device::Cpu);
+    let mut sim = Sim::new(SimConfig {
+        max_episode_steps: 10_000,
+        ..SimConfig::new(args.env)
+    })?;
+    let bar = ProgressBar::new_spinner().with_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {pos} demos  {msg}").unwrap(),
+    );
+    let start = Instant::now();
+    let (mut written, mut skipped, mut total, mut seeds) = (0usize, 0usize, 0u64, Vec::new());
+    sim.for_each_demo_state(demos_dir, |seed, actions, observations| {
+        bar.set_message(format!("seed {seed}"));
+        total += actions.len() as u64;
+        seeds.push((seed, actions.len()));
+        let shard = args.out.join(format!("demo_{seed:05}.safetensors"));
+        if shard.is_file() {
+            skipped += 1;
+            bar.inc(1);
+            return Ok(());
+        }
+        let mut cols = StepColumns::default();
+        let mut tokens = Vec::with_capacity(actions.len());
+        for (obs, a) in observations.iter().zip(&actions) {
+            tokens.push(crate::encode::state_tokens(obs, &Device::Cpu)?.unsqueeze(0)?);
+            cols.push(obs, a, &calibration)?;
+        }
+        let mut tensors = cols.into_tensors()?;
+        tensors.insert("tokens".into(), Tensor::cat(&tokens, 0)?);
+        crate::frames::save_atomic(&tensors, &shard)?;
+        written += 1;
+        bar.inc(1);
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    if seeds.is_empty() {
+        bail!(
+            "no demos in {} (make them with `slotscope demos --out {}`)",
+            demos_dir.display(),
+            demos_dir.display()
+        );
+    }
+    write_manifest(args, &encoder, &seeds, &[])?;
+    summary(args, seeds.len(), written, skipped, total, 0, start);
+    Ok(())
+}
+
 fn write_manifest(
     args: &FeaturesArgs,
     encoder: &slotscope_core::encoders::Encoder,
@@ -186,7 +263,7 @@ fn write_manifest(
     let manifest = serde_json::json!({
         "env": args.env.as_str(),
         "encoder": encoder.kind().id(),
-        "weights": args.weights.display().to_string(),
+        "weights": weights(args)?.display().to_string(),
         "demos": demos.iter().map(|d| serde_json::json!({"seed": d.0, "frames": d.1})).collect::<Vec<_>>(),
         "replay_failures": replay_failures,
     });
@@ -242,7 +319,7 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path, dev: &Device) -> Result<()>
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
-    let encoder = crate::encode::load_encoder(args.encoder.into(), &args.weights, dev)?;
+    let encoder = crate::encode::load_encoder(args.encoder.into(), weights(args)?, dev)?;
     let manifest: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(frames.join("frames.json")).with_context(|| {
             format!(

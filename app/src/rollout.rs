@@ -124,7 +124,7 @@ impl Agent {
 }
 
 fn check_encoder(cfg: &PolicyConfig, kind: EncoderKind, dir: &Path) -> Result<()> {
-    let want = (2 * kind.tokens_per_image(), kind.token_dim());
+    let want = (kind.tokens_per_frame(), kind.token_dim());
     if (cfg.visual_tokens, cfg.visual_dim) != want {
         bail!(
             "{} takes {} visual tokens of width {} per frame, but --encoder {kind} gives {} × {}: use the encoder the run was trained on",
@@ -163,6 +163,9 @@ pub struct Finished {
     pub steps: u32,
     pub success: bool,
     pub end: End,
+    /// Steps whose cameras were rendered (every step for the viewers; for `eval` only
+    /// those a coming window needs, none for a state-token policy).
+    pub renders: u64,
 }
 
 /// What the loop needs besides the actor.
@@ -170,7 +173,8 @@ pub struct Loop<'a> {
     pub encoder: Option<&'a Encoder>,
     /// `--compare`: more encoders run on every logged frame, under `compare/{id}/…`.
     pub compare: &'a [Encoder],
-    /// Encode (and log) every step for the debugger; otherwise only the frames the policy needs.
+    /// Render, encode (and log) every step for the debugger; otherwise render and encode
+    /// only the frames the policy's coming windows need (none for the `state` tokenizer).
     pub encode_every_step: bool,
     pub max_steps: u32,
     pub interrupted: &'a AtomicBool,
@@ -206,6 +210,12 @@ pub fn run_episode(
     if let Actor::Policy(agent) = &mut actor {
         agent.controller.reset();
     }
+    // Whether the frame of a step whose window needs it (`needs`) is rendered.
+    let pixels = cfg.encoder.is_some_and(|e| e.kind().needs_pixels());
+    let render = |needs: bool| cfg.encode_every_step || (needs && pixels);
+    let renders_before = sim.renders()?;
+    let mut rendering = render(true);
+    sim.set_render(rendering)?;
     let mut obs = sim.reset(seed)?;
     after(0, sim)?;
     let mut step = 0u32;
@@ -281,16 +291,27 @@ pub fn run_episode(
             break end;
         }
         let action = action.expect("an action when not stopping");
+        let next = match &actor {
+            Actor::Policy(a) => a.controller.needs_frame(step + 1),
+            Actor::Plan(_) => false,
+        };
+        if render(next) != rendering {
+            rendering = !rendering;
+            sim.set_render(rendering)?;
+        }
         obs = sim.step(&action)?;
         trace.push(&action, &obs);
         step += 1;
         after(step, sim)?;
     };
+    let renders = sim.renders()? - renders_before;
+    sim.set_render(true)?;
     Ok(Finished {
         success: obs.success,
         trace,
         steps: step,
         end,
+        renders,
     })
 }
 
@@ -309,6 +330,7 @@ pub fn policy_encoder(
         );
     }
     let weights = match weights {
+        _ if trained == EncoderKind::State => PathBuf::new(), // no weights: the simulator's poses
         Some(w) => w.to_owned(),
         None if ckpt.run.encoder_weights.is_file() => ckpt.run.encoder_weights.clone(),
         None => bail!(

@@ -8,7 +8,7 @@
 //! AdamW; dropout only in training; a checkpoint (safetensors weights + config.json +
 //! normalization.json) every `--save-every` epochs and at the end.
 
-use crate::cli::{PolicyPreset, TrainArgs};
+use crate::cli::TrainArgs;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -84,6 +84,34 @@ fn load_features(dir: &Path, goal: GoalMode) -> Result<Vec<Demo>> {
         .collect()
 }
 
+/// The encoder a features folder was made with (its `features.json`).
+fn features_encoder(dir: &Path) -> Result<String> {
+    let path = dir.join("features.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "cannot read {} (written by `slotscope features`; re-run it on the demos)",
+                path.display()
+            )
+        })?)
+        .with_context(|| format!("bad {}", path.display()))?;
+    Ok(v["encoder"].as_str().unwrap_or_default().to_owned())
+}
+
+/// Per token and component statistics of every frame's visual tokens (the `state`
+/// tokenizer's metres and quaternions; the reference learner Z-scores them the same way).
+fn fit_visual(demos: &[Demo]) -> Result<ZScore> {
+    let rows: Vec<Vec<f32>> = demos
+        .iter()
+        .map(|d| Ok(d.tokens.flatten_from(1)?.to_vec2::<f32>()?))
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .flatten()
+        .collect();
+    let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
+    Ok(ZScore::fit(&refs))
+}
+
 /// LeRobot's GPT initialisation (N(0, 0.02) weights, zero biases, unit LayerNorms,
 /// `attn.c_proj.weight` at 0.02/√(2·n_layer)), the action token N(0, 1), from a seeded RNG.
 fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64) -> Result<()> {
@@ -120,13 +148,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     // Checked first: a missing CUDA build must not leave a half-made run folder.
     let dev = crate::encode::device(args.device)?;
     let goal = args.goal.into();
-    let demos = load_features(&args.features, goal)?;
+    let mut demos = load_features(&args.features, goal)?;
     let (_, v, d) = demos[0].tokens.dims3()?;
-    let mut cfg = match args.config {
-        PolicyPreset::Paper => PolicyConfig::paper(goal),
-        PolicyPreset::Small => PolicyConfig::small(goal),
-        PolicyPreset::Tiny => PolicyConfig::tiny(goal),
-    };
+    let mut cfg = args.config.config(goal);
     cfg.visual_tokens = v;
     cfg.visual_dim = d;
     if let Some(p) = args.dropout {
@@ -143,10 +167,17 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .iter()
         .flat_map(|dm| dm.proprio.iter().map(|p| &p[..]))
         .collect();
+    let state_tokens = features_encoder(&args.features)? == "state";
     let norm = Normalization {
         action_joints: ZScore::fit(&all_actions),
         proprio: ZScore::fit(&all_proprio),
+        visual: state_tokens.then(|| fit_visual(&demos)).transpose()?,
     };
+    if let Some(z) = &norm.visual {
+        for dm in demos.iter_mut() {
+            dm.tokens = z.normalize_tensor(&dm.tokens)?;
+        }
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let latest = latest_checkpoint(&args.out)?;

@@ -27,10 +27,29 @@ pub struct EpisodeResult {
     pub first_grasp_step: Option<usize>,
     /// Why the episode stopped: `success`, `step-limit`.
     pub end: String,
+    /// Steps whose cameras were rendered (only those a window needs; 0 for `state`).
+    #[serde(default)]
+    pub renders: u64,
+    /// Wall time of the episode (simulation, rendering, encoding, policy).
+    #[serde(default)]
+    pub seconds: f64,
 }
 
 impl EpisodeResult {
     pub fn new(seed: u64, steps: u32, success: bool, c: &Classification, end: &str) -> Self {
+        Self::timed(seed, steps, success, c, end, 0, 0.0)
+    }
+
+    /// With the episode's render count and wall time, for the throughput figures.
+    pub fn timed(
+        seed: u64,
+        steps: u32,
+        success: bool,
+        c: &Classification,
+        end: &str,
+        renders: u64,
+        seconds: f64,
+    ) -> Self {
         EpisodeResult {
             seed,
             steps,
@@ -41,6 +60,8 @@ impl EpisodeResult {
             min_tcp_to_goal: c.min_tcp_to_goal,
             first_grasp_step: c.first_grasp_step,
             end: end.to_owned(),
+            renders,
+            seconds,
         }
     }
 }
@@ -57,6 +78,19 @@ pub struct BlockSummary {
     pub success_rate: f64,
     /// Failed episodes per taxonomy label, in the taxonomy's priority order.
     pub failures: Vec<(Label, usize)>,
+    /// Control steps, rendered steps and episode seconds summed over the block's episodes
+    /// (one worker's time: with `--workers N` the block's wall time is about 1/N of it).
+    #[serde(default)]
+    pub steps: u64,
+    #[serde(default)]
+    pub renders: u64,
+    #[serde(default)]
+    pub seconds: f64,
+    /// Throughput of one worker: `steps / seconds`, `60 · episodes / seconds`.
+    #[serde(default)]
+    pub steps_per_s: f64,
+    #[serde(default)]
+    pub episodes_per_min: f64,
 }
 
 impl BlockSummary {
@@ -77,6 +111,9 @@ impl BlockSummary {
                 )
             })
             .collect();
+        let steps: u64 = episodes.iter().map(|e| e.steps as u64).sum();
+        let seconds: f64 = episodes.iter().map(|e| e.seconds).sum();
+        let per_s = |x: f64| if seconds > 0.0 { x / seconds } else { 0.0 };
         BlockSummary {
             episodes: episodes.len(),
             trivial,
@@ -88,6 +125,11 @@ impl BlockSummary {
                 successes as f64 / counted as f64
             },
             failures,
+            steps,
+            renders: episodes.iter().map(|e| e.renders).sum(),
+            seconds,
+            steps_per_s: per_s(steps as f64),
+            episodes_per_min: per_s(60.0 * episodes.len() as f64),
         }
     }
 }
@@ -155,6 +197,8 @@ mod tests {
             min_tcp_to_goal: 0.2,
             first_grasp_step: None,
             end: String::new(),
+            renders: 0,
+            seconds: 1.0,
         }
     }
 

@@ -12,6 +12,7 @@ pub mod observation;
 pub mod policy;
 pub mod segmentation;
 pub mod slots;
+pub mod state_tokens;
 pub mod taxonomy;
 
 pub use geometry::{Camera, Projection, Rigid};

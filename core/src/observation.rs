@@ -29,6 +29,10 @@ impl CameraFrame {
     pub fn height(&self) -> u32 {
         self.camera.height
     }
+    /// Whether this step's pixels were rendered (the camera model always is there).
+    pub fn is_rendered(&self) -> bool {
+        !self.rgb.is_empty()
+    }
 }
 
 /// A pose as SAPIEN reports it: position and a `[w, x, y, z]` quaternion.
@@ -53,8 +57,13 @@ impl Pose {
 /// The observation after `reset` or `step`.
 #[derive(Clone, Debug)]
 pub struct Observation {
-    /// In the env's camera order: `base_camera`, then `side_camera`.
+    /// In the env's camera order: `base_camera`, then `side_camera`. Always with their
+    /// camera models; `rgb` and `segmentation` are empty when the step was not rendered
+    /// (a state-token policy, or a frame no coming window needs).
     pub cameras: Vec<CameraFrame>,
+    /// The task's objects (PickCube `[cube]`, StackCube `[cubeA, cubeB]`): privileged poses
+    /// for the `state` tokenizer and the 3D scene.
+    pub objects: Vec<Pose>,
     /// The 7 arm joint positions (rad).
     pub qpos: [f32; 7],
     /// The two finger joint positions (m, 0 closed … 0.04 open).

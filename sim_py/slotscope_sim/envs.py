@@ -41,6 +41,22 @@ def registered_id(env_id: str) -> str:
         ) from None
 
 
+class _OnDemandSensors:
+    """Renders the cameras only when asked: `render_sensors = False` makes an observation
+    without pixels (the camera models stay: `get_sensor_params` renders nothing), so a
+    state-token policy, or a step no coming window needs, costs physics alone. `renders`
+    counts the captures (the tests assert zero for a state-token evaluation)."""
+
+    render_sensors = True
+    renders = 0
+
+    def _get_obs_sensor_data(self, *args, **kwargs):
+        if not self.render_sensors:
+            return {}
+        self.renders += 1
+        return super()._get_obs_sensor_data(*args, **kwargs)
+
+
 def _two_cameras(base: CameraConfig) -> list:
     side = CameraConfig(
         "side_camera",
@@ -55,7 +71,7 @@ def _two_cameras(base: CameraConfig) -> list:
 
 
 @register_env(ENV_IDS["PickCube-v1"], max_episode_steps=DEFAULT_MAX_EPISODE_STEPS, override=True)
-class TwoCameraPickCube(PickCubeEnv):
+class TwoCameraPickCube(_OnDemandSensors, PickCubeEnv):
     def __init__(self, *args, show_goal: bool = True, **kwargs):
         self.show_goal = show_goal
         super().__init__(*args, **kwargs)
@@ -75,9 +91,13 @@ class TwoCameraPickCube(PickCubeEnv):
     def is_grasped(self, info: dict) -> bool:
         return bool(info["is_grasped"][0])
 
+    def object_poses(self) -> np.ndarray:
+        """[1, 7]: the cube's raw pose (position, quaternion w x y z)."""
+        return self.cube.pose.raw_pose[0].cpu().numpy().astype(np.float32)[None]
+
 
 @register_env(ENV_IDS["StackCube-v1"], max_episode_steps=DEFAULT_MAX_EPISODE_STEPS, override=True)
-class TwoCameraStackCube(StackCubeEnv):
+class TwoCameraStackCube(_OnDemandSensors, StackCubeEnv):
     def __init__(self, *args, show_goal: bool = True, robot_uids="panda", **kwargs):
         # There is no marker to show; the flag is accepted so both tasks take the same kwargs.
         self.show_goal = show_goal
@@ -94,3 +114,7 @@ class TwoCameraStackCube(StackCubeEnv):
 
     def is_grasped(self, info: dict) -> bool:
         return bool(info["is_cubeA_grasped"][0])
+
+    def object_poses(self) -> np.ndarray:
+        """[2, 7]: cubeA (the one to pick), then cubeB, as raw poses."""
+        return np.stack([c.pose.raw_pose[0].cpu().numpy() for c in (self.cubeA, self.cubeB)]).astype(np.float32)

@@ -32,6 +32,11 @@ def _numpy_tree(d):
     return d.cpu().numpy().copy() if hasattr(d, "cpu") else np.array(d, copy=True)
 
 
+# What an unrendered step's camera carries instead of pixels.
+_NO_RGB = np.zeros((0, 0, 3), np.uint8)
+_NO_SEGMENTATION = np.zeros((0, 0), np.uint16)
+
+
 class Session:
     """A two-camera env on physx_cpu with CPU rendering and absolute joint-position control."""
 
@@ -65,6 +70,16 @@ class Session:
             for i, obj in sorted(self.base.segmentation_id_map.items())
         }
 
+    # -- rendering -------------------------------------------------------------------------
+    def set_render(self, render: bool) -> None:
+        """Whether the next observations (reset or step) render the cameras."""
+        self.base.render_sensors = bool(render)
+
+    @property
+    def renders(self) -> int:
+        """Camera captures so far (both cameras of one step count once)."""
+        return self.base.renders
+
     # -- episode ---------------------------------------------------------------------------
     def reset(self, seed: int) -> dict:
         obs, info = self.env.reset(seed=int(seed))
@@ -93,12 +108,18 @@ class Session:
     def _pack(self, obs: dict, info: dict) -> dict:
         cameras = {}
         for cam in self.camera_names:
-            data = obs["sensor_data"][cam]
+            data = obs["sensor_data"].get(cam)
             param = obs["sensor_param"][cam]
-            cameras[cam] = {
-                "rgb": np.ascontiguousarray(data["rgb"][0].cpu().numpy()),
+            if data is None:  # not rendered: the camera model alone
+                rgb, seg = _NO_RGB, _NO_SEGMENTATION
+            else:
+                rgb = np.ascontiguousarray(data["rgb"][0].cpu().numpy())
                 # Ids are non-negative; reinterpreting int16 as uint16 costs nothing.
-                "segmentation": np.ascontiguousarray(data["segmentation"][0, :, :, 0].cpu().numpy()).view(np.uint16),
+                seg = np.ascontiguousarray(data["segmentation"][0, :, :, 0].cpu().numpy()).view(np.uint16)
+            cameras[cam] = {
+                "size": (self.resolution, self.resolution),
+                "rgb": rgb,
+                "segmentation": seg,
                 "intrinsics": param["intrinsic_cv"][0].cpu().numpy().astype(np.float64),
                 "extrinsics": param["extrinsic_cv"][0].cpu().numpy().astype(np.float64),
             }
@@ -107,6 +128,7 @@ class Session:
             "cameras": cameras,
             "qpos": np.ascontiguousarray(qpos),
             "tcp_pose": self.base.agent.tcp.pose.raw_pose[0].cpu().numpy().astype(np.float32),
+            "objects": np.ascontiguousarray(self.base.object_poses()),
             "goal": self.base.goal_position().astype(np.float32),
             "is_grasped": self.base.is_grasped(info),
             "success": bool(info["success"][0]),

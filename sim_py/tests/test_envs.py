@@ -135,3 +135,30 @@ def test_unknown_env_id_lists_valid_ids():
     with pytest.raises(ValueError, match="PickCube-v1, StackCube-v1"):
         slotscope_sim.Session("PushCube-v1")
 
+
+
+@pytest.mark.parametrize("fixture", ["pick", "stack"])
+def test_unrendered_steps_keep_poses_and_camera_models(fixture, request):
+    s = request.getfixturevalue(fixture)
+    rendered = s.reset(10000)
+    before = s.renders
+    s.set_render(False)
+    try:
+        o = s.reset(10000)
+        assert s.renders == before, "an unrendered reset captured the cameras"
+        for name, cam in o["cameras"].items():
+            assert cam["rgb"].size == 0 and cam["segmentation"].size == 0
+            np.testing.assert_array_equal(cam["intrinsics"], rendered["cameras"][name]["intrinsics"])
+            np.testing.assert_array_equal(cam["extrinsics"], rendered["cameras"][name]["extrinsics"])
+        n = 2 if fixture == "stack" else 1
+        assert o["objects"].shape == (n, 7) and o["objects"].dtype == np.float32
+        np.testing.assert_array_equal(o["objects"], rendered["objects"])
+        # The cube(s) rest on the table: z = half the 4 cm edge, unit quaternions.
+        np.testing.assert_allclose(o["objects"][:, 2], 0.02, atol=2e-3)
+        np.testing.assert_allclose(np.linalg.norm(o["objects"][:, 3:], axis=1), 1.0, atol=1e-5)
+        s.step(np.zeros(8, np.float32))
+        assert s.renders == before
+    finally:
+        s.set_render(True)
+    s.step(np.zeros(8, np.float32))
+    assert s.renders == before + 1

@@ -16,18 +16,28 @@ import torch
 sys.path.insert(0, os.path.dirname(__file__))
 from policy import Policy  # noqa: E402
 
+# slotscope's presets (core/src/policy/config.rs); small and tiny on spot-small's 64-wide slots.
+PRESETS = {
+    "paper": dict(visual_dim=256, d=256, n_layer=8, n_head=8, hidden=256, mlp_hidden=256),
+    "small": dict(visual_dim=64, d=64, n_layer=3, n_head=4, hidden=64, mlp_hidden=128),
+    "tiny": dict(visual_dim=64, d=64, n_layer=2, n_head=4, hidden=64, mlp_hidden=64),
+}
+
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--config", choices=list(PRESETS), default="paper")
     ap.add_argument("--serve", action="store_true", help="time one step per stdin request (the only mode)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    p = Policy("2d-exact")
-    x1 = (torch.randn(1, 5, 14, 256), torch.randn(1, 5, 7), torch.rand(1, 5, 4))
-    xb = (torch.randn(args.batch, 5, 14, 256), torch.randn(args.batch, 5, 7), torch.rand(args.batch, 5, 4))
+    kw = PRESETS[args.config]
+    p = Policy("2d-exact", **kw)
+    vd = kw["visual_dim"]
+    x1 = (torch.randn(1, 5, 14, vd), torch.randn(1, 5, 7), torch.rand(1, 5, 4))
+    xb = (torch.randn(args.batch, 5, 14, vd), torch.randn(args.batch, 5, 7), torch.rand(args.batch, 5, 4))
     yb = torch.randn(args.batch, 10, 8)
     opt = torch.optim.AdamW(p.parameters(), lr=1e-4)
 

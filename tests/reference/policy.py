@@ -101,17 +101,19 @@ GOAL_DIM = {"none": 0, "2d-exact": 4, "2d-approx": 4, "3d-oracle": 3}
 
 
 class Policy(nn.Module):
-    def __init__(self, goal, visual_tokens=14, visual_dim=256, frames=5, chunk=10, d=256, n_layer=8, n_head=8, hidden=256):
+    def __init__(self, goal, visual_tokens=14, visual_dim=256, frames=5, chunk=10, d=256, n_layer=8, n_head=8, hidden=256,
+                 mlp_hidden=None):
         super().__init__()
+        m = hidden if mlp_hidden is None else mlp_hidden  # slotscope's `mlp_hidden` (the small preset: 128)
         self.goal, self.frames, self.chunk = goal, frames, chunk
         per_frame = visual_tokens + 1 + (goal != "none") + 1
         self.visual_proj = nn.Linear(visual_dim, d)
-        self.proprio_mlp = mlp([7, hidden, d])
+        self.proprio_mlp = mlp([7, m, d])
         if goal != "none":
-            self.goal_mlp = mlp([GOAL_DIM[goal], hidden, hidden, d])
+            self.goal_mlp = mlp([GOAL_DIM[goal], m, m, d])
         self.action_token = nn.Parameter(torch.randn(1, 1, d))
         self.gpt = GPT(d, hidden, hidden, n_layer, n_head, frames * per_frame, 0.1)
-        self.action_head = mlp([hidden, hidden, hidden, chunk * 8])
+        self.action_head = mlp([hidden, m, m, chunk * 8])
 
     def forward(self, visual, proprio, goal=None):
         b, t = visual.shape[:2]

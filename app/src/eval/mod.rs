@@ -111,7 +111,11 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     let settings = Settings {
         env: args.env.as_str().into(),
         encoder: kind.id().into(),
-        weights: std::path::absolute(&weights)?,
+        weights: if weights.as_os_str().is_empty() {
+            weights // `state`: no weights
+        } else {
+            std::path::absolute(&weights)?
+        },
         goal: first.run.goal,
         resolution: 224,
         max_steps: args.max_steps,

@@ -160,9 +160,12 @@ impl Report {
         }
         let _ = writeln!(
             md,
-            "| block | checkpoint | seeds | episodes | trivial | SR | Idle | No-Grasp | Drop | Near-Miss | Unknown |"
+            "| block | checkpoint | seeds | episodes | trivial | SR | Idle | No-Grasp | Drop | Near-Miss | Unknown | steps/s | episodes/min | rendered steps |"
         );
-        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(
+            md,
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        );
         for b in &self.blocks {
             let sm = &b.summary;
             let seeds = match (b.block.seeds.first(), b.block.seeds.last()) {
@@ -179,7 +182,7 @@ impl Report {
             let fails: Vec<String> = sm.failures.iter().map(|(_, n)| n.to_string()).collect();
             let _ = writeln!(
                 md,
-                "| {}{marker} | `{}` | {seeds} | {} | {} | {}/{} = {:.1} % | {} |",
+                "| {}{marker} | `{}` | {seeds} | {} | {} | {}/{} = {:.1} % | {} | {:.1} | {:.2} | {}/{} |",
                 b.block.name,
                 b.block.checkpoint.display(),
                 sm.episodes,
@@ -187,13 +190,18 @@ impl Report {
                 sm.successes,
                 sm.counted,
                 100.0 * sm.success_rate,
-                fails.join(" | ")
+                fails.join(" | "),
+                sm.steps_per_s,
+                sm.episodes_per_min,
+                sm.renders,
+                sm.steps
             );
         }
         let _ = writeln!(
             md,
             "\nFailed episodes (the taxonomy's label and deciding step) are in `failures.rrd`; every \
-             episode is in `report.json`."
+             episode is in `report.json`. Throughput is one worker's (episode wall time summed); \
+             only the steps a coming window needs are rendered."
         );
         md
     }

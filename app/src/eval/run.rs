@@ -206,6 +206,7 @@ impl Executor {
             })
             .collect();
         let (mut ok, mut counted) = (0usize, 0usize);
+        let (mut steps, mut seconds, mut episodes) = (0u64, 0f64, 0usize);
         'blocks: for (i, seeds) in todo {
             let block = plan.blocks[i].clone();
             for seed in seeds {
@@ -213,10 +214,19 @@ impl Executor {
                     break 'blocks;
                 }
                 bar.set_message(format!(
-                    "{} · seed {seed} · success {ok}/{counted}{}",
+                    "{} · seed {seed} · success {ok}/{counted}{}{}",
                     block.name,
                     if counted > 0 {
                         format!(" ({:.0} %)", 100.0 * ok as f64 / counted as f64)
+                    } else {
+                        String::new()
+                    },
+                    if seconds > 0.0 {
+                        format!(
+                            " · {:.1} steps/s, {:.2} episodes/min",
+                            steps as f64 / seconds,
+                            60.0 * episodes as f64 / seconds
+                        )
                     } else {
                         String::new()
                     }
@@ -224,6 +234,11 @@ impl Executor {
                 let Some(result) = self.episode(&block.checkpoint, seed, &bar)? else {
                     break 'blocks; // interrupted mid-episode: not counted
                 };
+                (steps, seconds, episodes) = (
+                    steps + result.steps as u64,
+                    seconds + result.seconds,
+                    episodes + 1,
+                );
                 if !result.trivial {
                     counted += 1;
                     ok += usize::from(result.success);
@@ -283,6 +298,7 @@ impl Executor {
             max_steps,
             interrupted: &interrupted,
         };
+        let started = std::time::Instant::now();
         let done = run_episode(
             sim,
             Actor::Policy(agent),
@@ -303,7 +319,15 @@ impl Executor {
             End::Success => "success",
             _ => "step-limit",
         };
-        let result = EpisodeResult::new(seed, done.steps, done.success, &c, end);
+        let result = EpisodeResult::timed(
+            seed,
+            done.steps,
+            done.success,
+            &c,
+            end,
+            done.renders,
+            started.elapsed().as_secs_f64(),
+        );
         self.trajectories.as_ref().expect("loaded").add(
             self.sim.as_ref().expect("loaded"),
             seed,

@@ -452,6 +452,9 @@ impl EpisodeLog {
                 ],
             )?;
         }
+        if !cam.is_rendered() {
+            return Ok(()); // an eval step no window needed: pose only
+        }
         rec.log(
             format!("{root}/rgb"),
             &EncodedImage::from_file_contents(jpeg(cam)?).with_media_type(MediaType::JPEG),

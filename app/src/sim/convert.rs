@@ -45,10 +45,14 @@ pub fn observation(obs: &Bound<'_, PyAny>) -> Result<Observation> {
         let seg: PyReadonlyArray2<'_, u16> = item(cam, "segmentation")?
             .extract()
             .map_err(|e| anyhow::anyhow!("{name} segmentation: {e}"))?;
-        let [h, w, c] = <[usize; 3]>::try_from(rgb.shape()).unwrap();
-        if c != 3 || seg.shape() != [h, w] {
+        // Width and height of the camera model; an unrendered step has empty pixels.
+        let (w, h): (usize, usize) = item(cam, "size")?.extract()?;
+        let [rh, rw, c] = <[usize; 3]>::try_from(rgb.shape()).unwrap();
+        let rendered = (rh, rw) == (h, w) && c == 3 && seg.shape() == [h, w];
+        let unrendered = rh * rw == 0 && seg.shape().iter().product::<usize>() == 0;
+        if !rendered && !unrendered {
             bail!(
-                "{name}: rgb {:?} and segmentation {:?} disagree",
+                "{name}: rgb {:?} and segmentation {:?} disagree with the camera's {w}×{h}",
                 rgb.shape(),
                 seg.shape()
             );
@@ -73,8 +77,10 @@ pub fn observation(obs: &Bound<'_, PyAny>) -> Result<Observation> {
         });
     }
     let q: [f32; 9] = fixed(&item(d, "qpos")?, "qpos")?;
+    let objects = poses(&item(d, "objects")?, "objects")?;
     Ok(Observation {
         cameras,
+        objects,
         qpos: std::array::from_fn(|i| q[i]),
         fingers: [q[7], q[8]],
         tcp: Pose::from_raw(fixed(&item(d, "tcp_pose")?, "tcp_pose")?),
@@ -83,6 +89,19 @@ pub fn observation(obs: &Bound<'_, PyAny>) -> Result<Observation> {
         success: item(d, "success")?.extract()?,
         elapsed_steps: item(d, "elapsed_steps")?.extract()?,
     })
+}
+
+/// `[n, 7]` float32 raw poses (position, `[w, x, y, z]`) → poses.
+pub fn poses(v: &Bound<'_, PyAny>, what: &str) -> Result<Vec<Pose>> {
+    let a: PyReadonlyArray2<'_, f32> = v.extract().map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
+    if a.shape()[1] != 7 {
+        bail!("{what}: expected [n, 7] poses, got {:?}", a.shape());
+    }
+    Ok(a.as_array()
+        .rows()
+        .into_iter()
+        .map(|r| Pose::from_raw(std::array::from_fn(|i| r[i])))
+        .collect())
 }
 
 pub fn segmentation_map(v: &Bound<'_, PyAny>) -> Result<SegmentationMap> {

@@ -122,6 +122,23 @@ impl Sim {
         &self.cameras
     }
 
+    /// Whether the next observations (`reset`, `step`) render the cameras (the default).
+    /// Unrendered ones keep the camera models with empty pixels: physics alone.
+    pub fn set_render(&mut self, render: bool) -> Result<()> {
+        with_sim(|py| {
+            self.session
+                .bind(py)
+                .call_method1("set_render", (render,))
+                .py(py)?;
+            Ok(())
+        })
+    }
+
+    /// Camera captures (one per rendered step) since this env was made.
+    pub fn renders(&self) -> Result<u64> {
+        with_sim(|py| Ok(self.session.bind(py).getattr("renders")?.extract()?))
+    }
+
     /// Starts an episode. The same seed always gives the same initial state.
     pub fn reset(&mut self, seed: u64) -> Result<Observation> {
         with_sim(|py| {
@@ -146,6 +163,36 @@ impl Sim {
             let a = numpy::PyArray1::from_slice(py, action);
             let obs = self.session.bind(py).call_method1("step", (a,)).py(py)?;
             convert::observation(&obs)
+        })
+    }
+
+    /// Every kept demo of a `slotscope demos` folder, as the observations of its recorded
+    /// env states (set, not stepped; unrendered: physics and pixels both skipped), in file
+    /// order: `f(seed, actions, observations)`, observation t the one action t was taken from.
+    pub fn for_each_demo_state(
+        &mut self,
+        dir: &std::path::Path,
+        mut f: impl FnMut(u64, Vec<Action>, Vec<Observation>) -> Result<()>,
+    ) -> Result<()> {
+        with_sim(|py| {
+            let m = py.import("slotscope_sim.state").py(py)?;
+            let demos = m
+                .call_method1(
+                    "demo_observations",
+                    (self.session.bind(py), dir.to_string_lossy().as_ref()),
+                )
+                .py(py)?;
+            for item in demos.try_iter().py(py)? {
+                let item = item.py(py)?;
+                let (seed, actions, observations): (u64, Bound<'_, PyAny>, Vec<Bound<'_, PyAny>>) =
+                    item.extract()?;
+                let observations = observations
+                    .iter()
+                    .map(convert::observation)
+                    .collect::<Result<Vec<_>>>()?;
+                f(seed, convert::actions(&actions)?, observations)?;
+            }
+            Ok(())
         })
     }
 

@@ -7,6 +7,7 @@
 //! | `dino-4x4` | 16 × 768 (final-normed 14×14 patches, adaptive average pool to 4×4) |
 //! | `dino-dense` | 196 × 768 (all final-normed patches) |
 //! | `spot-small` | 7 slots × 64 (the bundled small model: SPOT's structure on a 3-block, 96-wide ViT) |
+//! | `state` | 3 × 7 per frame, no camera: the simulator's object poses ([`crate::state_tokens`]) |
 //!
 //! The policy and the debugger only see [`EncoderOutput`], never the kind.
 
@@ -48,15 +49,19 @@ pub enum EncoderKind {
     DinoDense,
     #[serde(rename = "spot-small")]
     SpotSmall,
+    /// Ground-truth object tokens (privileged; no pixels, no weights).
+    #[serde(rename = "state")]
+    State,
 }
 
 impl EncoderKind {
-    pub const ALL: [EncoderKind; 5] = [
+    pub const ALL: [EncoderKind; 6] = [
         EncoderKind::Spot,
         EncoderKind::DinoCls,
         EncoderKind::Dino4x4,
         EncoderKind::DinoDense,
         EncoderKind::SpotSmall,
+        EncoderKind::State,
     ];
 
     pub fn id(self) -> &'static str {
@@ -66,6 +71,20 @@ impl EncoderKind {
             EncoderKind::Dino4x4 => "dino-4x4",
             EncoderKind::DinoDense => "dino-dense",
             EncoderKind::SpotSmall => "spot-small",
+            EncoderKind::State => "state",
+        }
+    }
+
+    /// Reads pixels (every kind but `state`): its frames must be rendered.
+    pub fn needs_pixels(self) -> bool {
+        self != EncoderKind::State
+    }
+
+    /// Visual tokens per frame: both cameras' for the image encoders, 3 for `state`.
+    pub fn tokens_per_frame(self) -> usize {
+        match self {
+            EncoderKind::State => crate::state_tokens::TOKENS,
+            k => 2 * k.tokens_per_image(),
         }
     }
 
@@ -105,9 +124,10 @@ impl EncoderKind {
     }
 
     pub fn token_dim(self) -> usize {
-        match self.slot_config() {
-            Some(sa) => sa.slot_size,
-            None => self.vit_config().hidden_size,
+        match (self, self.slot_config()) {
+            (EncoderKind::State, _) => crate::state_tokens::TOKEN_DIM,
+            (_, Some(sa)) => sa.slot_size,
+            (_, None) => self.vit_config().hidden_size,
         }
     }
 }
@@ -134,7 +154,8 @@ pub struct EncoderOutput {
 /// A frozen visual encoder.
 pub struct Encoder {
     kind: EncoderKind,
-    vit: vit::Vit,
+    /// `None` for `state`, which reads no pixels.
+    vit: Option<vit::Vit>,
     slots: Option<slot_attention::SlotAttentionEncoder>,
     device: Device,
     description: String,
@@ -145,6 +166,9 @@ impl Encoder {
     /// Loads `kind` from a checkpoint file (see [`checkpoint`] for the formats). A SPOT
     /// checkpoint also serves the DINO baselines through its `second_encoder.*` (stock DINO).
     pub fn load(kind: EncoderKind, path: &Path, device: &Device) -> Result<Encoder> {
+        if kind == EncoderKind::State {
+            return Ok(Encoder::state(device));
+        }
         let raw = checkpoint::read(path)?;
         if kind.has_slots() && raw.naming() != Some(checkpoint::Naming::Spot) {
             bail!(
@@ -182,8 +206,11 @@ impl Encoder {
         vb: candle_nn::VarBuilder,
         description: String,
     ) -> Result<Encoder> {
+        if kind == EncoderKind::State {
+            return Ok(Encoder::state(vb.device()));
+        }
         let device = vb.device().clone();
-        let vit = vit::Vit::new(&kind.vit_config(), vb.pp("vit"))?;
+        let vit = Some(vit::Vit::new(&kind.vit_config(), vb.pp("vit"))?);
         let slots = kind
             .slot_config()
             .map(|cfg| slot_attention::SlotAttentionEncoder::new(&cfg, vb.pp("slot_attn")))
@@ -198,11 +225,24 @@ impl Encoder {
         })
     }
 
+    /// The ground-truth tokenizer: tokens come from observations
+    /// ([`crate::state_tokens::tokens`]), never from [`Encoder::encode`].
+    pub fn state(device: &Device) -> Encoder {
+        Encoder {
+            kind: EncoderKind::State,
+            vit: None,
+            slots: None,
+            device: device.clone(),
+            description: "the simulator's object poses (privileged)".into(),
+            precision: Precision::F32,
+        }
+    }
+
     /// The ViT's dense layers at `precision` (the slot attention, a few percent of the cost,
     /// stays fp32). `Bf16` is inference only and CPU only (the `mkl` feature).
     pub fn with_precision(self, precision: Precision) -> Result<Encoder> {
         Ok(Encoder {
-            vit: self.vit.with_precision(precision)?,
+            vit: self.vit.map(|v| v.with_precision(precision)).transpose()?,
             description: match precision {
                 Precision::F32 => self.description,
                 Precision::Bf16 => format!("{} (bf16 dense layers)", self.description),
@@ -232,8 +272,11 @@ impl Encoder {
 
     /// `pixels`: normalised images `[B, 3, 224, 224]` (see [`preprocess`]).
     pub fn encode(&self, pixels: &Tensor) -> Result<EncoderOutput> {
+        let Some(vit) = &self.vit else {
+            bail!("the state tokenizer reads observations, not pixels (state_tokens::tokens)");
+        };
         let keep_attention = self.slots.is_none();
-        let out = self.vit.forward(pixels, keep_attention)?;
+        let out = vit.forward(pixels, keep_attention)?;
         match &self.slots {
             Some(sa) => {
                 let s = sa.forward(&vit::patch_tokens(&out.tokens)?)?;
@@ -246,16 +289,18 @@ impl Encoder {
                 })
             }
             None => {
-                let normed = self.vit.final_norm(&out.tokens)?;
+                let normed = vit.final_norm(&out.tokens)?;
                 let tokens = match self.kind {
                     EncoderKind::DinoCls => vit::cls_token(&normed)?,
                     EncoderKind::DinoDense => vit::patch_tokens(&normed)?,
                     EncoderKind::Dino4x4 => vit::adaptive_avg_pool_grid(
                         &vit::patch_tokens(&normed)?,
-                        self.vit.config().grid(),
+                        vit.config().grid(),
                         4,
                     )?,
-                    EncoderKind::Spot | EncoderKind::SpotSmall => unreachable!(),
+                    EncoderKind::Spot | EncoderKind::SpotSmall | EncoderKind::State => {
+                        unreachable!()
+                    }
                 };
                 Ok(EncoderOutput {
                     tokens: tokens.contiguous()?,

@@ -2,6 +2,8 @@
 //!
 //! The 7 joint dimensions are Z-scored with the training set's mean and (population) std;
 //! the gripper bypasses normalisation: the head emits a logit, decoded by a hard step to ±1.
+//! Visual tokens pass through unchanged (the paper's encoders), except the `state`
+//! tokenizer's metres and quaternions, Z-scored per token and component (`visual`).
 
 use candle_core::{Result, Tensor};
 use serde::{Deserialize, Serialize};
@@ -47,6 +49,23 @@ impl ZScore {
             .collect()
     }
 
+    /// `x` whose trailing dimensions flatten to this statistic's width, Z-scored.
+    pub fn normalize_tensor(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let tail: usize = dims.iter().skip(dims.len().saturating_sub(2)).product();
+        if tail != self.mean.len() {
+            candle_core::bail!(
+                "normalising {:?} with statistics of width {}",
+                dims,
+                self.mean.len()
+            );
+        }
+        let tail_shape = &dims[dims.len() - 2..];
+        let mean = Tensor::from_slice(&self.mean, tail_shape, x.device())?;
+        let std = Tensor::from_slice(&self.std, tail_shape, x.device())?;
+        x.broadcast_sub(&mean)?.broadcast_div(&std)
+    }
+
     pub fn denormalize(&self, x: &[f32]) -> Vec<f32> {
         x.iter()
             .zip(&self.mean)
@@ -63,6 +82,10 @@ pub struct Normalization {
     pub action_joints: ZScore,
     /// The 7 joint positions of the proprioception token.
     pub proprio: ZScore,
+    /// Per token and component of a frame's `[V, D]` visual tokens (flattened `V·D`), for
+    /// the `state` tokenizer; `None`: tokens enter the policy as the encoder made them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub visual: Option<ZScore>,
 }
 
 /// Decodes a raw chunk `[H, 8]` (normalised joints, gripper logit) into executable actions.
@@ -99,6 +122,22 @@ mod tests {
     }
 
     #[test]
+    fn visual_tokens_are_zscored_per_token_and_component() {
+        let z = ZScore {
+            mean: vec![1.0, 2.0, 3.0, 4.0],
+            std: vec![1.0, 2.0, 1.0, 0.5],
+        };
+        let x = Tensor::new(&[[[1.0f32, 4.0], [3.0, 5.0]]], &Device::Cpu).unwrap(); // [1, 2, 2]
+        let y = z.normalize_tensor(&x).unwrap().to_vec3::<f32>().unwrap();
+        assert_eq!(y, vec![vec![vec![0.0, 1.0], vec![0.0, 2.0]]]);
+        assert!(z
+            .normalize_tensor(
+                &Tensor::zeros((2, 3), candle_core::DType::F32, &Device::Cpu).unwrap()
+            )
+            .is_err());
+    }
+
+    #[test]
     fn gripper_is_a_hard_step_and_joints_are_denormalised() {
         let norm = Normalization {
             action_joints: ZScore {
@@ -109,6 +148,7 @@ mod tests {
                 mean: vec![0.0; 7],
                 std: vec![1.0; 7],
             },
+            visual: None,
         };
         let raw = Tensor::new(
             &[

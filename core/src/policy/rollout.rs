@@ -111,11 +111,14 @@ impl Controller {
             }
         }
         let dev = self.policy.device();
-        let visual = Tensor::stack(
+        let mut visual = Tensor::stack(
             &window.iter().map(|f| f.visual.clone()).collect::<Vec<_>>(),
             0,
         )?
         .unsqueeze(0)?;
+        if let Some(z) = &self.norm.visual {
+            visual = z.normalize_tensor(&visual)?;
+        }
         let proprio: Vec<f32> = window
             .iter()
             .flat_map(|f| self.norm.proprio.normalize(&f.qpos))
@@ -172,6 +175,7 @@ mod tests {
         let norm = Normalization {
             action_joints: z(7),
             proprio: z(7),
+            visual: None,
         };
         Controller::new(policy, norm, replan_every).unwrap()
     }

@@ -1,0 +1,44 @@
+"""A demo file's observations from its env states, without rendering (`features --encoder state`).
+
+Each recorded env state is set on an unrendered `Session` and packed exactly as a live step
+is (poses, goal, TCP, qpos, the camera models without pixels), so the tokens made from
+these are the ones a closed-loop rollout sees. Frame t is the state the action at t was
+taken from.
+"""
+
+import glob
+import json
+import os
+
+import numpy as np
+
+
+def _state_at(states, t):
+    """The state dict of step t, with the batch dim ManiSkill's setters expect."""
+    if hasattr(states, "keys"):
+        return {k: _state_at(states[k], t) for k in states.keys()}
+    return np.asarray(states[t])[None]
+
+
+def demo_observations(session, demo_dir: str):
+    """Yields (seed, actions float32 [T, 8], [packed observation of step t for t < T]) for
+    every kept demo in `demo_dir`, in file order."""
+    import h5py
+
+    session.set_render(False)
+    base = session.base
+    for js in sorted(glob.glob(os.path.join(demo_dir, "part-*.json"))):
+        with open(js) as f:
+            meta = json.load(f)
+        with h5py.File(js[: -len(".json")] + ".h5", "r") as h5:
+            for ep in meta["episodes"]:
+                g = h5[f"traj_{ep['episode_id']}"]
+                actions = np.ascontiguousarray(g["actions"], dtype=np.float32)
+                states = g["env_states"]
+                session.env.reset(seed=int(ep["episode_seed"]))
+                observations = []
+                for t in range(len(actions)):
+                    base.set_state_dict(_state_at(states, t))
+                    info = base.get_info()
+                    observations.append(session._pack(base.get_obs(info, unflattened=True), info))
+                yield int(ep["episode_seed"]), actions, observations
