@@ -10,6 +10,8 @@ cd "$ROOT"
 S="bash scripts/slotscope"
 DATA="${DATA:-data/bundled}"
 PICK_DEMOS="${PICK_DEMOS:-500}"
+STATE_DEMOS="${STATE_DEMOS:-1000}"
+STATE_EPOCHS="${STATE_EPOCHS:-60}"
 ENC_DEMOS="${ENC_DEMOS:-40}"
 ENC_EPOCHS="${ENC_EPOCHS:-2}"
 POLICY_EPOCHS="${POLICY_EPOCHS:-3}"
@@ -18,6 +20,7 @@ OUT=assets/models
 
 # 1. Motion-planner demos (training seeds) and a few held-out ones for the binding report.
 $S demos --env PickCube-v1 --count "$PICK_DEMOS" --seeds 0..9999 --out "$DATA/demos/PickCube-v1"
+$S demos --env PickCube-v1 --count "$STATE_DEMOS" --seeds 0..9999 --out "$DATA/demos/state-PickCube-v1"
 $S demos --env StackCube-v1 --count 16 --seeds 0..9999 --out "$DATA/demos/StackCube-v1"
 $S demos --env PickCube-v1 --count 8 --seeds 10000..10100 --allow-eval-seeds --out "$DATA/demos/heldout-PickCube-v1"
 $S demos --env StackCube-v1 --count 6 --seeds 10000..10100 --allow-eval-seeds --out "$DATA/demos/heldout-StackCube-v1"
@@ -62,7 +65,29 @@ run["encoder_weights"] = "../spot-small/encoder.safetensors"   # relative to thi
 run["features"] = "data/bundled/features/spot-small (scripts/train_bundled.sh)"
 json.dump(run, open(sys.argv[2], "w"), indent=2)
 PY
+
+# 6. The state-token control (nothing rendered): features from the demos' env states, the
+#    small policy, the full protocol (sweep on 10000-10199, 3 x 300 on 10200-11099).
+$S features --demos "$DATA/demos/state-PickCube-v1" --encoder state --out "$DATA/features/state"
+$S train --features "$DATA/features/state" --goal none --config small --epochs "$STATE_EPOCHS" \
+  --save-every 10 --batch-size 256 --lr 1e-3 --out "$DATA/runs/pickcube-state"
+$S eval --sweep "$DATA/runs/pickcube-state" --workers 2 --out "$DATA/eval/pickcube-state"
+BEST="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["best_checkpoint"])' "$DATA/eval/pickcube-state/report.json")"
+P="$OUT/pickcube-state-policy"
+rm -rf "$P" && mkdir -p "$P/ckpt" "$P/eval"
+cp "$BEST"/{model.safetensors,config.json,normalization.json} "$P/ckpt/"
+cp "$DATA/runs/pickcube-state"/{seeds.json,loss.csv} "$P/"
+cp "$DATA/eval/pickcube-state"/{report.md,report.json} "$P/eval/"
+python3 - "$DATA/runs/pickcube-state/run.json" "$P/run.json" "$BEST" <<'PY'
+import json, sys
+run = json.load(open(sys.argv[1]))
+run["features"] = "data/bundled/features/state (scripts/train_bundled.sh)"
+run["checkpoint"] = sys.argv[3].rsplit("/", 1)[-1]
+json.dump(run, open(sys.argv[2], "w"), indent=2)
+PY
 (cd "$OUT" && sha256sum spot-small/encoder.safetensors spot-small/train.json pickcube-policy/run.json \
   pickcube-policy/seeds.json pickcube-policy/ckpt/model.safetensors pickcube-policy/ckpt/config.json \
-  pickcube-policy/ckpt/normalization.json > SHA256SUMS)
+  pickcube-policy/ckpt/normalization.json pickcube-state-policy/run.json pickcube-state-policy/seeds.json \
+  pickcube-state-policy/ckpt/model.safetensors pickcube-state-policy/ckpt/config.json \
+  pickcube-state-policy/ckpt/normalization.json > SHA256SUMS)
 du -sh "$OUT"

@@ -206,6 +206,67 @@ fn unknown_env_lists_the_valid_ids() {
     );
 }
 
+/// Counts that would panic, train nothing or overflow the seed range: one line naming the
+/// flag, exit 1, nothing written.
+#[test]
+fn bad_counts_and_rates_are_refused_before_any_work() {
+    let dir = scratch("bad-counts");
+    let out = dir.join("out");
+    let o_ = out.to_str().unwrap();
+    let cases: [(&[&str], &str); 7] = [
+        (
+            &[
+                "train",
+                "--features",
+                "nowhere",
+                "--batch-size",
+                "0",
+                "--out",
+                o_,
+            ],
+            "--batch-size 0",
+        ),
+        (
+            &[
+                "train",
+                "--features",
+                "nowhere",
+                "--save-every",
+                "0",
+                "--out",
+                o_,
+            ],
+            "--save-every 0",
+        ),
+        (
+            &["train", "--features", "nowhere", "--lr", "NaN", "--out", o_],
+            "--lr NaN",
+        ),
+        (&["eval", "--episodes", "0", "--out", o_], "--episodes 0"),
+        (&["eval", "--max-steps", "0", "--out", o_], "--max-steps 0"),
+        (&["eval", "--runs", "0", "--out", o_], "--runs 0"),
+        (
+            &[
+                "eval",
+                "--first-seed",
+                "4294967290",
+                "--runs",
+                "2",
+                "--out",
+                o_,
+            ],
+            "below 2^32",
+        ),
+    ];
+    for (args, want) in cases {
+        let o = run(args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+}
+
 /// `features --device cuda` on a CPU-only build: the rebuild command, before any input is
 /// read or output written.
 #[test]

@@ -58,6 +58,9 @@ impl CheckpointInfo {
                 .with_context(|| format!("{}: no config.json", dir.display()))?,
         )
         .with_context(|| format!("bad {}", dir.join("config.json").display()))?;
+        config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join("config.json").display()))?;
         let mut run: RunInfo = serde_json::from_str(&read("run.json")?)
             .with_context(|| format!("bad {}", run_dir.join("run.json").display()))?;
         // A relative path (the bundled model's) is relative to the run folder.

@@ -84,6 +84,32 @@ fn load_features(dir: &Path, goal: GoalMode) -> Result<Vec<Demo>> {
         .collect()
 }
 
+/// Refuses values that would panic or train nothing before anything is read or written.
+fn check_hyperparameters(args: &TrainArgs) -> Result<()> {
+    for (flag, v) in [
+        ("--batch-size", args.batch_size as u64),
+        ("--save-every", u64::from(args.save_every)),
+        ("--epochs", u64::from(args.epochs)),
+    ] {
+        if v == 0 {
+            bail!("{flag} 0: must be at least 1");
+        }
+    }
+    if !(args.lr.is_finite() && args.lr > 0.0) {
+        bail!(
+            "--lr {}: must be a positive finite number (e.g. 1e-3)",
+            args.lr
+        );
+    }
+    if !(args.weight_decay.is_finite() && args.weight_decay >= 0.0) {
+        bail!(
+            "--weight-decay {}: must be a finite number ≥ 0",
+            args.weight_decay
+        );
+    }
+    Ok(())
+}
+
 /// The encoder a features folder was made with (its `features.json`).
 fn features_encoder(dir: &Path) -> Result<String> {
     let path = dir.join("features.json");
@@ -147,6 +173,7 @@ fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64) -> Result<()> {
 pub fn run(args: &TrainArgs) -> Result<()> {
     // Checked first: a missing CUDA build must not leave a half-made run folder.
     let dev = crate::encode::device(args.device)?;
+    check_hyperparameters(args)?;
     let goal = args.goal.into();
     let mut demos = load_features(&args.features, goal)?;
     let (_, v, d) = demos[0].tokens.dims3()?;
@@ -300,8 +327,16 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             let (inputs, target) = batch(&demos, chunk, &cfg, &norm, &dev)?;
             let pred = policy.forward(&inputs, true)?;
             let loss = bc_loss(&pred, &target)?;
+            let value = loss.to_scalar::<f32>()?;
+            if !value.is_finite() {
+                bail!(
+                    "the loss is {value} at epoch {epoch}: training diverged, nothing of this epoch was saved; \
+                     lower --lr (now {}) and run again (--resume continues from the last checkpoint)",
+                    args.lr
+                );
+            }
             opt.backward_step(&loss)?;
-            sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+            sum += value as f64 * chunk.len() as f64;
             count += chunk.len();
             bar.inc(1);
         }

@@ -54,10 +54,12 @@ pub fn tokens(s: &StateInputs) -> Result<[[f32; TOKEN_DIM]; TOKENS], String> {
             [g[0], g[1], g[2], 0.0, 0.0, 0.0, 0.0]
         }
         [_, b] => pose_row(b),
-        other => return Err(format!(
+        other => {
+            return Err(format!(
             "state tokens need one object (PickCube) or two (StackCube), the observation has {}",
             other.len()
-        )),
+        ))
+        }
     };
     Ok([pose_row(&s.objects[0]), second, pose_row(&s.tcp)])
 }

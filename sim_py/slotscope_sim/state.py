@@ -13,11 +13,18 @@ import os
 import numpy as np
 
 
+def _read(group):
+    """An h5 group of env states as nested dicts of numpy arrays [T+1, ...], read once."""
+    if hasattr(group, "keys"):
+        return {k: _read(group[k]) for k in group.keys()}
+    return np.asarray(group)
+
+
 def _state_at(states, t):
     """The state dict of step t, with the batch dim ManiSkill's setters expect."""
-    if hasattr(states, "keys"):
-        return {k: _state_at(states[k], t) for k in states.keys()}
-    return np.asarray(states[t])[None]
+    if isinstance(states, dict):
+        return {k: _state_at(v, t) for k, v in states.items()}
+    return states[t : t + 1]
 
 
 def demo_observations(session, demo_dir: str):
@@ -34,7 +41,7 @@ def demo_observations(session, demo_dir: str):
             for ep in meta["episodes"]:
                 g = h5[f"traj_{ep['episode_id']}"]
                 actions = np.ascontiguousarray(g["actions"], dtype=np.float32)
-                states = g["env_states"]
+                states = _read(g["env_states"])
                 session.env.reset(seed=int(ep["episode_seed"]))
                 observations = []
                 for t in range(len(actions)):

@@ -58,6 +58,43 @@ fn run_checkpoints(run: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Counts and the seed range, checked before anything is loaded or written: no empty
+/// block, no zero step limit, every seed below 2³² (ManiSkill seeds numpy's RNG with it).
+fn check_counts(args: &EvalArgs) -> Result<()> {
+    let runs = args.runs.unwrap_or(1);
+    for (flag, v) in [
+        ("--episodes", args.episodes),
+        ("--runs", runs),
+        ("--max-steps", u64::from(args.max_steps)),
+    ] {
+        if v == 0 {
+            bail!("{flag} 0: must be at least 1");
+        }
+    }
+    if args.sweep.is_some() && args.sweep_episodes == 0 {
+        bail!("--sweep-episodes 0: must be at least 1");
+    }
+    let sweep = if args.sweep.is_some() {
+        args.sweep_episodes
+    } else {
+        0
+    };
+    let last = args
+        .episodes
+        .checked_mul(runs)
+        .and_then(|n| n.checked_add(sweep))
+        .and_then(|n| n.checked_add(args.first_seed))
+        .filter(|&end| end <= 1 << 32);
+    if last.is_none() {
+        bail!(
+            "--first-seed {} with {} episodes: the seeds must stay below 2^32 (4294967296); choose a smaller --first-seed or fewer episodes",
+            args.first_seed,
+            sweep + args.episodes.saturating_mul(runs)
+        );
+    }
+    Ok(())
+}
+
 pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     if let Some(plan) = &args.plan {
         return run::child(plan, args);
@@ -69,6 +106,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     if args.workers == 0 {
         bail!("--workers must be at least 1");
     }
+    check_counts(args)?;
     let ckpt_dirs = match (&args.policy, &args.sweep) {
         (Some(p), None) => vec![p.clone()],
         (None, Some(run)) => run_checkpoints(run)?,

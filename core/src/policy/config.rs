@@ -124,6 +124,47 @@ impl PolicyConfig {
         }
     }
 
+    /// Checks the sizes once (a `config.json` is user input): every width and count positive,
+    /// the GPT width a multiple of its heads, 8-dim actions (7 joints and the gripper).
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("visual_tokens", self.visual_tokens),
+            ("visual_dim", self.visual_dim),
+            ("proprio_dim", self.proprio_dim),
+            ("frames", self.frames),
+            ("chunk", self.chunk),
+            ("token_dim", self.token_dim),
+            ("n_layer", self.n_layer),
+            ("n_head", self.n_head),
+            ("hidden", self.hidden),
+            ("gpt_output_dim", self.gpt_output_dim),
+            ("mlp_hidden", self.mlp_hidden),
+        ] {
+            if v == 0 {
+                return Err(format!("policy config: {name} is 0, must be at least 1"));
+            }
+        }
+        if self.hidden % self.n_head != 0 {
+            return Err(format!(
+                "policy config: hidden {} is not a multiple of n_head {}",
+                self.hidden, self.n_head
+            ));
+        }
+        if self.action_dim != 8 {
+            return Err(format!(
+                "policy config: action_dim {} (pd_joint_pos actions are 8: 7 joints and the gripper)",
+                self.action_dim
+            ));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!(
+                "policy config: dropout {} must be in [0, 1)",
+                self.dropout
+            ));
+        }
+        Ok(())
+    }
+
     /// Tokens per frame: the visual tokens, proprio, the goal token if any, the action token.
     pub fn tokens_per_frame(&self) -> usize {
         self.visual_tokens + 1 + usize::from(self.goal != GoalMode::None) + 1
@@ -132,5 +173,26 @@ impl PolicyConfig {
     /// Sequence length (and the GPT's block size).
     pub fn block_size(&self) -> usize {
         self.frames * self.tokens_per_frame()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_broken_sizes_are_refused() {
+        for c in [
+            PolicyConfig::paper(GoalMode::TwoDExact),
+            PolicyConfig::small(GoalMode::None),
+            PolicyConfig::tiny(GoalMode::ThreeDOracle),
+        ] {
+            c.validate().unwrap();
+        }
+        let mut c = PolicyConfig::tiny(GoalMode::None);
+        c.n_head = 0;
+        assert!(c.validate().unwrap_err().contains("n_head is 0"));
+        c.n_head = 3;
+        assert!(c.validate().unwrap_err().contains("multiple"));
     }
 }

@@ -71,6 +71,9 @@ pub struct Policy {
 
 impl Policy {
     pub fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        if let Err(e) = cfg.validate() {
+            bail!("{e}");
+        }
         let (h, d) = (cfg.mlp_hidden, cfg.token_dim);
         let goal_mlp = match cfg.goal {
             GoalMode::None => None,
