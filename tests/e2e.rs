@@ -213,7 +213,8 @@ fn bad_counts_and_rates_are_refused_before_any_work() {
     let dir = scratch("bad-counts");
     let out = dir.join("out");
     let o_ = out.to_str().unwrap();
-    let cases: [(&[&str], &str); 7] = [
+    let cases: [(&[&str], &str); 8] = [
+        (&["record", "--out", "x.h5"], "pass --out x.rrd"),
         (
             &[
                 "train",

@@ -20,6 +20,20 @@ use std::sync::Arc;
 use std::time::Instant;
 
 pub fn run(args: &RecordArgs) -> Result<ExitCode> {
+    // The trajectories go beside the recording (`<out>.h5` + `.json`): an --out with one of
+    // those extensions would be overwritten by them.
+    if args
+        .out
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("h5") || e.eq_ignore_ascii_case("json"))
+    {
+        bail!(
+            "--out {}: the recording is a .rrd file and its trajectories are written beside it as .h5 + .json, \
+             which would overwrite it; pass --out {}",
+            args.out.display(),
+            args.out.with_extension("rrd").display()
+        );
+    }
     // Fail on the output paths, the config and the checkpoint before paying for the simulator.
     let file = RrdFile::create(&args.out)?;
     let thresholds = crate::taxonomy::load_thresholds(
