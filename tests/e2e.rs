@@ -720,6 +720,67 @@ fn demos_are_maniskill_trajectories_and_resume() {
     );
 }
 
+/// A hard kill (kill -9, the OOM killer) in the middle of `demos`: the rerun keeps every demo
+/// the killed run marked done, and each one the manifest lists can be read back.
+#[test]
+fn demos_survive_a_hard_kill() {
+    let dir = scratch("demos-kill");
+    let out = dir.join("PickCube-v1");
+    let mut child = bin()
+        .args([
+            "demos",
+            "--count",
+            "60",
+            "--seeds",
+            "0..9999",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let attempted = out.join("attempted.json");
+    let count = || -> usize {
+        std::fs::read_to_string(&attempted)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .map_or(0, |v| v.as_object().map_or(0, |o| o.len()))
+    };
+    let t0 = std::time::Instant::now();
+    while count() < 3 && t0.elapsed().as_secs() < 300 {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+    child.wait().unwrap();
+    assert!(count() >= 3, "the killed run attempted {} seeds", count());
+    let o = run(&["demos", "--count", "5", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("5/5"),
+        "{}",
+        text(&o)
+    );
+    // Every demo the part files list reads back: the state features see exactly 5.
+    let feats = dir.join("features");
+    let o = run(&[
+        "features",
+        "--demos",
+        out.to_str().unwrap(),
+        "--encoder",
+        "state",
+        "--out",
+        feats.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let n = std::fs::read_dir(&feats)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "safetensors"))
+        .count();
+    assert_eq!(n, 5, "{}", text(&o));
+}
+
 #[test]
 fn record_with_spot_logs_slot_masks_and_patch_counts() {
     let fixtures = encoder_weights();

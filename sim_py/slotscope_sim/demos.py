@@ -18,8 +18,62 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 ROBOT = {"PickCube-v1": "panda", "StackCube-v1": "panda"}
 
 
+def _readable_seeds(js: str) -> set:
+    """The seeds of a part file whose trajectories can be read back; raises if the .h5 is
+    unreadable as a whole (a hard kill while ManiSkill's writer held it open)."""
+    import h5py
+
+    with open(js) as f:
+        meta = json.load(f)
+    seeds = set()
+    with h5py.File(js[: -len(".json")] + ".h5", "r") as h5:
+        for ep in meta["episodes"]:
+            try:
+                g = h5[f"traj_{ep['episode_id']}"]
+                if len(g["actions"]) > 0 and "env_states" in g:
+                    seeds.add(int(ep["episode_seed"]))
+            except (KeyError, OSError, ValueError):
+                pass
+    return seeds
+
+
+def recover(out_dir: str) -> list:
+    """Makes `attempted.json` true again after a crash: a part file that cannot be read is
+    moved aside (`*.broken`) and a kept seed whose trajectory is not readable is forgotten,
+    so the next run plans it again. Returns [(part, seeds lost)] for what was repaired."""
+    import glob
+
+    path = os.path.join(out_dir, "attempted.json")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        done = {int(k): v for k, v in json.load(f).items()}
+    readable, repaired = set(), []
+    for js in sorted(glob.glob(os.path.join(out_dir, "part-*.json"))):
+        try:
+            readable |= _readable_seeds(js)
+        except (OSError, ValueError, KeyError) as e:
+            for p in (js, js[: -len(".json")] + ".h5"):
+                if os.path.exists(p):
+                    os.replace(p, p + ".broken")
+            repaired.append((os.path.basename(js[: -len(".json")]), str(e).splitlines()[0]))
+    lost = [s for s, v in done.items() if v["ok"] and s not in readable]
+    if lost:
+        for s in lost:
+            del done[s]
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({str(k): v for k, v in sorted(done.items())}, f)
+        os.replace(tmp, path)
+        repaired.append(("attempted.json", f"{len(lost)} kept seed(s) without a readable trajectory will be planned again"))
+    return repaired
+
+
 def attempted(out_dir: str) -> list:
-    """Seeds attempted by earlier runs into `out_dir`: [(seed, ok, steps)]."""
+    """Seeds attempted by earlier runs into `out_dir`: [(seed, ok, steps)], after
+    [`recover`] has made the record match what the part files really hold."""
+    for what, why in recover(out_dir):
+        print(f"demos: repaired {what} in {out_dir}: {why}", flush=True)
     path = os.path.join(out_dir, "attempted.json")
     if not os.path.exists(path):
         return []
@@ -72,6 +126,9 @@ class DemoWriter:
         ok = res != -1 and bool(res[-1]["success"][0])
         steps = int(self.env.unwrapped.elapsed_steps[0]) if hasattr(self.env.unwrapped, "elapsed_steps") else 0
         self.env.flush_trajectory(save=ok)
+        # The .h5 stays open in ManiSkill's writer: flush its metadata before the seed is
+        # marked done, so a hard kill (kill -9, the OOM killer) leaves every kept demo readable.
+        self.env._h5_file.flush()
         self.attempted[int(seed)] = {"ok": ok, "steps": steps}
         tmp = self.attempted_path + ".tmp"
         with open(tmp, "w") as f:
