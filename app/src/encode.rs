@@ -165,9 +165,8 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
     if args.image.is_empty() {
         bail!("give at least one --image");
     }
-    // Fail on the output before the (slow) weight loading.
-    std::fs::File::create(&args.out)
-        .with_context(|| format!("cannot write --out {}", args.out.display()))?;
+    // Fail on the output before the (slow) weight loading, without touching an existing one.
+    crate::files::check_writable(&args.out).context("--out")?;
     let device = device(args.device)?;
     let images: Vec<Vec<u8>> = args
         .image
@@ -195,7 +194,7 @@ pub fn run(args: &EncodeArgs) -> Result<()> {
             tensors.insert(name.into(), t.to_device(&Device::Cpu)?);
         }
     }
-    candle_core::safetensors::save(&tensors, &args.out)?;
+    crate::frames::save_atomic(&tensors, &args.out)?;
     eprintln!("weights: {}", encoder.description());
     let mut names: Vec<_> = tensors
         .iter()

@@ -190,18 +190,15 @@ fn write_manifest(
         "demos": all.iter().map(|d| serde_json::json!({"seed": d.0, "frames": d.1})).collect::<Vec<_>>(),
         "replay_failures": replay_failures,
     });
-    let tmp = manifest_path.with_extension("partial");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&manifest)?)?;
-    std::fs::rename(&tmp, &manifest_path)?;
-    Ok(())
+    crate::files::write_bytes(&manifest_path, serde_json::to_string_pretty(&manifest)?)
 }
 
-/// Writes to a temporary name first: a shard that exists is complete.
+/// Writes to a temporary name first ([`crate::files::write_atomic`]): a shard that exists is
+/// complete, and a failed save keeps what was there.
 pub fn save_atomic(tensors: &std::collections::HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    let tmp = path.with_extension("partial");
-    candle_core::safetensors::save(tensors, &tmp)?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
+    crate::files::write_atomic(path, |tmp| {
+        Ok(candle_core::safetensors::save(tensors, tmp)?)
+    })
 }
 
 /// The shards of a `frames` folder, in seed order.

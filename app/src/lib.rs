@@ -13,6 +13,7 @@ pub mod demos;
 pub mod encode;
 pub mod eval;
 pub mod features;
+pub mod files;
 pub mod frames;
 pub mod gui;
 pub mod python;

@@ -346,7 +346,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let curve: String = std::iter::once("epoch,loss\n".to_owned())
             .chain(history.iter().map(|(e, l)| format!("{e},{l}\n")))
             .collect();
-        std::fs::write(args.out.join("loss.csv"), curve)?;
+        crate::files::write_bytes(&args.out.join("loss.csv"), curve)?;
         if epoch % args.save_every == 0 || epoch == args.epochs {
             let dir = args.out.join(format!("ckpt_{epoch:04}"));
             save_checkpoint(&dir, &varmap, &cfg, &norm)?;
@@ -447,10 +447,10 @@ pub fn save_checkpoint(
     norm: &Normalization,
 ) -> Result<()> {
     std::fs::create_dir_all(dir)?;
-    varmap.save(dir.join("model.safetensors"))?;
-    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg)?)?;
-    std::fs::write(
-        dir.join("normalization.json"),
+    crate::files::write_atomic(&dir.join("model.safetensors"), |tmp| Ok(varmap.save(tmp)?))?;
+    crate::files::write_bytes(&dir.join("config.json"), serde_json::to_string_pretty(cfg)?)?;
+    crate::files::write_bytes(
+        &dir.join("normalization.json"),
         serde_json::to_string_pretty(norm)?,
     )?;
     Ok(())
@@ -484,9 +484,9 @@ struct TrainerState {
 
 fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<()> {
     let (moments, _) = opt.state();
-    candle_core::safetensors::save(&moments, dir.join("optimizer.safetensors"))?;
-    std::fs::write(
-        dir.join("trainer.json"),
+    crate::frames::save_atomic(&moments, &dir.join("optimizer.safetensors"))?;
+    crate::files::write_bytes(
+        &dir.join("trainer.json"),
         serde_json::to_string_pretty(state)?,
     )?;
     Ok(())

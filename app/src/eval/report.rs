@@ -118,8 +118,11 @@ impl Report {
     }
 
     pub fn write(&self, dir: &Path) -> Result<()> {
-        std::fs::write(dir.join("report.json"), serde_json::to_string_pretty(self)?)?;
-        std::fs::write(dir.join("report.md"), self.markdown())?;
+        crate::files::write_bytes(
+            &dir.join("report.json"),
+            serde_json::to_string_pretty(self)?,
+        )?;
+        crate::files::write_bytes(&dir.join("report.md"), self.markdown())?;
         Ok(())
     }
 

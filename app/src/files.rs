@@ -1,0 +1,151 @@
+//! Output files that never lose what was there: a result is written under a temporary name
+//! beside its target and renamed over it only when complete, so a crash, a full disk or a
+//! failed run leaves the old file intact. Links and special files are respected: a symlinked
+//! output is written through to its target (the link stays), and a device or FIFO
+//! (`/dev/null`, `/dev/full`) is written in place instead of being replaced by a regular file.
+
+use anyhow::{Context, Result};
+use std::path::{Path, PathBuf};
+
+/// Where the bytes for `path` really go: a symlink's final target, else the path itself.
+fn resolved(path: &Path) -> PathBuf {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => std::fs::canonicalize(path).unwrap_or_else(|_| {
+            // A dangling link: write its target's path.
+            std::fs::read_link(path)
+                .map(|t| path.parent().unwrap_or(Path::new(".")).join(t))
+                .unwrap_or_else(|_| path.to_owned())
+        }),
+        _ => path.to_owned(),
+    }
+}
+
+/// Writes `path` through `write(tmp)`, which creates the file it is given; see the module doc.
+pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let target = resolved(path);
+    if let Ok(m) = std::fs::metadata(&target) {
+        if !m.is_file() && !m.is_dir() {
+            // A device or FIFO: there is nothing to keep, and renaming would replace it.
+            return write(&target).with_context(|| format!("cannot write {}", path.display()));
+        }
+    }
+    let name = target
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    let tmp = target.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    let result = write(&tmp).and_then(|()| {
+        std::fs::rename(&tmp, &target)
+            .with_context(|| format!("cannot move {} to {}", tmp.display(), target.display()))
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// [`write_atomic`] for bytes in memory.
+pub fn write_bytes(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
+    write_atomic(path, |tmp| Ok(std::fs::write(tmp, bytes.as_ref())?))
+}
+
+/// Fails early (before slow work) when `path` could not be written, without touching it:
+/// its folder must exist and take a new file.
+pub fn check_writable(path: &Path) -> Result<()> {
+    let target = resolved(path);
+    if let Ok(m) = std::fs::metadata(&target) {
+        if m.is_dir() {
+            anyhow::bail!("{} is a folder, not a file", path.display());
+        }
+        if !m.is_file() {
+            return Ok(()); // a device or FIFO: written in place
+        }
+    }
+    let dir = match target.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_owned(),
+        _ => PathBuf::from("."),
+    };
+    let probe = dir.join(format!(".slotscope-probe-{}", std::process::id()));
+    std::fs::write(&probe, b"").with_context(|| {
+        format!(
+            "cannot write {} (its folder {} takes no new file)",
+            path.display(),
+            dir.display()
+        )
+    })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("slotscope-files-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn a_failed_write_keeps_the_old_file_and_leaves_no_temporary() {
+        let d = dir("fail");
+        let p = d.join("out.bin");
+        std::fs::write(&p, b"old results").unwrap();
+        let err = write_atomic(&p, |tmp| {
+            std::fs::write(tmp, b"half")?;
+            anyhow::bail!("disk full")
+        });
+        assert!(err.is_err());
+        assert_eq!(std::fs::read(&p).unwrap(), b"old results");
+        assert_eq!(
+            std::fs::read_dir(&d).unwrap().count(),
+            1,
+            "a temporary was left"
+        );
+        write_bytes(&p, b"new").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"new");
+    }
+
+    #[test]
+    fn a_symlink_is_written_through_and_stays_a_link() {
+        let d = dir("link");
+        let (target, link) = (d.join("target.bin"), d.join("link.bin"));
+        std::fs::write(&target, b"old").unwrap();
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        check_writable(&link).unwrap();
+        assert_eq!(
+            std::fs::read(&target).unwrap(),
+            b"old",
+            "the check truncated the target"
+        );
+        write_bytes(&link, b"new").unwrap();
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+        assert_eq!(std::fs::read(&target).unwrap(), b"new");
+    }
+
+    #[test]
+    fn a_fifo_is_written_in_place_not_replaced() {
+        use std::os::unix::fs::FileTypeExt;
+        let d = dir("fifo");
+        let fifo = d.join("pipe");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let reader = {
+            let fifo = fifo.clone();
+            std::thread::spawn(move || std::fs::read(&fifo).unwrap())
+        };
+        check_writable(&fifo).unwrap();
+        write_bytes(&fifo, b"through the pipe").unwrap();
+        assert_eq!(reader.join().unwrap(), b"through the pipe");
+        let m = std::fs::symlink_metadata(&fifo).unwrap();
+        assert!(
+            m.file_type().is_fifo(),
+            "the FIFO was replaced by a regular file"
+        );
+    }
+}
