@@ -388,8 +388,18 @@ fn python_exceptions_carry_their_traceback() {
 
 #[test]
 fn ctrl_c_keeps_finished_episodes_readable() {
+    interrupt_keeps_finished_episodes(libc::SIGINT, "sigint");
+}
+
+/// `timeout`, `docker stop` and batch schedulers send SIGTERM: handled as Ctrl-C is.
+#[test]
+fn sigterm_keeps_finished_episodes_readable() {
+    interrupt_keeps_finished_episodes(libc::SIGTERM, "sigterm");
+}
+
+fn interrupt_keeps_finished_episodes(signal: i32, name: &str) {
     use std::io::{BufRead, BufReader};
-    let dir = scratch("sigint");
+    let dir = scratch(name);
     let out = dir.join("int.rrd");
     let mut child = bin()
         .args([
@@ -415,7 +425,7 @@ fn ctrl_c_keeps_finished_episodes_readable() {
         seen.push(line.clone());
         if line.starts_with("seed 10000:") {
             // The first episode is finished: interrupt the second.
-            unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+            unsafe { libc::kill(child.id() as i32, signal) };
         }
     }
     let status = child.wait().unwrap();

@@ -96,6 +96,11 @@ pub fn decode_chunk(raw: &Tensor, norm: &Normalization) -> Result<Vec<[f32; 8]>>
             if r.len() != 8 {
                 candle_core::bail!("expected 8-dim actions, got {}", r.len());
             }
+            if let Some(v) = r.iter().find(|v| !v.is_finite()) {
+                candle_core::bail!(
+                    "the policy's action chunk holds {v}: the checkpoint's weights or its inputs are not finite"
+                );
+            }
             let joints = norm.action_joints.denormalize(&r[..7]);
             let mut a = [0f32; 8];
             a[..7].copy_from_slice(&joints);
@@ -159,6 +164,15 @@ mod tests {
         )
         .unwrap();
         let a = decode_chunk(&raw, &norm).unwrap();
+        let nan = Tensor::new(
+            &[[0.5f32, 0., f32::NAN, 0., 0., 0., -1., 0.3]],
+            &Device::Cpu,
+        )
+        .unwrap();
+        assert!(decode_chunk(&nan, &norm)
+            .unwrap_err()
+            .to_string()
+            .contains("NaN"));
         assert_eq!(a[0][0], 2.0);
         assert_eq!(a[0][6], -1.0);
         assert_eq!((a[0][7], a[1][7]), (1.0, -1.0));
