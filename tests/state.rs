@@ -157,3 +157,29 @@ fn a_state_token_policy_trains_and_evaluates_without_rendering() {
     assert!(block["summary"]["steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(block["summary"]["episodes_per_min"].as_f64().unwrap() > 0.0);
 }
+
+/// The bundled state-token policy (assets/models/pickcube-state-policy) closed loop on
+/// held-out seeds, as `record --policy …state…` runs it: it succeeds, and renders nothing.
+#[test]
+fn the_bundled_state_policy_succeeds_without_rendering() {
+    let dir = scratch("bundled-state");
+    let ckpt = slotscope::checkout::path("assets/models/pickcube-state-policy/ckpt");
+    let o = run(&[
+        "eval",
+        "--policy",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "6",
+        "--first-seed",
+        "10000",
+        "--workers",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let r = report(&dir);
+    let summary = &r["blocks"][0]["summary"];
+    assert!(summary["successes"].as_u64().unwrap() >= 5, "{summary}");
+    assert_eq!(summary["renders"], 0, "{summary}");
+}
