@@ -106,24 +106,7 @@ fn a_state_token_policy_trains_and_evaluates_without_rendering() {
     let (_, feats) = state_features();
     let dir = scratch("state-policy");
     let run_dir = dir.join("run");
-    let o = run(&[
-        "train",
-        "--features",
-        feats.to_str().unwrap(),
-        "--goal",
-        "none",
-        "--config",
-        "tiny",
-        "--epochs",
-        "2",
-        "--save-every",
-        "1",
-        "--batch-size",
-        "16",
-        "--out",
-        run_dir.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
+    support::train_tiny(feats, &run_dir, &["--goal", "none"]);
     // The state tokens are Z-scored per token and component, with the checkpoint.
     let norm: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(run_dir.join("ckpt_0002/normalization.json")).unwrap(),

@@ -110,18 +110,16 @@ fn check_hyperparameters(args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// The encoder a features folder was made with (its `features.json`).
-fn features_encoder(dir: &Path) -> Result<String> {
+/// A features folder's `features.json` (its encoder, env, weights and demo seeds).
+fn read_manifest(dir: &Path) -> Result<serde_json::Value> {
     let path = dir.join("features.json");
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| {
-            format!(
-                "cannot read {} (written by `slotscope features`; re-run it on the demos)",
-                path.display()
-            )
-        })?)
-        .with_context(|| format!("bad {}", path.display()))?;
-    Ok(v["encoder"].as_str().unwrap_or_default().to_owned())
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "cannot read {} (written by `slotscope features`; re-run it on the demos)",
+            path.display()
+        )
+    })?;
+    serde_json::from_str(&text).with_context(|| format!("bad {}", path.display()))
 }
 
 /// Per token and component statistics of every frame's visual tokens (the `state`
@@ -194,7 +192,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .iter()
         .flat_map(|dm| dm.proprio.iter().map(|p| &p[..]))
         .collect();
-    let state_tokens = features_encoder(&args.features)? == "state";
+    let manifest_json = read_manifest(&args.features)?;
+    let state_tokens = manifest_json["encoder"] == "state";
     let norm = Normalization {
         action_joints: ZScore::fit(&all_actions),
         proprio: ZScore::fit(&all_proprio),
@@ -225,14 +224,6 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     // The demo seeds this run trains on, for the evaluation's overlap check.
     let manifest = args.features.join("features.json");
-    let manifest_json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&manifest).with_context(|| {
-            format!(
-                "cannot read {} (written by `slotscope features`; re-run it on the demos)",
-                manifest.display()
-            )
-        })?)
-        .with_context(|| format!("bad {}", manifest.display()))?;
     let seeds: Vec<u64> = manifest_json["demos"]
         .as_array()
         .map(|a| a.iter().filter_map(|d| d["seed"].as_u64()).collect())

@@ -151,22 +151,7 @@ pub fn trained_run() -> &'static Path {
             feats.to_str().unwrap(),
         ]);
         assert!(o.status.success(), "{}", text(&o));
-        let o = run(&[
-            "train",
-            "--features",
-            feats.to_str().unwrap(),
-            "--config",
-            "tiny",
-            "--epochs",
-            "2",
-            "--save-every",
-            "1",
-            "--batch-size",
-            "16",
-            "--out",
-            run_dir.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{}", text(&o));
+        train_tiny(&feats, &run_dir, &[]);
         dir
     })
 }
@@ -187,4 +172,26 @@ pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
         .unwrap()
         .to_scalar::<f32>()
         .unwrap()
+}
+
+/// `train --config tiny` for 2 epochs (a checkpoint each) on `features` into `run_dir`.
+pub fn train_tiny(features: &Path, run_dir: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "train",
+        "--features",
+        features.to_str().unwrap(),
+        "--config",
+        "tiny",
+        "--epochs",
+        "2",
+        "--save-every",
+        "1",
+        "--batch-size",
+        "16",
+        "--out",
+        run_dir.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    assert!(o.status.success(), "{}", text(&o));
 }
