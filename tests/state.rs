@@ -13,16 +13,7 @@ fn state_features() -> &'static (PathBuf, PathBuf) {
     DIRS.get_or_init(|| {
         let dir = scratch("state-features");
         let (demos, feats) = (dir.join("demos"), dir.join("features"));
-        let o = run(&[
-            "demos",
-            "--count",
-            "1",
-            "--seeds",
-            "2..2",
-            "--out",
-            demos.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{}", text(&o));
+        support::short_demo(&demos);
         let o = run(&[
             "features",
             "--demos",

@@ -127,17 +127,7 @@ pub fn trained_run() -> &'static Path {
     DIR.get_or_init(|| {
         let dir = scratch(&format!("trained-run-{}", test_binary()));
         let (demos, feats, run_dir) = (dir.join("demos"), dir.join("features"), dir.join("run"));
-        // Seed 2 is a short (50-step) PickCube demo.
-        let o = run(&[
-            "demos",
-            "--count",
-            "1",
-            "--seeds",
-            "2..2",
-            "--out",
-            demos.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{}", text(&o));
+        short_demo(&demos);
         let weights = encoder_weights().join("dino_official.pth");
         let o = run(&[
             "features",
@@ -193,5 +183,19 @@ pub fn train_tiny(features: &Path, run_dir: &Path, extra: &[&str]) {
     ];
     args.extend_from_slice(extra);
     let o = run(&args);
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+/// The motion planner's demo of seed 2, a short (50-step) PickCube episode, into `out`.
+pub fn short_demo(out: &Path) {
+    let o = run(&[
+        "demos",
+        "--count",
+        "1",
+        "--seeds",
+        "2..2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", text(&o));
 }
