@@ -93,6 +93,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             ""
         },
         match &encoder_choice {
+            Some((kind, w)) if w.as_os_str().is_empty() => format!("{kind} (no weights)"),
             Some((kind, w)) => format!("{kind} ({})", w.display()),
             None => "none".into(),
         },
