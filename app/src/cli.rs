@@ -371,6 +371,17 @@ impl PolicyPreset {
     }
 }
 
+/// The initialisation of the policy's layers outside the GPT.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Init {
+    /// LeRobot's N(0, 0.02) for every layer (the bundled policies were trained so).
+    All,
+    /// LeRobot's init inside the GPT only; PyTorch's `nn.Linear` default for the token
+    /// projectors, the proprio and goal MLPs and the action head (VQ-BeT's and the
+    /// reference learner's).
+    GptOnly,
+}
+
 #[derive(Args, Debug)]
 pub struct TrainArgs {
     /// A `slotscope features --out` folder.
@@ -393,6 +404,9 @@ pub struct TrainArgs {
     /// Seeds the initialisation and the sample order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// How the layers outside the GPT start (the GPT itself always gets LeRobot's init).
+    #[arg(long, value_enum, default_value = "all")]
+    pub init: Init,
     /// Dropout in training (default: the config's, 0.1). With 0 a run is fully
     /// deterministic, so a resumed run is bit-identical to an uninterrupted one.
     #[arg(long)]

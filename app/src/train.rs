@@ -8,7 +8,7 @@
 //! AdamW; dropout only in training; a checkpoint (safetensors weights + config.json +
 //! normalization.json) every `--save-every` epochs and at the end.
 
-use crate::cli::TrainArgs;
+use crate::cli::{Init, TrainArgs};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -138,7 +138,11 @@ fn fit_visual(demos: &[Demo]) -> Result<ZScore> {
 
 /// LeRobot's GPT initialisation (N(0, 0.02) weights, zero biases, unit LayerNorms,
 /// `attn.c_proj.weight` at 0.02/√(2·n_layer)), the action token N(0, 1), from a seeded RNG.
-fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64) -> Result<()> {
+/// The layers outside the GPT (token projectors, proprio and goal MLPs, action head) get
+/// LeRobot's N(0, 0.02) too with `Init::All`, or PyTorch's `nn.Linear` default with
+/// `Init::GptOnly` (U(±1/√fan_in) for weights and biases: what VQ-BeT and the reference
+/// learner leave them at, since `GPT._init_weights` only reaches the GPT's own modules).
+fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64, init: Init) -> Result<()> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let data = varmap.data().lock().unwrap();
     let mut names: Vec<&String> = data.keys().collect();
@@ -147,10 +151,17 @@ fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64) -> Result<()> {
         let var: &Var = &data[name];
         let shape = var.shape().clone();
         let n = shape.elem_count();
-        let is_norm = name.contains("ln_") || name.contains("ln_f");
-        let values: Vec<f32> = if name.ends_with("bias") {
+        let outside_gpt = !name.starts_with("gpt.") && !name.ends_with("action_token");
+        let values: Vec<f32> = if init == Init::GptOnly && outside_gpt {
+            // PyTorch's default: kaiming_uniform(a = √5) → bound 1/√fan_in, biases alike.
+            let weight = name.replace(".bias", ".weight");
+            let fan_in = data.get(&weight).map_or(1, |w| w.dims()[w.dims().len() - 1]);
+            let bound = 1.0 / (fan_in as f64).sqrt();
+            let uniform = rand_distr::Uniform::new(-bound, bound).unwrap();
+            (0..n).map(|_| uniform.sample(&mut rng) as f32).collect()
+        } else if name.ends_with("bias") {
             vec![0.0; n]
-        } else if is_norm {
+        } else if name.contains("ln_") {
             vec![1.0; n]
         } else {
             let std = if name.ends_with("action_token") {
@@ -254,7 +265,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
 
     let varmap = VarMap::new();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
-    init_weights(&varmap, &cfg, args.seed)?;
+    init_weights(&varmap, &cfg, args.seed, args.init)?;
     let mut opt = AdamW::new(
         &varmap.data().lock().unwrap(),
         candle_nn::ParamsAdamW {

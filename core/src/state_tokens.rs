@@ -83,7 +83,7 @@ mod tests {
             tcp: pose(-0.3),
         };
         let t = tokens(&s).unwrap();
-        assert_eq!(t[0][..3], [0.01, 0.11, 0.21]);
+        assert_eq!(t[0][..3], pose(0.01).p);
         assert_eq!(t[1], [0.5, 0.6, 0.7, 0.0, 0.0, 0.0, 0.0]);
         assert_eq!(t[2][0], -0.3);
         assert_eq!(t[2][3], 1.0);
