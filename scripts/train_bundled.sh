@@ -48,7 +48,7 @@ wait
 $S features --frames "$DATA/frames/PickCube-v1" --encoder spot-small --weights "$OUT/spot-small/encoder.safetensors" \
   --out "$DATA/features/spot-small"   # the manifest over all shards
 $S train --features "$DATA/features/spot-small" --goal 2d-exact --config small --epochs "$POLICY_EPOCHS" \
-  --save-every 1 --batch-size 128 --lr 1e-3 --dropout 0 --out "$DATA/runs/pickcube-small"
+  --save-every 1 --batch-size 128 --lr 1e-3 --dropout 0 --init all --out "$DATA/runs/pickcube-small"
 
 # 5. Held-out evaluation of the last checkpoint, then the copy into assets/models.
 CKPT="$(ls -d "$DATA/runs/pickcube-small"/ckpt_* | sort | tail -1)"
@@ -70,7 +70,7 @@ PY
 #    small policy, the full protocol (sweep on 10000-10199, 3 x 300 on 10200-11099).
 $S features --demos "$DATA/demos/state-PickCube-v1" --encoder state --out "$DATA/features/state"
 $S train --features "$DATA/features/state" --goal none --config small --epochs "$STATE_EPOCHS" \
-  --save-every 10 --batch-size 256 --lr 1e-3 --out "$DATA/runs/pickcube-state"
+  --save-every 10 --batch-size 256 --lr 1e-3 --init all --out "$DATA/runs/pickcube-state"
 $S eval --sweep "$DATA/runs/pickcube-state" --workers 2 --out "$DATA/eval/pickcube-state"
 BEST="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["best_checkpoint"])' "$DATA/eval/pickcube-state/report.json")"
 P="$OUT/pickcube-state-policy"

@@ -374,11 +374,13 @@ impl PolicyPreset {
 /// The initialisation of the policy's layers outside the GPT.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Init {
-    /// LeRobot's N(0, 0.02) for every layer (the bundled policies were trained so).
+    /// LeRobot's N(0, 0.02) for every layer: how the bundled policies were trained, and what
+    /// `train` did before. The 3-layer ReLU head and the token MLPs then start with a gain of
+    /// ~0.2 a layer; on state tokens it needed ~4× the epochs (28 % after 10 vs 89 % after 5).
     All,
     /// LeRobot's init inside the GPT only; PyTorch's `nn.Linear` default for the token
     /// projectors, the proprio and goal MLPs and the action head (VQ-BeT's and the
-    /// reference learner's).
+    /// reference learner's: `GPT._init_weights` reaches only the GPT's own modules).
     GptOnly,
 }
 
@@ -405,7 +407,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// How the layers outside the GPT start (the GPT itself always gets LeRobot's init).
-    #[arg(long, value_enum, default_value = "all")]
+    #[arg(long, value_enum, default_value = "gpt-only")]
     pub init: Init,
     /// Dropout in training (default: the config's, 0.1). With 0 a run is fully
     /// deterministic, so a resumed run is bit-identical to an uninterrupted one.
