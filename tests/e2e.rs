@@ -983,6 +983,27 @@ fn episodes(report: &std::path::Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// Equal rows, floats within 1e-6 (a different thread count rounds differently).
+fn same_rows(a: &[serde_json::Value], b: &[serde_json::Value]) {
+    fn same(x: &serde_json::Value, y: &serde_json::Value) -> bool {
+        match (x, y) {
+            (serde_json::Value::Number(p), serde_json::Value::Number(q))
+                if p.is_f64() || q.is_f64() =>
+            {
+                (p.as_f64().unwrap() - q.as_f64().unwrap()).abs() <= 1e-6
+            }
+            (serde_json::Value::Object(p), serde_json::Value::Object(q)) => {
+                p.len() == q.len() && p.iter().all(|(k, v)| q.get(k).is_some_and(|w| same(v, w)))
+            }
+            _ => x == y,
+        }
+    }
+    assert!(
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| same(x, y)),
+        "rows differ:\n{a:?}\n{b:?}"
+    );
+}
+
 #[test]
 fn eval_runs_held_out_episodes_and_shards_merge_to_the_same_report() {
     let dir = scratch("eval");
@@ -1069,8 +1090,10 @@ fn eval_runs_held_out_episodes_and_shards_merge_to_the_same_report() {
         merged.to_str().unwrap(),
     ]);
     assert!(!o.status.success(), "a shard merged twice must be refused");
+    // Workers run one thread each (the others two): MKL sums in another order, so the
+    // kinematic metrics may differ in the last digits; everything else is exact.
     let workers = eval(&["--workers", "2"], "workers");
-    assert_eq!(episodes(&workers), want);
+    same_rows(&episodes(&workers), &want);
     assert_eq!(recordings(&workers.join("failures.rrd")).len(), 2);
 }
 

@@ -155,7 +155,9 @@ fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64, init: Init) -> R
         let values: Vec<f32> = if init == Init::GptOnly && outside_gpt {
             // PyTorch's default: kaiming_uniform(a = √5) → bound 1/√fan_in, biases alike.
             let weight = name.replace(".bias", ".weight");
-            let fan_in = data.get(&weight).map_or(1, |w| w.dims()[w.dims().len() - 1]);
+            let fan_in = data
+                .get(&weight)
+                .map_or(1, |w| w.dims()[w.dims().len() - 1]);
             let bound = 1.0 / (fan_in as f64).sqrt();
             let uniform = rand_distr::Uniform::new(-bound, bound).unwrap();
             (0..n).map(|_| uniform.sample(&mut rng) as f32).collect()
