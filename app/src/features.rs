@@ -217,12 +217,24 @@ fn run_on_states(args: &FeaturesArgs) -> Result<()> {
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {pos} demos  {msg}").unwrap(),
     );
     let start = Instant::now();
+    let shard = |seed: u64| args.out.join(format!("demo_{seed:05}.safetensors"));
+    // Shards written earlier: their states are not set again.
+    let done: Vec<u64> = std::fs::read_dir(&args.out)?
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.strip_prefix("demo_")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()
+        })
+        .collect();
     let (mut written, mut skipped, mut total, mut seeds) = (0usize, 0usize, 0u64, Vec::new());
-    sim.for_each_demo_state(demos_dir, |seed, actions, observations| {
+    sim.for_each_demo_state(demos_dir, &done, |seed, actions, observations| {
         bar.set_message(format!("seed {seed}"));
         total += actions.len() as u64;
         seeds.push((seed, actions.len()));
-        let shard = args.out.join(format!("demo_{seed:05}.safetensors"));
+        let shard = shard(seed);
         if shard.is_file() {
             skipped += 1;
             bar.inc(1);

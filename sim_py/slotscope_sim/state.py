@@ -27,9 +27,11 @@ def _state_at(states, t):
     return states[t : t + 1]
 
 
-def demo_observations(session, demo_dir: str):
+def demo_observations(session, demo_dir: str, skip=()):
     """Yields (seed, actions float32 [T, 8], [packed observation of step t for t < T]) for
-    every kept demo in `demo_dir`, in file order."""
+    every kept demo in `demo_dir`, in file order; for a seed in `skip` (already encoded) the
+    observations are not made and the list is empty."""
+    skip = set(int(s) for s in skip)
     import h5py
 
     session.set_render(False)
@@ -41,6 +43,9 @@ def demo_observations(session, demo_dir: str):
             for ep in meta["episodes"]:
                 g = h5[f"traj_{ep['episode_id']}"]
                 actions = np.ascontiguousarray(g["actions"], dtype=np.float32)
+                if int(ep["episode_seed"]) in skip:
+                    yield int(ep["episode_seed"]), actions, []
+                    continue
                 states = _read(g["env_states"])
                 session.env.reset(seed=int(ep["episode_seed"]))
                 observations = []

@@ -168,10 +168,12 @@ impl Sim {
 
     /// Every kept demo of a `slotscope demos` folder, as the observations of its recorded
     /// env states (set, not stepped; unrendered: physics and pixels both skipped), in file
-    /// order: `f(seed, actions, observations)`, observation t the one action t was taken from.
+    /// order: `f(seed, actions, observations)`, observation t the one action t was taken from;
+    /// for a seed in `skip` (done earlier) no state is set and `observations` is empty.
     pub fn for_each_demo_state(
         &mut self,
         dir: &std::path::Path,
+        skip: &[u64],
         mut f: impl FnMut(u64, Vec<Action>, Vec<Observation>) -> Result<()>,
     ) -> Result<()> {
         with_sim(|py| {
@@ -179,7 +181,11 @@ impl Sim {
             let demos = m
                 .call_method1(
                     "demo_observations",
-                    (self.session.bind(py), dir.to_string_lossy().as_ref()),
+                    (
+                        self.session.bind(py),
+                        dir.to_string_lossy().as_ref(),
+                        skip.to_vec(),
+                    ),
                 )
                 .py(py)?;
             for item in demos.try_iter().py(py)? {
