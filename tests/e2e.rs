@@ -552,7 +552,8 @@ fn rollout(
 #[test]
 fn taxonomy_on_real_episodes_through_the_bridge() {
     use slotscope_core::taxonomy::{classify, Label, Thresholds};
-    let th = slotscope::taxonomy::load_thresholds(&slotscope::taxonomy::default_config()).unwrap();
+    let th =
+        slotscope::session::load_thresholds(&slotscope::session::default_thresholds()).unwrap();
     assert_eq!(
         th,
         Thresholds::default(),
@@ -953,7 +954,7 @@ fn features_cache_every_frame_of_every_demo_and_resume() {
     // … and the short tiny training run on them gave a loadable checkpoint.
     let run_dir = dir.join("run");
     let (_, cfg, _) =
-        slotscope::train::load_checkpoint(&run_dir.join("ckpt_0002"), &candle_core::Device::Cpu)
+        slotscope::session::load_checkpoint(&run_dir.join("ckpt_0002"), &candle_core::Device::Cpu)
             .unwrap();
     assert_eq!((cfg.visual_tokens, cfg.visual_dim), (2, 768));
     assert_eq!(

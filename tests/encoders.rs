@@ -277,7 +277,7 @@ fn other_image_sizes_are_resized_and_cropped() {
     });
     let path = dir.join("wide.png");
     img.save(&path).unwrap();
-    let pixels = slotscope::encode::load_image(&path).unwrap();
+    let pixels = slotscope::tokens::load_image(&path).unwrap();
     assert_eq!(pixels.len(), 224 * 224 * 3);
     let px = |x: usize, y: usize| &pixels[(y * 224 + x) * 3..(y * 224 + x) * 3 + 3];
     assert!(

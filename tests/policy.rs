@@ -145,7 +145,7 @@ fn every_parameter_gets_a_gradient() {
         goal: Some(Tensor::rand(0f32, 1.0, (2, 5, 4), &dev).unwrap()),
     };
     let target = Tensor::randn(0f32, 1.0, (2, 10, 8), &dev).unwrap();
-    let loss = slotscope::train::bc_loss(
+    let loss = slotscope_core::policy::loss::bc_loss(
         &policy.forward(&x, true).unwrap(),
         &(target.abs().unwrap().clamp(0f32, 1f32).unwrap()),
     )
@@ -261,7 +261,7 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         assert!(out.join(format!("ckpt_{e:04}/model.safetensors")).is_file());
     }
     let (policy, cfg, norm) =
-        slotscope::train::load_checkpoint(&out.join("ckpt_0040"), &dev).unwrap();
+        slotscope::session::load_checkpoint(&out.join("ckpt_0040"), &dev).unwrap();
     assert_eq!((cfg.visual_tokens, cfg.visual_dim), (2, 8));
     let x = PolicyInputs {
         visual: Tensor::full(0.1f32, (1, 5, 2, 8), &dev).unwrap(),
@@ -441,8 +441,9 @@ fn checkpoint_save_load_gives_identical_outputs() {
         visual: None,
     };
     let dir = scratch("ckpt-roundtrip");
-    slotscope::train::save_checkpoint(&dir.join("ckpt"), &varmap, &cfg, &norm).unwrap();
-    let (loaded, cfg2, norm2) = slotscope::train::load_checkpoint(&dir.join("ckpt"), &dev).unwrap();
+    slotscope::session::save_checkpoint(&dir.join("ckpt"), &varmap, &cfg, &norm).unwrap();
+    let (loaded, cfg2, norm2) =
+        slotscope::session::load_checkpoint(&dir.join("ckpt"), &dev).unwrap();
     assert_eq!((cfg2, norm2), (cfg, norm));
     let x = PolicyInputs {
         visual: Tensor::randn(0f32, 1.0, (2, 5, 14, 8), &dev).unwrap(),

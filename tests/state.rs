@@ -137,7 +137,7 @@ fn a_state_token_policy_trains_and_evaluates_without_rendering() {
 #[test]
 fn the_bundled_state_policy_succeeds_without_rendering() {
     let dir = scratch("bundled-state");
-    let ckpt = slotscope::checkout::path("assets/models/pickcube-state-policy/ckpt");
+    let ckpt = slotscope::assets::path("assets/models/pickcube-state-policy/ckpt");
     let o = run(&[
         "eval",
         "--policy",

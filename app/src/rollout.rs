@@ -2,144 +2,17 @@
 //! the encoder run on the frames the policy (or the recording) needs. `record` and `eval`
 //! share this loop.
 
-use crate::encode::{encode_observation, Encoded};
 use crate::recording::EpisodeLog;
+use crate::session::Agent;
 use crate::sim::Sim;
-use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
-use slotscope_core::encoders::{Encoder, EncoderKind};
-use slotscope_core::policy::goal::{ApproxCalibration, GoalInputs};
-use slotscope_core::policy::rollout::{Controller, Frame};
-use slotscope_core::policy::{GoalMode, PolicyConfig};
+use crate::tokens::{encode_observation, Encoded};
+use anyhow::{Context, Result};
+use slotscope_core::encoders::Encoder;
+use slotscope_core::policy::goal::GoalInputs;
+use slotscope_core::policy::rollout::Frame;
 use slotscope_core::taxonomy::EpisodeTrace;
 use slotscope_core::Action;
-use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-
-/// What `train` records about a run (`run.json` in the run folder): where its tokens came
-/// from, so a checkpoint is rolled out with the encoder it was trained on.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct RunInfo {
-    pub env: String,
-    pub encoder: String,
-    pub encoder_weights: PathBuf,
-    pub features: PathBuf,
-    pub goal: GoalMode,
-}
-
-/// A checkpoint folder and what its run folder says about it.
-pub struct CheckpointInfo {
-    pub dir: PathBuf,
-    pub config: PolicyConfig,
-    pub run: RunInfo,
-    /// The demo seeds the run trained on (`seeds.json`).
-    pub training_seeds: Vec<u64>,
-}
-
-impl CheckpointInfo {
-    pub fn open(dir: &Path) -> Result<CheckpointInfo> {
-        if !dir.join("model.safetensors").is_file() {
-            bail!(
-                "{}: not a checkpoint folder (no model.safetensors); give a `train --out` run's ckpt_<epoch>",
-                dir.display()
-            );
-        }
-        let run_dir = dir.parent().unwrap_or(Path::new("."));
-        let read = |f: &str| {
-            std::fs::read_to_string(run_dir.join(f)).with_context(|| {
-                format!(
-                    "{}: no {f} in the run folder (`slotscope train` writes it beside the checkpoints)",
-                    run_dir.display()
-                )
-            })
-        };
-        let config: PolicyConfig = serde_json::from_str(
-            &std::fs::read_to_string(dir.join("config.json"))
-                .with_context(|| format!("{}: no config.json", dir.display()))?,
-        )
-        .with_context(|| format!("bad {}", dir.join("config.json").display()))?;
-        config
-            .validate()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join("config.json").display()))?;
-        let mut run: RunInfo = serde_json::from_str(&read("run.json")?)
-            .with_context(|| format!("bad {}", run_dir.join("run.json").display()))?;
-        // A relative path (the bundled model's) is relative to the run folder.
-        if run.encoder_weights.is_relative() {
-            run.encoder_weights = run_dir.join(&run.encoder_weights);
-        }
-        let training_seeds: Vec<u64> = serde_json::from_str(&read("seeds.json")?)
-            .with_context(|| format!("bad {}", run_dir.join("seeds.json").display()))?;
-        Ok(CheckpointInfo {
-            dir: dir.to_owned(),
-            config,
-            run,
-            training_seeds,
-        })
-    }
-
-    pub fn encoder_kind(&self) -> Result<EncoderKind> {
-        EncoderKind::parse(&self.run.encoder)
-            .with_context(|| format!("run.json names an unknown encoder {:?}", self.run.encoder))
-    }
-}
-
-/// A trained policy with everything it needs per step.
-pub struct Agent {
-    controller: Controller,
-    goal: GoalMode,
-    calibration: ApproxCalibration,
-    pub name: String,
-}
-
-impl Agent {
-    /// Loads `ckpt` for closed-loop control with `encoder` (which must make the tokens it
-    /// was trained on); the policy's dense layers run at the encoder's precision.
-    pub fn load(
-        ckpt: &CheckpointInfo,
-        encoder: &Encoder,
-        replan_every: usize,
-        calibration: ApproxCalibration,
-    ) -> Result<Agent> {
-        let (policy, cfg, norm) = crate::train::load_checkpoint(&ckpt.dir, encoder.device())?;
-        let policy = policy.with_precision(encoder.precision())?;
-        check_encoder(&cfg, encoder.kind(), &ckpt.dir)?;
-        let controller = Controller::new(policy, norm, replan_every).map_err(|e| {
-            anyhow::anyhow!(
-                "--replan-every: {}",
-                slotscope_core::encoders::plain_error(e)
-            )
-        })?;
-        Ok(Agent {
-            controller,
-            goal: cfg.goal,
-            calibration,
-            name: ckpt.dir.display().to_string(),
-        })
-    }
-
-    pub fn goal(&self) -> GoalMode {
-        self.goal
-    }
-
-    pub fn config(&self) -> &PolicyConfig {
-        self.controller.policy().config()
-    }
-}
-
-fn check_encoder(cfg: &PolicyConfig, kind: EncoderKind, dir: &Path) -> Result<()> {
-    let want = (kind.tokens_per_frame(), kind.token_dim());
-    if (cfg.visual_tokens, cfg.visual_dim) != want {
-        bail!(
-            "{} takes {} visual tokens of width {} per frame, but --encoder {kind} gives {} × {}: use the encoder the run was trained on",
-            dir.display(),
-            cfg.visual_tokens,
-            cfg.visual_dim,
-            want.0,
-            want.1
-        );
-    }
-    Ok(())
-}
 
 /// Where the actions come from.
 pub enum Actor<'a> {
@@ -316,63 +189,4 @@ pub fn run_episode(
         end,
         renders,
     })
-}
-
-/// The encoder for a policy: `--encoder`/`--weights` when given (checked against the run),
-/// else the ones `run.json` names.
-pub fn policy_encoder(
-    ckpt: &CheckpointInfo,
-    encoder: Option<EncoderKind>,
-    weights: Option<&Path>,
-) -> Result<(EncoderKind, PathBuf)> {
-    let trained = ckpt.encoder_kind()?;
-    if let Some(k) = encoder.filter(|k| *k != trained) {
-        bail!(
-            "{} was trained on {trained} tokens, not {k}: drop --encoder or pass --encoder {trained}",
-            ckpt.dir.display()
-        );
-    }
-    let weights = match weights {
-        _ if trained == EncoderKind::State => PathBuf::new(), // no weights: the simulator's poses
-        Some(w) => w.to_owned(),
-        None if ckpt.run.encoder_weights.is_file() => ckpt.run.encoder_weights.clone(),
-        None => bail!(
-            "the run's encoder weights {} are gone: pass --weights with the {trained} checkpoint the features were made with",
-            ckpt.run.encoder_weights.display()
-        ),
-    };
-    Ok((trained, weights))
-}
-
-/// Refuses a `--goal`/`--env` that contradicts what the checkpoint was trained with, and a
-/// `--replan-every` longer than its chunk.
-pub fn check_run_matches(
-    ckpt: &CheckpointInfo,
-    goal: Option<GoalMode>,
-    env: crate::sim::EnvId,
-    replan_every: usize,
-) -> Result<()> {
-    let chunk = ckpt.config.chunk;
-    if replan_every == 0 || replan_every > chunk {
-        bail!(
-            "--replan-every {replan_every}: must be 1 to {chunk} (the chunk length of {})",
-            ckpt.dir.display()
-        );
-    }
-    if let Some(g) = goal.filter(|g| *g != ckpt.run.goal) {
-        bail!(
-            "{} was trained with goal mode {}, not {g}: drop --goal",
-            ckpt.dir.display(),
-            ckpt.run.goal
-        );
-    }
-    if env.as_str() != ckpt.run.env {
-        bail!(
-            "{} was trained on {}: pass --env {}",
-            ckpt.dir.display(),
-            ckpt.run.env,
-            ckpt.run.env
-        );
-    }
-    Ok(())
 }

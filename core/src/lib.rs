@@ -5,9 +5,11 @@
 //! segmentation statistics. The policy and the failure taxonomy join here as they land.
 
 pub mod binding;
+pub mod cpu;
 pub mod encoders;
 pub mod evaluation;
 pub mod geometry;
+pub mod nn;
 pub mod observation;
 pub mod policy;
 pub mod segmentation;

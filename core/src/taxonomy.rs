@@ -114,6 +114,31 @@ pub struct Classification {
     pub first_grasp_step: Option<usize>,
 }
 
+impl Classification {
+    /// One line on why an episode ended as it did, for logs, tables and recordings.
+    pub fn describe(&self) -> String {
+        let c = self;
+        let at = c
+            .deciding_step
+            .map(|s| format!(" at step {s}"))
+            .unwrap_or_default();
+        match c.label {
+            Label::Success => format!("Success{at}"),
+            Label::Idle => format!("Idle (mean action variance {:.2e})", c.mean_action_variance),
+            Label::NoGrasp => format!("No-Grasp (closest approach {:.3} m{at})", c.min_tcp_to_goal),
+            Label::Drop => format!(
+                "Drop{at} (grasped at step {})",
+                c.first_grasp_step.unwrap_or(0)
+            ),
+            Label::NearMiss => format!(
+                "Near-Miss (closest approach {:.3} m{at})",
+                c.min_tcp_to_goal
+            ),
+            Label::Unknown => format!("Unknown (closest approach {:.3} m{at})", c.min_tcp_to_goal),
+        }
+    }
+}
+
 /// Why the trace cannot be classified.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum TraceError {

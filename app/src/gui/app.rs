@@ -197,7 +197,7 @@ impl GuiApp {
             Some(rrd) => {
                 ui.label(rrd.display().to_string());
                 if ui.button("Open in Rerun").clicked() {
-                    let exe = crate::python::venv_dir().join("bin/rerun");
+                    let exe = crate::sim::python::venv_dir().join("bin/rerun");
                     if let Err(e) = std::process::Command::new(&exe).arg(&rrd).spawn() {
                         self.state.error = Some(format!(
                             "cannot start {} ({e}): run `bash scripts/setup.sh`, which installs rerun-sdk",

@@ -5,11 +5,39 @@ pub mod app;
 pub mod state;
 pub mod worker;
 
-use crate::cli::GuiArgs;
+use crate::args::EncoderArg;
+use crate::sim::EnvId;
 use anyhow::Result;
 use app::GuiApp;
+use clap::Args;
 use state::{Command, PolicyChoice};
+use std::path::PathBuf;
 use worker::Worker;
+
+#[derive(Args, Debug, Clone)]
+pub struct GuiArgs {
+    #[arg(long, value_enum, default_value = "PickCube-v1")]
+    pub env: EnvId,
+    /// A checkpoint folder (default: the bundled PickCube-v1 policy on PickCube-v1, else the expert).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderArg>,
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, default_value_t = 10000)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 3)]
+    pub episodes: u32,
+    #[arg(long, default_value_t = 200)]
+    pub max_steps: u32,
+    /// Start the run at once.
+    #[arg(long)]
+    pub autorun: bool,
+    /// Start the run, save a PNG of the window when the first episode ends, and quit.
+    #[arg(long)]
+    pub screenshot: Option<PathBuf>,
+}
 
 /// `--autorun` / `--screenshot`: start a run at once; save the window once an episode has
 /// finished, then close (how the README's screenshot is made under Xvfb).
@@ -98,15 +126,15 @@ pub fn run(args: &GuiArgs) -> Result<()> {
             // Nothing given: the bundled models (the policy where it was trained).
             if s.encoder.is_none() && args.weights.is_none() {
                 s.encoder = Some(slotscope_core::encoders::EncoderKind::SpotSmall);
-                s.weights = crate::bundled::encoder_weights().display().to_string();
+                s.weights = crate::assets::encoder_weights().display().to_string();
             }
             match &args.policy {
                 Some(p) => s.policy = PolicyChoice::Checkpoint(p.display().to_string()),
                 None if args.env == crate::sim::EnvId::PickCube
-                    && crate::bundled::policy_checkpoint().is_dir() =>
+                    && crate::assets::policy_checkpoint().is_dir() =>
                 {
                     s.policy = PolicyChoice::Checkpoint(
-                        crate::bundled::policy_checkpoint().display().to_string(),
+                        crate::assets::policy_checkpoint().display().to_string(),
                     );
                 }
                 None => {}

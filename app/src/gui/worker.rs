@@ -6,7 +6,8 @@ use super::state::{
     CameraView, Command, EpisodeView, PolicyChoice, RunSettings, StepView, WorkerEvent,
 };
 use crate::recording::{EpisodeLog, Outcome, RrdFile};
-use crate::rollout::{run_episode, Actor, Agent, CheckpointInfo, End, FrameInfo, Loop};
+use crate::rollout::{run_episode, Actor, End, FrameInfo, Loop};
+use crate::session::{Agent, CheckpointInfo};
 use crate::sim::trajectory::{Recorded, TrajectoryWriter};
 use crate::sim::{self, EnvId, Sim, SimConfig};
 use anyhow::{Context, Result};
@@ -120,7 +121,7 @@ impl State {
     ) -> Result<&Encoder> {
         let key = format!("{kind}:{}", weights.display());
         if self.encoder.as_ref().is_none_or(|(k, _)| *k != key) {
-            let enc = crate::encode::load_encoder(kind, weights, &candle_core::Device::Cpu)?;
+            let enc = crate::tokens::load_encoder(kind, weights, &candle_core::Device::Cpu)?;
             self.encoder = Some((key, enc));
         }
         Ok(&self.encoder.as_ref().expect("just loaded").1)
@@ -137,10 +138,10 @@ impl State {
             PolicyChoice::Checkpoint(dir) => Some(CheckpointInfo::open(Path::new(dir))?),
         };
         if let Some(c) = &ckpt {
-            crate::rollout::check_run_matches(c, s.goal, s.env, s.replan_every)?;
+            crate::session::check_run_matches(c, s.goal, s.env, s.replan_every)?;
         }
         let enc_choice = match (&ckpt, s.encoder) {
-            (Some(c), e) => Some(crate::rollout::policy_encoder(
+            (Some(c), e) => Some(crate::session::policy_encoder(
                 c,
                 e,
                 (!s.weights.is_empty()).then(|| Path::new(&s.weights)),
@@ -156,8 +157,7 @@ impl State {
         } else {
             self.encoder = None;
         }
-        let calibration =
-            crate::features::load_calibration(&crate::features::default_calibration())?;
+        let calibration = crate::session::load_calibration(&crate::session::default_calibration())?;
         let mut agent = match (&ckpt, &self.encoder) {
             (Some(c), Some((_, enc))) => {
                 Some(Agent::load(c, enc, s.replan_every, calibration.clone())?)
@@ -175,7 +175,7 @@ impl State {
             s.max_steps,
             "slotscope gui",
         )?;
-        let thresholds = crate::taxonomy::load_thresholds(&crate::taxonomy::default_config())?;
+        let thresholds = crate::session::load_thresholds(&crate::session::default_thresholds())?;
         self.sim(s.env)?;
         let (sim, encoder) = (
             self.sim.as_mut().expect("made"),
@@ -256,7 +256,7 @@ impl State {
                 (Some(c), _) if c.label == Label::Success => Outcome::Success { steps: done.steps },
                 (Some(c), _) => Outcome::Failure {
                     steps: done.steps,
-                    reason: crate::taxonomy::describe(c),
+                    reason: c.describe(),
                 },
                 (None, _) => Outcome::Failure {
                     steps: 0,
@@ -343,7 +343,7 @@ impl State {
         let mut on_frame = |f: &FrameInfo| -> Result<()> {
             match (f.encoded, encoder) {
                 (None, Some(enc)) => {
-                    let e = crate::encode::encode_observation(enc, f.obs)?;
+                    let e = crate::tokens::encode_observation(enc, f.obs)?;
                     steps.push(step_view(
                         &FrameInfo {
                             encoded: Some(&e),

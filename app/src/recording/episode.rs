@@ -562,7 +562,7 @@ impl EpisodeLog {
                 .set_time_sequence("step", c.deciding_step.unwrap_or(0) as i64);
             self.rec.log(
                 "episode/taxonomy",
-                &TextLog::new(format!("{}: {}", c.label, crate::taxonomy::describe(c)))
+                &TextLog::new(format!("{}: {}", c.label, c.describe()))
                     .with_level(TextLogLevel::WARN),
             )?;
         }

@@ -10,7 +10,7 @@ mod episode;
 mod sink;
 
 pub use episode::{CameraEncoding, EpisodeLog, Outcome, FILE_BATCHING};
-pub use sink::{Deferred, RrdFile};
+pub use sink::{spawn_viewer, Deferred, RrdFile, Target};
 
 /// The Rerun application id of every slotscope recording.
 pub const APP_ID: &str = "slotscope";

@@ -107,3 +107,46 @@ impl LogSink for Deferred {
         Ok(())
     }
 }
+
+/// Where a recording goes: a `.rrd` file, or a live viewer on a local port.
+pub enum Target {
+    File(RrdFile),
+    Viewer(u16),
+}
+
+impl Target {
+    pub fn sink(&self) -> Result<Box<dyn LogSink>> {
+        Ok(match self {
+            Target::File(f) => f.handle(),
+            Target::Viewer(port) => Box::new(rerun::sink::GrpcSink::new(
+                format!("rerun+http://127.0.0.1:{port}/proxy").parse()?,
+            )),
+        })
+    }
+
+    /// Files batch for size, a live viewer for latency.
+    pub fn batching(&self) -> rerun::log::ChunkBatcherConfig {
+        match self {
+            Target::File(_) => super::FILE_BATCHING,
+            Target::Viewer(_) => rerun::log::ChunkBatcherConfig::LOW_LATENCY,
+        }
+    }
+}
+
+/// Starts the venv's Rerun viewer `exe` (rerun-sdk 0.36.3) and returns its port, or says
+/// how to get one.
+pub fn spawn_viewer(exe: &Path) -> Result<u16> {
+    if !exe.is_file() {
+        anyhow::bail!(
+            "no Rerun viewer at {}: run `bash scripts/setup.sh` (it installs rerun-sdk==0.36.3), or use --out FILE.rrd",
+            exe.display()
+        );
+    }
+    let opts = rerun::SpawnOptions {
+        executable_path: Some(exe.to_string_lossy().into_owned()),
+        ..Default::default()
+    };
+    Ok(rerun::spawn(&opts)
+        .map_err(|e| anyhow::anyhow!("cannot start the Rerun viewer {}: {e}", exe.display()))?
+        .port)
+}

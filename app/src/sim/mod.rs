@@ -5,11 +5,13 @@
 //! [`slotscope_core::Observation`].
 
 mod convert;
+pub mod demos;
+pub mod python;
 pub mod trajectory;
 
-use crate::python::{self, PyResultExt};
 use anyhow::{bail, Result};
 use pyo3::prelude::*;
+use python::PyResultExt;
 use slotscope_core::{Action, Observation, SegmentationMap};
 
 /// One simulator call at a time per process. Python threads interleave at bytecode
@@ -81,6 +83,29 @@ pub struct Sim {
 }
 
 impl Sim {
+    /// Env steps per second of `actions` replayed by a plain Python loop on this session
+    /// (`slotscope_sim.bench`), the bridge-free baseline of `bench sim`.
+    pub fn python_steps_per_second(
+        &self,
+        actions: &[[f32; 8]],
+        seed: u64,
+        warmup: u32,
+        steps: u32,
+    ) -> Result<f64> {
+        with_sim(|py| {
+            let bench = py.import("slotscope_sim.bench").py(py)?;
+            let flat: Vec<f32> = actions.iter().flatten().copied().collect();
+            let arr = numpy::PyArray1::from_vec(py, flat);
+            Ok(bench
+                .call_method1(
+                    "steps_per_second",
+                    (self.session(py), arr, seed, warmup, steps),
+                )
+                .py(py)?
+                .extract()?)
+        })
+    }
+
     pub fn new(config: SimConfig) -> Result<Sim> {
         python::init()?;
         with_sim(|py| {

@@ -2,7 +2,7 @@
 //! `record` and `eval` beside their recordings, read back by `replay`.
 
 use super::{convert, with_sim, Sim};
-use crate::python::{self, PyResultExt};
+use crate::sim::python::{self, PyResultExt};
 use anyhow::Result;
 use pyo3::prelude::*;
 use slotscope_core::Action;

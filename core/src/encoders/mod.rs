@@ -11,23 +11,14 @@
 //!
 //! The policy and the debugger only see [`EncoderOutput`], never the kind.
 
-#[cfg(any(feature = "mkl", feature = "openblas"))]
-mod blas;
 pub mod checkpoint;
-pub(crate) mod kernels;
-pub mod linear;
-#[cfg(feature = "mkl")]
-pub(crate) mod mkl;
 pub mod slot_attention;
 pub mod supervision;
-#[cfg(any(feature = "mkl", feature = "openblas"))]
-pub mod train_attention;
-pub mod train_ops;
 pub mod vit;
 
+pub use crate::nn::linear::Precision;
 use candle_core::{bail, DType, Device, Result, Tensor};
 use checkpoint::{Checked, SpotVit};
-pub use linear::Precision;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 

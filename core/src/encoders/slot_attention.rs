@@ -5,7 +5,9 @@
 //! masks taken before the `+eps` renormalisation over the patches, GRU update and a
 //! residual MLP. `../shared/docs/spot.md` §5 is the specification followed line by line.
 
-use super::linear::{layer_norm, linear, linear_no_bias, softmax_last_dim, LayerNorm, Linear};
+use crate::nn::layer_norm::{layer_norm, LayerNorm};
+use crate::nn::linear::{linear, linear_no_bias, Linear};
+use crate::nn::ops::softmax_last_dim;
 use candle_core::{bail, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};

@@ -4,9 +4,9 @@
 //! Exact-erf GELU and LayerNorm eps 1e-6, as in the original; candle's `gelu()` is the tanh
 //! approximation and would break parity.
 
-use super::linear::{
-    batched_matmul, fused_attention, layer_norm, linear, softmax_last_dim, LayerNorm, Linear,
-    Precision,
+use crate::nn::{
+    attention::fused_attention, layer_norm::layer_norm, layer_norm::LayerNorm, linear::linear,
+    linear::Linear, linear::Precision, matmul::batched_matmul, ops::softmax_last_dim,
 };
 use candle_core::{bail, IndexOp, Module, Result, Tensor};
 use candle_nn::VarBuilder;

@@ -14,42 +14,12 @@
 mod cpu;
 
 use super::config::PolicyConfig;
-use crate::encoders::linear::fused_attention;
-use crate::encoders::linear::{linear, linear_no_bias, Linear};
 use crate::encoders::Precision;
+use crate::nn::attention::fused_attention;
+use crate::nn::layer_norm::{layer_norm, LayerNorm};
+use crate::nn::linear::{linear, linear_no_bias, Linear};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{embedding, Embedding, VarBuilder};
-
-/// LayerNorm from tensor ops (PyTorch default eps 1e-5).
-pub struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl LayerNorm {
-    pub fn new(size: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            weight: vb.get(size, "weight")?,
-            bias: vb.get(size, "bias")?,
-        })
-    }
-}
-
-impl LayerNorm {
-    fn apply(&self, x: &Tensor, fast: bool) -> Result<Tensor> {
-        if fast {
-            crate::encoders::linear::layer_norm_inference(x, &self.weight, &self.bias, 1e-5)
-        } else {
-            crate::encoders::train_ops::layer_norm(x, &self.weight, &self.bias, 1e-5)
-        }
-    }
-}
-
-impl Module for LayerNorm {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, false)
-    }
-}
 
 /// `a·b` (or `a·bᵀ`) over the leading dimensions of rank-4 `[B, H, m, k]` operands.
 fn matmul4(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
@@ -58,7 +28,7 @@ fn matmul4(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
     let n = if transpose_b { bd.2 } else { bd.3 };
     let a3 = a.reshape((b0 * h, m, k))?;
     let b3 = b.reshape((b0 * h, bd.2, bd.3))?;
-    crate::encoders::linear::batched_matmul(&a3, &b3, transpose_b)?.reshape((b0, h, m, n))
+    crate::nn::matmul::batched_matmul(&a3, &b3, transpose_b)?.reshape((b0, h, m, n))
 }
 
 struct CausalSelfAttention {
@@ -104,10 +74,9 @@ impl CausalSelfAttention {
         let (q, k, v) = (q?, k?, v?);
         #[cfg(any(feature = "mkl", feature = "openblas"))]
         if train {
-            let attention = crate::encoders::train_attention::attention;
+            let attention = crate::nn::attention::train::attention;
             if let Some(y) = attention(&q, &k, &v, self.n_head, true, dropout)? {
-                return residual
-                    + crate::encoders::train_ops::dropout(&self.c_proj.forward(&y)?, dropout)?;
+                return residual + crate::nn::ops::dropout(&self.c_proj.forward(&y)?, dropout)?;
             }
         }
         let heads = |x: &Tensor| {
@@ -119,9 +88,9 @@ impl CausalSelfAttention {
         // The token-level causal mask inside the softmax (a fused op with its gradient on the
         // CPU; candle's ops with an additive mask elsewhere).
         let scale = (hs as f32).powf(-0.5);
-        let att = crate::encoders::train_ops::softmax(&matmul4(&q, &k, true)?, scale, true)?;
+        let att = crate::nn::ops::softmax(&matmul4(&q, &k, true)?, scale, true)?;
         let att = if train {
-            crate::encoders::train_ops::dropout(&att, dropout)?
+            crate::nn::ops::dropout(&att, dropout)?
         } else {
             att
         };
@@ -129,7 +98,7 @@ impl CausalSelfAttention {
             .transpose(1, 2)?
             .reshape((b, t, c))?;
         if train {
-            residual + crate::encoders::train_ops::dropout(&self.c_proj.forward(&y)?, dropout)?
+            residual + crate::nn::ops::dropout(&self.c_proj.forward(&y)?, dropout)?
         } else {
             self.c_proj.forward_add(&y, residual)
         }
@@ -147,9 +116,9 @@ struct Block {
 impl Block {
     fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            ln_1: LayerNorm::new(cfg.hidden, vb.pp("ln_1"))?,
+            ln_1: layer_norm(cfg.hidden, 1e-5, vb.pp("ln_1"))?,
             attn: CausalSelfAttention::new(cfg, vb.pp("attn"))?,
-            ln_2: LayerNorm::new(cfg.hidden, vb.pp("ln_2"))?,
+            ln_2: layer_norm(cfg.hidden, 1e-5, vb.pp("ln_2"))?,
             fc: linear(cfg.hidden, 4 * cfg.hidden, vb.pp("mlp.0"))?,
             proj: linear(4 * cfg.hidden, cfg.hidden, vb.pp("mlp.2"))?,
         })
@@ -171,7 +140,7 @@ impl Block {
             .forward(&self.ln_1.apply(x, fast)?, x, train, dropout)?;
         let h = self.fc.forward_gelu(&self.ln_2.apply(&x, fast)?)?;
         if train {
-            &x + crate::encoders::train_ops::dropout(&self.proj.forward(&h)?, dropout)?
+            &x + crate::nn::ops::dropout(&self.proj.forward(&h)?, dropout)?
         } else {
             self.proj.forward_add(&h, &x)
         }
@@ -201,7 +170,7 @@ impl Gpt {
             wte: linear(cfg.token_dim, cfg.hidden, t.pp("wte"))?,
             wpe: embedding(cfg.block_size(), cfg.hidden, t.pp("wpe"))?,
             blocks,
-            ln_f: LayerNorm::new(cfg.hidden, t.pp("ln_f"))?,
+            ln_f: layer_norm(cfg.hidden, 1e-5, t.pp("ln_f"))?,
             lm_head: linear_no_bias(cfg.hidden, cfg.gpt_output_dim, vb.pp("lm_head"))?,
             block_size: cfg.block_size(),
             dropout: cfg.dropout as f32,
@@ -264,7 +233,7 @@ impl Gpt {
             .forward(x)?
             .broadcast_add(&self.wpe.forward(&pos)?)?;
         if train {
-            crate::encoders::train_ops::dropout(&h, self.dropout)
+            crate::nn::ops::dropout(&h, self.dropout)
         } else {
             Ok(h)
         }
@@ -325,7 +294,7 @@ mod tests {
             scale > 0.1,
             "an output that cannot tell the paths apart: max |y| = {scale}"
         );
-        let d = crate::encoders::linear::tests::max_diff(&slow, &fast);
+        let d = crate::nn::tests::max_diff(&slow, &fast);
         // fp32 rounding through eight blocks of a hot random network (weights of std 0.2):
         // ~1e-5 of the output's scale, from both the kernels' and MKL's summation orders.
         assert!(d <= 3e-5 * scale, "max |Δ| = {d} at max |y| = {scale}");
@@ -335,16 +304,14 @@ mod tests {
         let t = cfg.block_size();
         let last = gpt.forward_last(&x).unwrap();
         assert_eq!(last.dims(), &[2, 1, cfg.gpt_output_dim]);
-        let dl =
-            crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
+        let dl = crate::nn::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
         assert!(dl <= 3e-5 * scale, "last position: max |Δ| = {dl}");
         // The step's blocks split over teams of other sizes: one part, heads split unevenly
         // (3), a head each (8).
         #[cfg(feature = "mkl")]
         for parts in [1, 3, 8] {
             let last = gpt.forward_last_team(&x, parts).unwrap().unwrap();
-            let dl =
-                crate::encoders::linear::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
+            let dl = crate::nn::tests::max_diff(&slow.narrow(1, t - 1, 1).unwrap(), &last);
             assert!(dl <= 3e-5 * scale, "{parts} parts: max |Δ| = {dl}");
         }
     }

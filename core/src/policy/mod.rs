@@ -3,9 +3,9 @@
 pub mod config;
 pub mod goal;
 pub mod gpt;
+pub mod loss;
 pub mod model;
 pub mod normalize;
-pub mod optim;
 pub mod rollout;
 
 pub use config::{GoalMode, PolicyConfig};

@@ -5,8 +5,8 @@
 
 use super::config::{GoalMode, PolicyConfig};
 use super::gpt::Gpt;
-use crate::encoders::linear::{linear, Linear};
 use crate::encoders::Precision;
+use crate::nn::linear::{linear, Linear};
 use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 

@@ -16,10 +16,13 @@
 //! first seven make its keys and values). Weights with a gradient (`Var`s) or on another
 //! device take the tensor path.
 
-use super::{Block, Gpt, LayerNorm};
-use crate::encoders::kernels::{add_rows_inplace, bias_gelu_inplace, layer_norm_rows, scratch};
-use crate::encoders::linear::{head_attention, with_f32, Attention};
-use crate::encoders::mkl::{barrier, on_team, team_size, to_bf16_into, PackedB};
+use super::{Block, Gpt};
+use crate::cpu::kernels::{add_rows_inplace, bias_gelu_inplace, layer_norm_rows, scratch};
+use crate::cpu::mkl::{to_bf16_into, PackedB};
+use crate::cpu::team::{barrier, on_team, team_size, Disjoint};
+use crate::cpu::with_f32;
+use crate::nn::attention::{head_attention, Attention};
+use crate::nn::layer_norm::LayerNorm;
 use candle_core::{bail, DType, Result, Tensor};
 use std::ops::Range;
 use std::sync::Arc;
@@ -120,35 +123,6 @@ impl Block {
     }
 }
 
-/// A buffer the team's threads share: each phase (between two barriers) writes disjoint
-/// pieces of it, or only reads it.
-struct Shared<T>(*mut T, usize);
-
-// SAFETY: access goes through the unsafe methods below, whose callers keep writes disjoint
-// within a phase and the phases apart with barriers.
-unsafe impl<T: Send> Sync for Shared<T> {}
-
-impl<T> Shared<T> {
-    fn new(v: &mut [T]) -> Self {
-        Shared(v.as_mut_ptr(), v.len())
-    }
-
-    /// # Safety
-    /// No other thread touches `range` during this phase.
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn get(&self, range: Range<usize>) -> &mut [T] {
-        assert!(range.start <= range.end && range.end <= self.1);
-        std::slice::from_raw_parts_mut(self.0.add(range.start), range.len())
-    }
-
-    /// # Safety
-    /// No thread writes `range` during this phase.
-    unsafe fn read(&self, range: Range<usize>) -> &[T] {
-        assert!(range.start <= range.end && range.end <= self.1);
-        std::slice::from_raw_parts(self.0.add(range.start), range.len())
-    }
-}
-
 impl Gpt {
     /// [`Gpt::forward_last`] on buffers; `None` where it does not apply.
     pub(super) fn forward_last_cpu(&self, x: &Tensor) -> Result<Option<Tensor>> {
@@ -236,10 +210,10 @@ impl Gpt {
         let mut n = scratch(t * c);
         let mut nb = vec![0u16; if plan.bf16 { t * c } else { 0 }];
         let (sh, sacc, sn, snb) = (
-            Shared::new(&mut h),
-            Shared::new(&mut acc),
-            Shared::new(&mut n),
-            Shared::new(&mut nb),
+            Disjoint::new(&mut h),
+            Disjoint::new(&mut acc),
+            Disjoint::new(&mut n),
+            Disjoint::new(&mut nb),
         );
         on_team(parts, |i, threads| {
             // SAFETY (every access below): the phases are split by barriers; in a phase a
@@ -273,7 +247,7 @@ impl Gpt {
                 fold(mine(0), &bp.ln_1, &bp.c_proj_bias);
                 barrier();
                 for p in (i..parts).step_by(threads) {
-                    let (n, nb) = unsafe { (sn.read(0..t * c), snb.read(0..snb.1)) };
+                    let (n, nb) = unsafe { (sn.read(0..t * c), snb.read(0..snb.len())) };
                     let out = unsafe { accumulator(&sh, &sacc, p, t, c, q0) };
                     scratch.attention(&bp.parts[p], q0, heads, c, n, nb, out);
                 }
@@ -313,8 +287,8 @@ impl Gpt {
 /// Only part `p` writes them in this phase.
 #[allow(clippy::mut_from_ref)]
 unsafe fn accumulator<'a>(
-    h: &'a Shared<f32>,
-    acc: &'a Shared<f32>,
+    h: &'a Disjoint<f32>,
+    acc: &'a Disjoint<f32>,
     p: usize,
     t: usize,
     c: usize,

@@ -1,0 +1,554 @@
+//! `slotscope train`: behaviour cloning of the policy on cached features.
+//!
+//! Samples: every frame t of every demo, with the window of the T frames ending at t (the
+//! first frame repeated before the start) and the H actions from t (the last action
+//! repeated after the end). Loss: mean squared error on the Z-scored joint targets plus
+//! binary cross-entropy on the gripper logit (the gripper is a two-valued command, decoded
+//! by a hard step, so a classification loss fits it; MSE would pull it to the mean near 0).
+//! AdamW; dropout only in training; a checkpoint (safetensors weights + config.json +
+//! normalization.json) every `--save-every` epochs and at the end.
+
+use crate::args::{DeviceArg, GoalArg, PolicyPreset};
+use crate::session::save_checkpoint;
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use clap::{Args, ValueEnum};
+use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use slotscope_core::nn::init::{seeded, Fill};
+use slotscope_core::nn::optim::AdamW;
+use slotscope_core::policy::normalize::{Normalization, ZScore};
+use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The initialisation of the policy's layers outside the GPT.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Init {
+    /// LeRobot's N(0, 0.02) for every layer: how the bundled policies were trained, and what
+    /// `train` did before. The 3-layer ReLU head and the token MLPs then start with a gain of
+    /// ~0.2 a layer; on state tokens it needed ~4× the epochs (28 % after 10 vs 89 % after 5).
+    All,
+    /// LeRobot's init inside the GPT only; PyTorch's `nn.Linear` default for the token
+    /// projectors, the proprio and goal MLPs and the action head (VQ-BeT's and the
+    /// reference learner's: `GPT._init_weights` reaches only the GPT's own modules).
+    GptOnly,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// A `slotscope features --out` folder.
+    #[arg(long)]
+    pub features: PathBuf,
+    #[arg(long, value_enum, default_value = "2d-exact")]
+    pub goal: GoalArg,
+    #[arg(long, value_enum, default_value = "paper")]
+    pub config: PolicyPreset,
+    #[arg(long, default_value_t = 200)]
+    pub epochs: u32,
+    #[arg(long, default_value_t = 50)]
+    pub save_every: u32,
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f64,
+    /// Seeds the initialisation and the sample order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// How the layers outside the GPT start (the GPT itself always gets LeRobot's init).
+    #[arg(long, value_enum, default_value = "gpt-only")]
+    pub init: Init,
+    /// Dropout in training (default: the config's, 0.1). With 0 a run is fully
+    /// deterministic, so a resumed run is bit-identical to an uninterrupted one.
+    #[arg(long)]
+    pub dropout: Option<f64>,
+    /// Run folder: ckpt_<epoch>/{model.safetensors, config.json, normalization.json,
+    /// optimizer.safetensors, trainer.json}, loss.csv, seeds.json, run.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the run in --out from its latest checkpoint (weights, AdamW moments, epoch)
+    /// up to --epochs.
+    #[arg(long)]
+    pub resume: bool,
+    /// Where the policy trains: `cuda` (a binary built with `--features cuda`) for the
+    /// paper's scale; the checkpoints load on either device.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+}
+
+struct Demo {
+    tokens: Tensor, // [T, V, D]
+    proprio: Vec<[f32; 7]>,
+    goal: Option<Tensor>, // [T, G]
+    actions: Vec<[f32; 8]>,
+}
+
+fn goal_key(mode: GoalMode) -> Option<&'static str> {
+    match mode {
+        GoalMode::None => None,
+        GoalMode::TwoDApprox => Some("goal_2d_approx"),
+        GoalMode::TwoDExact => Some("goal_2d_exact"),
+        GoalMode::ThreeDOracle => Some("goal_3d"),
+    }
+}
+
+fn rows<const N: usize>(t: &Tensor) -> Result<Vec<[f32; N]>> {
+    Ok(t.to_vec2::<f32>()?
+        .into_iter()
+        .map(|r| std::array::from_fn(|i| r[i]))
+        .collect())
+}
+
+fn load_features(dir: &Path, goal: GoalMode) -> Result<Vec<Demo>> {
+    let mut paths: Vec<_> = std::fs::read_dir(dir)
+        .with_context(|| {
+            format!(
+                "cannot read --features {} (make it with `slotscope features`)",
+                dir.display()
+            )
+        })?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    paths.sort();
+    if paths.is_empty() {
+        bail!(
+            "no demo_*.safetensors in {} (make them with `slotscope features`)",
+            dir.display()
+        );
+    }
+    paths
+        .iter()
+        .map(|p| {
+            let t = candle_core::safetensors::load(p, &Device::Cpu)?;
+            let get = |k: &str| {
+                t.get(k)
+                    .cloned()
+                    .with_context(|| format!("{}: no tensor {k}", p.display()))
+            };
+            Ok(Demo {
+                tokens: get("tokens")?,
+                proprio: rows(&get("proprio")?)?,
+                goal: goal_key(goal).map(get).transpose()?,
+                actions: rows(&get("actions")?)?,
+            })
+        })
+        .collect()
+}
+
+/// Refuses values that would panic or train nothing before anything is read or written.
+fn check_hyperparameters(args: &TrainArgs) -> Result<()> {
+    for (flag, v) in [
+        ("--batch-size", args.batch_size as u64),
+        ("--save-every", u64::from(args.save_every)),
+        ("--epochs", u64::from(args.epochs)),
+    ] {
+        if v == 0 {
+            bail!("{flag} 0: must be at least 1");
+        }
+    }
+    if !(args.lr.is_finite() && args.lr > 0.0) {
+        bail!(
+            "--lr {}: must be a positive finite number (e.g. 1e-3)",
+            args.lr
+        );
+    }
+    if !(args.weight_decay.is_finite() && args.weight_decay >= 0.0) {
+        bail!(
+            "--weight-decay {}: must be a finite number ≥ 0",
+            args.weight_decay
+        );
+    }
+    Ok(())
+}
+
+/// A features folder's `features.json` (its encoder, env, weights and demo seeds).
+fn read_manifest(dir: &Path) -> Result<serde_json::Value> {
+    let path = dir.join("features.json");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "cannot read {} (written by `slotscope features`; re-run it on the demos)",
+            path.display()
+        )
+    })?;
+    serde_json::from_str(&text).with_context(|| format!("bad {}", path.display()))
+}
+
+/// Per token and component statistics of every frame's visual tokens (the `state`
+/// tokenizer's metres and quaternions; the reference learner Z-scores them the same way).
+fn fit_visual(demos: &[Demo]) -> Result<ZScore> {
+    let rows: Vec<Vec<f32>> = demos
+        .iter()
+        .map(|d| Ok(d.tokens.flatten_from(1)?.to_vec2::<f32>()?))
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .flatten()
+        .collect();
+    let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
+    Ok(ZScore::fit(&refs))
+}
+
+/// LeRobot's GPT initialisation (N(0, 0.02) weights, zero biases, unit LayerNorms,
+/// `attn.c_proj.weight` at 0.02/√(2·n_layer)), the action token N(0, 1), from a seeded RNG.
+/// The layers outside the GPT (token projectors, proprio and goal MLPs, action head) get
+/// LeRobot's N(0, 0.02) too with `Init::All`, or PyTorch's `nn.Linear` default with
+/// `Init::GptOnly` (U(±1/√fan_in) for weights and biases: what VQ-BeT and the reference
+/// learner leave them at, since `GPT._init_weights` only reaches the GPT's own modules).
+fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64, init: Init) -> Result<()> {
+    Ok(seeded(varmap, seed, |name, _, dims_of| {
+        let outside_gpt = !name.starts_with("gpt.") && !name.ends_with("action_token");
+        if init == Init::GptOnly && outside_gpt {
+            // PyTorch's default: kaiming_uniform(a = √5) → bound 1/√fan_in, biases alike.
+            let fan_in = dims_of(&name.replace(".bias", ".weight")).map_or(1, |d| d[d.len() - 1]);
+            Fill::Uniform(1.0 / (fan_in as f64).sqrt())
+        } else if name.ends_with("bias") {
+            Fill::Zeros
+        } else if name.contains("ln_") {
+            Fill::Ones
+        } else if name.ends_with("action_token") {
+            Fill::Normal(1.0)
+        } else if name.ends_with("attn.c_proj.weight") {
+            Fill::Normal(0.02 / (2.0 * cfg.n_layer as f64).sqrt())
+        } else {
+            Fill::Normal(0.02)
+        }
+    })?)
+}
+
+pub fn run(args: &TrainArgs) -> Result<()> {
+    // Checked first: a missing CUDA build must not leave a half-made run folder.
+    let dev = crate::args::device(args.device)?;
+    check_hyperparameters(args)?;
+    let goal = args.goal.into();
+    let mut demos = load_features(&args.features, goal)?;
+    let (_, v, d) = demos[0].tokens.dims3()?;
+    let mut cfg = args.config.config(goal);
+    cfg.visual_tokens = v;
+    cfg.visual_dim = d;
+    if let Some(p) = args.dropout {
+        if !(0.0..1.0).contains(&p) {
+            bail!("--dropout {p}: must be in [0, 1)");
+        }
+        cfg.dropout = p;
+    }
+    let all_actions: Vec<&[f32]> = demos
+        .iter()
+        .flat_map(|dm| dm.actions.iter().map(|a| &a[..7]))
+        .collect();
+    let all_proprio: Vec<&[f32]> = demos
+        .iter()
+        .flat_map(|dm| dm.proprio.iter().map(|p| &p[..]))
+        .collect();
+    let manifest_json = read_manifest(&args.features)?;
+    let state_tokens = manifest_json["encoder"] == "state";
+    let norm = Normalization {
+        action_joints: ZScore::fit(&all_actions),
+        proprio: ZScore::fit(&all_proprio),
+        visual: state_tokens.then(|| fit_visual(&demos)).transpose()?,
+    };
+    if let Some(z) = &norm.visual {
+        for dm in demos.iter_mut() {
+            dm.tokens = z.normalize_tensor(&dm.tokens)?;
+        }
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let latest = latest_checkpoint(&args.out)?;
+    let any_checkpoint = std::fs::read_dir(&args.out)?
+        .flatten()
+        .any(|e| e.file_name().to_string_lossy().starts_with("ckpt_"));
+    if any_checkpoint && !args.resume {
+        bail!(
+            "{} already holds checkpoints: pass --resume to continue that run, or choose another --out",
+            args.out.display()
+        );
+    }
+    if args.resume && any_checkpoint && latest.is_none() {
+        bail!(
+            "{} has checkpoints without trainer.json (made before training was resumable): start a new run in another --out",
+            args.out.display()
+        );
+    }
+    // The demo seeds this run trains on, for the evaluation's overlap check.
+    let manifest = args.features.join("features.json");
+    let seeds: Vec<u64> = manifest_json["demos"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|d| d["seed"].as_u64()).collect())
+        .unwrap_or_default();
+    if let Some(s) = seeds
+        .iter()
+        .find(|&&s| s >= slotscope_core::evaluation::FIRST_EVAL_SEED)
+    {
+        bail!(
+            "{} holds demo seed {s}: training uses seeds 0–9999 only (evaluation starts at 10000)",
+            manifest.display()
+        );
+    }
+    std::fs::write(args.out.join("seeds.json"), serde_json::to_string(&seeds)?)?;
+    // Where the tokens came from, so rollouts use the same encoder and env.
+    let text = |k: &str| manifest_json[k].as_str().unwrap_or_default().to_owned();
+    let run_info = crate::session::RunInfo {
+        env: text("env"),
+        encoder: text("encoder"),
+        encoder_weights: match text("weights") {
+            w if w.is_empty() => PathBuf::new(),
+            w => std::path::absolute(w)?,
+        },
+        features: std::path::absolute(&args.features)?,
+        goal,
+    };
+    std::fs::write(
+        args.out.join("run.json"),
+        serde_json::to_string_pretty(&run_info)?,
+    )?;
+
+    let varmap = VarMap::new();
+    let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+    init_weights(&varmap, &cfg, args.seed, args.init)?;
+    let mut opt = AdamW::new(
+        &varmap.data().lock().unwrap(),
+        candle_nn::ParamsAdamW {
+            lr: args.lr,
+            weight_decay: args.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let mut history: Vec<(u32, f64)> = Vec::new();
+    let mut first_epoch = 1;
+    if let Some((epoch, dir)) = latest.filter(|_| args.resume) {
+        let state = resume(&dir, &varmap, &mut opt, &cfg, &norm)
+            .with_context(|| format!("cannot resume from {}", dir.display()))?;
+        if state.epoch >= args.epochs {
+            bail!(
+                "{} is at epoch {}: pass --epochs above it to train further",
+                args.out.display(),
+                state.epoch
+            );
+        }
+        if (state.batch_size, state.seed) != (args.batch_size, args.seed) {
+            bail!(
+                "{} was trained with --batch-size {} --seed {}: resume with the same",
+                args.out.display(),
+                state.batch_size,
+                state.seed
+            );
+        }
+        history = read_loss_curve(&args.out.join("loss.csv"))?
+            .into_iter()
+            .filter(|(e, _)| *e <= epoch)
+            .collect();
+        first_epoch = epoch + 1;
+        eprintln!(
+            "resuming {} at epoch {first_epoch} ({} optimizer steps so far)",
+            args.out.display(),
+            opt.steps()
+        );
+    }
+    let samples: Vec<(usize, usize)> = demos
+        .iter()
+        .enumerate()
+        .flat_map(|(i, dm)| (0..dm.actions.len()).map(move |t| (i, t)))
+        .collect();
+    let steps_per_epoch = samples.len().div_ceil(args.batch_size);
+    let bar = ProgressBar::new((args.epochs as usize * steps_per_epoch) as u64).with_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}",
+        )
+        .unwrap(),
+    );
+    bar.set_position(((first_epoch - 1) as usize * steps_per_epoch) as u64);
+    let start = Instant::now();
+    for epoch in first_epoch..=args.epochs {
+        // One RNG per epoch, so a resumed run shuffles exactly as an uninterrupted one.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed ^ ((epoch as u64) << 32));
+        let mut order = samples.clone();
+        order.shuffle(&mut rng);
+        let (mut sum, mut count) = (0.0f64, 0usize);
+        for chunk in order.chunks(args.batch_size) {
+            let (inputs, target) = batch(&demos, chunk, &cfg, &norm, &dev)?;
+            let pred = policy.forward(&inputs, true)?;
+            let loss = slotscope_core::policy::loss::bc_loss(&pred, &target)?;
+            let value = loss.to_scalar::<f32>()?;
+            if !value.is_finite() {
+                bail!(
+                    "the loss is {value} at epoch {epoch}: training diverged, nothing of this epoch was saved; \
+                     lower --lr (now {}) and run again (--resume continues from the last checkpoint)",
+                    args.lr
+                );
+            }
+            opt.backward_step(&loss)?;
+            sum += value as f64 * chunk.len() as f64;
+            count += chunk.len();
+            bar.inc(1);
+        }
+        let mean = sum / count as f64;
+        bar.set_message(format!("epoch {epoch}: loss {mean:.4}"));
+        history.push((epoch, mean));
+        let curve: String = std::iter::once("epoch,loss\n".to_owned())
+            .chain(history.iter().map(|(e, l)| format!("{e},{l}\n")))
+            .collect();
+        crate::files::write_bytes(&args.out.join("loss.csv"), curve)?;
+        if epoch % args.save_every == 0 || epoch == args.epochs {
+            let dir = args.out.join(format!("ckpt_{epoch:04}"));
+            save_checkpoint(&dir, &varmap, &cfg, &norm)?;
+            save_trainer_state(
+                &dir,
+                &opt,
+                &TrainerState {
+                    epoch,
+                    optimizer_steps: opt.steps(),
+                    batch_size: args.batch_size,
+                    seed: args.seed,
+                },
+            )?;
+        }
+    }
+    bar.finish_and_clear();
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED)
+        .set_header(["epoch", "mean loss"]);
+    let trained = args.epochs + 1 - first_epoch;
+    for (e, l) in &history {
+        t.add_row([e.to_string(), format!("{l:.5}")]);
+    }
+    println!("{t}");
+    println!(
+        "{} demos, {} samples, {trained} epochs in {:.1} s; checkpoints in {}",
+        demos.len(),
+        samples.len(),
+        start.elapsed().as_secs_f64(),
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn batch(
+    demos: &[Demo],
+    chunk: &[(usize, usize)],
+    cfg: &PolicyConfig,
+    norm: &Normalization,
+    dev: &Device,
+) -> Result<(PolicyInputs, Tensor)> {
+    let (mut visual, mut proprio, mut goal, mut target) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for &(i, t) in chunk {
+        let dm = &demos[i];
+        let frames: Vec<u32> = (0..cfg.frames)
+            .map(|k| (t + k).saturating_sub(cfg.frames - 1) as u32)
+            .collect();
+        let idx = Tensor::new(frames.as_slice(), dev)?;
+        visual.push(dm.tokens.index_select(&idx, 0)?);
+        let p: Vec<f32> = frames
+            .iter()
+            .flat_map(|&f| norm.proprio.normalize(&dm.proprio[f as usize]))
+            .collect();
+        proprio.push(Tensor::from_vec(p, (cfg.frames, cfg.proprio_dim), dev)?);
+        if let Some(g) = &dm.goal {
+            goal.push(g.index_select(&idx, 0)?);
+        }
+        let last = dm.actions.len() - 1;
+        let mut y = Vec::with_capacity(cfg.chunk * 8);
+        for h in 0..cfg.chunk {
+            let a = dm.actions[(t + h).min(last)];
+            y.extend(norm.action_joints.normalize(&a[..7]));
+            y.push(if a[7] > 0.0 { 1.0 } else { 0.0 }); // gripper open = 1
+        }
+        target.push(Tensor::from_vec(y, (cfg.chunk, 8), dev)?);
+    }
+    let inputs = PolicyInputs {
+        visual: Tensor::stack(&visual, 0)?,
+        proprio: Tensor::stack(&proprio, 0)?,
+        goal: if goal.is_empty() {
+            None
+        } else {
+            Some(Tensor::stack(&goal, 0)?)
+        },
+    };
+    Ok((inputs, Tensor::stack(&target, 0)?))
+}
+
+/// What a checkpoint needs besides the weights to continue training (`trainer.json`).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct TrainerState {
+    epoch: u32,
+    optimizer_steps: usize,
+    batch_size: usize,
+    seed: u64,
+}
+
+fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<()> {
+    let (moments, _) = opt.state();
+    crate::data::save_atomic(&moments, &dir.join("optimizer.safetensors"))?;
+    crate::files::write_bytes(
+        &dir.join("trainer.json"),
+        serde_json::to_string_pretty(state)?,
+    )?;
+    Ok(())
+}
+
+/// The newest `ckpt_<epoch>` of a run folder with its trainer state.
+fn latest_checkpoint(run: &Path) -> Result<Option<(u32, PathBuf)>> {
+    let mut best = None;
+    for e in std::fs::read_dir(run)?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(epoch) = name
+            .strip_prefix("ckpt_")
+            .and_then(|n| n.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if e.path().join("trainer.json").is_file() && best.as_ref().is_none_or(|(b, _)| epoch > *b)
+        {
+            best = Some((epoch, e.path()));
+        }
+    }
+    Ok(best)
+}
+
+/// Loads a checkpoint's weights and optimizer state into this run (same config and
+/// normalisation required).
+fn resume(
+    dir: &Path,
+    varmap: &VarMap,
+    opt: &mut AdamW,
+    cfg: &PolicyConfig,
+    norm: &Normalization,
+) -> Result<TrainerState> {
+    let saved_cfg: PolicyConfig =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json"))?)?;
+    let saved_norm: Normalization =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("normalization.json"))?)?;
+    if &saved_cfg != cfg || &saved_norm != norm {
+        bail!("it was trained with another --config, --goal or features folder");
+    }
+    let state: TrainerState =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("trainer.json"))?)?;
+    let weights = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)?;
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        let w = weights
+            .get(name)
+            .with_context(|| format!("model.safetensors has no {name}"))?;
+        var.set(&w.to_device(var.device())?)?;
+    }
+    let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), &Device::Cpu)?;
+    opt.load_state(&moments, state.optimizer_steps)?;
+    Ok(state)
+}
+
+fn read_loss_curve(path: &Path) -> Result<Vec<(u32, f64)>> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    Ok(text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let (e, v) = l.split_once(',')?;
+            Some((e.parse().ok()?, v.parse().ok()?))
+        })
+        .collect())
+}

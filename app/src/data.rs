@@ -1,0 +1,83 @@
+//! The files long jobs write and read back: safetensors shards saved atomically, the
+//! shard lists of a `frames`/`features` folder, and the per-step columns every shard carries.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use slotscope_core::policy::goal::{ApproxCalibration, GoalInputs};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Writes to a temporary name first ([`crate::files::write_atomic`]): a shard that exists is
+/// complete, and a failed save keeps what was there.
+pub fn save_atomic(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    crate::files::write_atomic(path, |tmp| {
+        Ok(candle_core::safetensors::save(tensors, tmp)?)
+    })
+}
+
+/// The shards of a `frames` folder, in seed order.
+pub fn shards(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read the frames folder {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("demo_") && n.ends_with(".safetensors"))
+        })
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!(
+            "no frame shards in {} (make them with `slotscope frames --demos DEMOS --out {}`)",
+            dir.display(),
+            dir.display()
+        );
+    }
+    Ok(v)
+}
+
+/// The per-step columns every shard carries besides the visual ones: `proprio [T, 7]`,
+/// `goal_2d_exact [T, 4]`, `goal_2d_approx [T, 4]`, `goal_3d [T, 3]`, `actions [T, 8]`.
+#[derive(Default)]
+pub struct StepColumns {
+    cols: HashMap<&'static str, Vec<Tensor>>,
+}
+
+impl StepColumns {
+    pub const NAMES: [&'static str; 5] = [
+        "proprio",
+        "goal_2d_exact",
+        "goal_2d_approx",
+        "goal_3d",
+        "actions",
+    ];
+
+    /// The observation the action `a` was taken from.
+    pub fn push(
+        &mut self,
+        obs: &slotscope_core::Observation,
+        a: &[f32; 8],
+        calibration: &ApproxCalibration,
+    ) -> Result<()> {
+        let goal = GoalInputs::of(obs, calibration).map_err(anyhow::Error::msg)?;
+        let row = |v: &[f32]| Tensor::from_slice(v, (1, v.len()), &Device::Cpu);
+        for (k, v) in [
+            ("proprio", &obs.qpos[..]),
+            ("goal_2d_exact", &goal.exact_2d[..]),
+            ("goal_2d_approx", &goal.approx_2d[..]),
+            ("goal_3d", &goal.world[..]),
+            ("actions", &a[..]),
+        ] {
+            self.cols.entry(k).or_default().push(row(v)?);
+        }
+        Ok(())
+    }
+
+    pub fn into_tensors(self) -> Result<HashMap<String, Tensor>> {
+        self.cols
+            .into_iter()
+            .map(|(k, v)| Ok((k.to_owned(), Tensor::cat(&v, 0)?)))
+            .collect()
+    }
+}

@@ -1,0 +1,184 @@
+//! Multi-head attention on the fast path: one sequence's heads on MKL's threads with the
+//! softmax between the products, q/k/v as strided views of one buffer. The differentiable
+//! form is [`train`].
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+pub mod train;
+
+use crate::cpu::with_f32;
+use candle_core::{Result, Tensor};
+
+/// Multi-head attention straight on a `[b, n, 3c]` qkv buffer (PyTorch's layout: q, k, v
+/// side by side, head h at columns h·hd of each), on the inference fast path: returns the
+/// `[b, m, c]` output and the `[b, heads, m, n]` probabilities of the `m = n − first_query`
+/// queries from row `first_query` on (0: every row), or `None` where it does not apply (no
+/// `mkl` feature, another device or dtype, or a gradient to keep).
+///
+/// q, k and v are strided views of the buffer (leading dimension 3c) and the scale rides in
+/// the first product's alpha: no head split, transpose or scaling pass. `causal` masks each
+/// query's later keys (the policy's token-level lower-triangular mask). Each product runs for
+/// all heads in one batched MKL call on its OpenMP threads (a rayon pool beside them cost a
+/// policy step more in thread hand-offs than the products took).
+pub fn fused_attention(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    causal: bool,
+    first_query: usize,
+) -> Result<Option<(Tensor, Tensor)>> {
+    #[cfg(feature = "mkl")]
+    if qkv.device().is_cpu() && qkv.dtype() == candle_core::DType::F32 && !qkv.track_op() {
+        return attention_mkl(qkv, heads, scale as f32, causal, first_query).map(Some);
+    }
+    let _ = (qkv, heads, scale, causal, first_query);
+    Ok(None)
+}
+
+#[cfg(feature = "mkl")]
+fn attention_mkl(
+    qkv: &Tensor,
+    h: usize,
+    scale: f32,
+    causal: bool,
+    q0: usize,
+) -> Result<(Tensor, Tensor)> {
+    use crate::cpu::kernels::scratch;
+    let (b, n, c3) = qkv.dims3()?;
+    let c = c3 / 3;
+    if c3 % 3 != 0 || c % h != 0 || q0 >= n {
+        candle_core::bail!(
+            "attention: qkv {:?} for {h} heads, queries from row {q0}",
+            qkv.dims()
+        );
+    }
+    let m = n - q0;
+    let qkv = qkv.contiguous()?;
+    let mut attn = scratch(b * h * m * n);
+    let mut out = scratch(b * m * c);
+    with_f32(&qkv, |v| {
+        let seqs = v.chunks_exact(n * c3);
+        let probs = attn.chunks_exact_mut(h * m * n);
+        let at = Attention {
+            n,
+            c,
+            h,
+            scale,
+            causal,
+            q0,
+        };
+        for ((seq, p), o) in seqs.zip(probs).zip(out.chunks_exact_mut(m * c)) {
+            attention_into(at, seq, p, o);
+        }
+        Ok(())
+    })?;
+    let dev = qkv.device();
+    Ok((
+        Tensor::from_vec(out, (b, m, c), dev)?,
+        Tensor::from_vec(attn, (b, h, m, n), dev)?,
+    ))
+}
+
+/// The attention of one sequence: `n` tokens of width `c` in `h` heads, the queries from row
+/// `q0` on, scores scaled by `scale`, keys after each query masked when `causal`.
+#[cfg(feature = "mkl")]
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Attention {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub scale: f32,
+    pub causal: bool,
+    pub q0: usize,
+}
+
+/// One sequence's attention on the fast path: `seq [n, 3c]` (q, k and v side by side, head i
+/// at columns i·hd of each) → the `[m, c]` output `out` of the `m = n − q0` queries and their
+/// `[h, m, n]` probabilities `probs`.
+///
+/// The heads are split over MKL's threads; each runs its heads' products on its own thread
+/// (MKL inside the region is sequential) with the softmax between them, so the scores never
+/// leave that core; the scale rides in the first product's alpha.
+#[cfg(feature = "mkl")]
+pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out: &mut [f32]) {
+    use crate::cpu::kernels::scratch;
+    use crate::cpu::team::rows_in_parallel;
+    let Attention { n, c, h, q0, .. } = at;
+    let (hd, m, c3) = (c / h, n - q0, 3 * c);
+    assert!(seq.len() == n * c3 && probs.len() == h * m * n && out.len() == m * c);
+    let columns = Disjoint::new(out);
+    let mut heads_out = scratch(h * m * hd);
+    rows_in_parallel(h, [probs, &mut heads_out], |heads, [a, o]| {
+        let (a, o) = (a.chunks_exact_mut(m * n), o.chunks_exact_mut(m * hd));
+        for ((hi, a), o) in heads.zip(a).zip(o) {
+            let col = |part: usize| part * c + hi * hd;
+            head_attention(at, seq, c3, [col(0), col(1), col(2)], a, o, hd);
+            // This head's [m, hd] output into its column block of the [m, c] result.
+            // SAFETY: no other thread writes head hi's columns.
+            unsafe { columns.put(hi * hd, c, o, hd) };
+        }
+    });
+}
+
+/// A buffer that several threads write in disjoint column blocks (one per attention head),
+/// through a pointer: each would otherwise need a `&mut` to rows the others write too.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+pub(crate) struct Disjoint(*mut f32, usize);
+
+// SAFETY: writes go through `put`, whose callers keep the threads' blocks disjoint.
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+unsafe impl Sync for Disjoint {}
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+impl Disjoint {
+    pub(crate) fn new(out: &mut [f32]) -> Disjoint {
+        Disjoint(out.as_mut_ptr(), out.len())
+    }
+
+    /// `src`'s rows of `width` values at `at`, `at + ld`, `at + 2·ld`, ….
+    ///
+    /// # Safety
+    /// No other thread writes those values during the call, and the buffer outlives it.
+    pub(crate) unsafe fn put(&self, at: usize, ld: usize, src: &[f32], width: usize) {
+        let rows = src.len() / width;
+        assert!(rows == 0 || at + (rows - 1) * ld + width <= self.1);
+        for (i, row) in src.chunks_exact(width).enumerate() {
+            std::ptr::copy_nonoverlapping(row.as_ptr(), self.0.add(at + i * ld), width);
+        }
+    }
+}
+
+/// One head of [`attention_into`]: its queries, keys and values at columns `qkv` of `seq`
+/// (`n` rows, leading dimension `ld`), its `[m, n]` probabilities into `a` and its `[m, hd]`
+/// output into `out` (leading dimension `ldo`), on the calling thread.
+#[cfg(feature = "mkl")]
+pub(crate) fn head_attention(
+    at: Attention,
+    seq: &[f32],
+    ld: usize,
+    qkv: [usize; 3],
+    a: &mut [f32],
+    out: &mut [f32],
+    ldo: usize,
+) {
+    use crate::cpu::blas::{sgemm, Mat};
+    use crate::cpu::kernels::softmax_rows_inplace;
+    let Attention {
+        n,
+        c,
+        h,
+        scale,
+        causal,
+        q0,
+    } = at;
+    let (hd, m) = (c / h, n - q0);
+    let col = |i: usize, from: usize| Mat {
+        data: &seq[from * ld + qkv[i]..],
+        ld,
+    };
+    sgemm(m, n, hd, scale, col(0, q0), col(1, 0), true, 0.0, a, n);
+    // A causal row sees keys up to its own position: the softmax runs over that prefix and
+    // the rest is exactly 0, as exp(−∞) would give.
+    softmax_rows_inplace(a, n, |i| if causal { q0 + i + 1 } else { n });
+    let p = Mat { data: &*a, ld: n };
+    sgemm(m, hd, n, 1.0, p, col(2, 0), false, 0.0, out, ldo);
+}
