@@ -81,3 +81,60 @@ impl StepColumns {
             .collect()
     }
 }
+
+/// What [`replay_demos`] did: shards written, shards kept from an earlier run, and the demos
+/// whose replay did not end in success (ManiSkill's replay is not always exact).
+#[derive(Default)]
+pub struct Replayed {
+    pub written: usize,
+    pub skipped: usize,
+    pub replay_failures: Vec<u64>,
+}
+
+/// Replays each demo's actions from its seed and writes one shard per demo into `out`
+/// (`demo_<seed>.safetensors`; one that exists is kept): the [`StepColumns`] plus what
+/// `step(state, observation, segmentation)` gathers before each action and `finish(state,
+/// steps)` turns into tensors. `features` (encoded tokens) and `frames` (renders) share it.
+#[allow(clippy::too_many_arguments)]
+pub fn replay_demos<S>(
+    sim: &mut crate::sim::Sim,
+    demos: &[(u64, Vec<[f32; 8]>)],
+    out: &Path,
+    calibration: &ApproxCalibration,
+    bar: &indicatif::ProgressBar,
+    mut begin: impl FnMut() -> S,
+    mut step: impl FnMut(
+        &mut S,
+        &slotscope_core::Observation,
+        &slotscope_core::SegmentationMap,
+    ) -> Result<()>,
+    mut finish: impl FnMut(S, usize) -> Result<HashMap<String, Tensor>>,
+) -> Result<Replayed> {
+    let mut r = Replayed::default();
+    for (seed, actions) in demos {
+        let shard = out.join(format!("demo_{seed:05}.safetensors"));
+        if shard.is_file() {
+            r.skipped += 1;
+            bar.inc(actions.len() as u64);
+            continue;
+        }
+        bar.set_message(format!("seed {seed}"));
+        let mut obs = sim.reset(*seed)?;
+        let mut cols = StepColumns::default();
+        let mut state = begin();
+        for a in actions {
+            step(&mut state, &obs, sim.segmentation())?;
+            cols.push(&obs, a, calibration)?;
+            obs = sim.step(a)?;
+            bar.inc(1);
+        }
+        if !obs.success {
+            r.replay_failures.push(*seed);
+        }
+        let mut tensors = cols.into_tensors()?;
+        tensors.extend(finish(state, actions.len())?);
+        save_atomic(&tensors, &shard)?;
+        r.written += 1;
+    }
+    Ok(r)
+}

@@ -2,7 +2,7 @@
 //! the encoder run on the frames the policy (or the recording) needs. `record` and `eval`
 //! share this loop.
 
-use crate::recording::EpisodeLog;
+use crate::recording::{EpisodeLog, Outcome};
 use crate::session::Agent;
 use crate::sim::Sim;
 use crate::tokens::{encode_observation, Encoded};
@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 use slotscope_core::encoders::Encoder;
 use slotscope_core::policy::goal::GoalInputs;
 use slotscope_core::policy::rollout::Frame;
-use slotscope_core::taxonomy::EpisodeTrace;
+use slotscope_core::taxonomy::{classify, Classification, EpisodeTrace, Label, Thresholds};
 use slotscope_core::Action;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -42,6 +42,57 @@ pub struct Finished {
     /// Steps whose cameras were rendered (every step for the viewers; for `eval` only
     /// those a coming window needs, none for a state-token policy).
     pub renders: u64,
+}
+
+/// A finished episode's verdict: the taxonomy's classification (when it took a step) and the
+/// outcome its recording and log line show.
+pub struct Verdict {
+    pub classification: Option<Classification>,
+    pub outcome: Outcome,
+}
+
+impl Finished {
+    /// Classifies the episode; a failure cut at the step limit `limit` says so.
+    pub fn verdict(&self, thresholds: &Thresholds, limit: Option<u32>) -> Result<Verdict> {
+        let steps = self.steps;
+        let classification = (steps > 0)
+            .then(|| classify(&self.trace, thresholds))
+            .transpose()?;
+        let outcome = match (&classification, self.end) {
+            (_, End::Interrupted) => Outcome::Interrupted { steps },
+            (Some(c), _) if c.label == Label::Success => Outcome::Success { steps },
+            (Some(c), end) => Outcome::Failure {
+                steps,
+                reason: match (end, limit) {
+                    (End::StepLimit, Some(n)) => {
+                        format!("{}, stopped at the step limit {n}", c.describe())
+                    }
+                    _ => c.describe(),
+                },
+            },
+            (None, _) => Outcome::Failure {
+                steps: 0,
+                reason: "no steps".into(),
+            },
+        };
+        Ok(Verdict {
+            classification,
+            outcome,
+        })
+    }
+}
+
+impl Verdict {
+    /// Ends `log` with this verdict: the evidence (first grasp, closest approach) of every
+    /// classified episode, the taxonomy label of finished failures only.
+    pub fn end_log(&self, log: EpisodeLog, steps: u32) -> Result<()> {
+        let finished = !matches!(self.outcome, Outcome::Interrupted { .. });
+        let label = self
+            .classification
+            .as_ref()
+            .filter(|c| c.label != Label::Success && finished);
+        log.end(steps, &self.outcome, self.classification.as_ref(), label)
+    }
 }
 
 /// What the loop needs besides the actor.

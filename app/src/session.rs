@@ -257,6 +257,33 @@ pub fn load_thresholds(path: &Path) -> Result<Thresholds> {
     toml::from_str(&text).with_context(|| format!("bad taxonomy config {}", path.display()))
 }
 
+/// The taxonomy thresholds of `custom` (`--taxonomy-config`), else the checkout's.
+pub fn thresholds(custom: Option<&Path>) -> Result<Thresholds> {
+    load_thresholds(custom.unwrap_or(&default_thresholds()))
+}
+
+/// The approximate calibration of `custom` (`--calibration`), else the checkout's.
+pub fn calibration(custom: Option<&Path>) -> Result<ApproxCalibration> {
+    load_calibration(custom.unwrap_or(&default_calibration()))
+}
+
+/// Opens the checkpoint `dir` for closed-loop control: refuses a goal mode, env or re-plan
+/// interval it was not trained for, and picks its encoder (`encoder`/`weights` when given,
+/// checked against the run; else the run's own).
+pub fn open_policy(
+    dir: &Path,
+    goal: Option<GoalMode>,
+    env: EnvId,
+    replan_every: usize,
+    encoder: Option<EncoderKind>,
+    weights: Option<&Path>,
+) -> Result<(CheckpointInfo, (EncoderKind, PathBuf))> {
+    let ckpt = CheckpointInfo::open(dir)?;
+    check_run_matches(&ckpt, goal, env, replan_every)?;
+    let choice = policy_encoder(&ckpt, encoder, weights)?;
+    Ok((ckpt, choice))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

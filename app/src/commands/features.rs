@@ -8,7 +8,6 @@
 
 use crate::args::{DeviceArg, EncoderArg};
 use crate::data::StepColumns;
-use crate::session::{default_calibration, load_calibration};
 use crate::sim::demos::load_demos;
 use crate::sim::EnvId;
 use crate::sim::{Sim, SimConfig};
@@ -17,6 +16,7 @@ use candle_core::{Device, Tensor};
 use clap::Args;
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -79,11 +79,7 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     if state {
         return run_on_states(args);
     }
-    let calibration = load_calibration(
-        args.calibration
-            .as_deref()
-            .unwrap_or(&default_calibration()),
-    )?;
+    let calibration = crate::session::calibration(args.calibration.as_deref())?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::tokens::load_encoder(args.encoder.into(), weights(args)?, &dev)?;
@@ -108,35 +104,28 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         .unwrap(),
     );
     let start = Instant::now();
-    let (mut written, mut skipped, mut replay_failures) = (0usize, 0usize, Vec::new());
-    for (seed, actions) in &demos {
-        let shard = args.out.join(format!("demo_{seed:05}.safetensors"));
-        if shard.is_file() {
-            skipped += 1;
-            bar.inc(actions.len() as u64);
-            continue;
-        }
-        bar.set_message(format!("seed {seed}"));
-        let mut obs = sim.reset(*seed)?;
-        let mut cols = StepColumns::default();
-        let mut tokens = Vec::new();
-        for a in actions {
-            let t = crate::tokens::encode_observation(&encoder, &obs)?
+    let r = crate::data::replay_demos(
+        &mut sim,
+        &demos,
+        &args.out,
+        &calibration,
+        &bar,
+        Vec::new,
+        |tokens, obs, _| {
+            let t = crate::tokens::encode_observation(&encoder, obs)?
                 .tokens
                 .to_device(&Device::Cpu)?; // [V, D]
             tokens.push(t.unsqueeze(0)?);
-            cols.push(&obs, a, &calibration)?;
-            obs = sim.step(a)?;
-            bar.inc(1);
-        }
-        if !obs.success {
-            replay_failures.push(*seed);
-        }
-        let mut tensors = cols.into_tensors()?;
-        tensors.insert("tokens".into(), Tensor::cat(&tokens, 0)?);
-        crate::data::save_atomic(&tensors, &shard)?;
-        written += 1;
-    }
+            Ok(())
+        },
+        |tokens, _| {
+            Ok(HashMap::from([(
+                "tokens".to_owned(),
+                Tensor::cat(&tokens, 0)?,
+            )]))
+        },
+    )?;
+    let (written, skipped, replay_failures) = (r.written, r.skipped, r.replay_failures);
     bar.finish_and_clear();
     let seeds: Vec<(u64, usize)> = demos.iter().map(|d| (d.0, d.1.len())).collect();
     write_manifest(args, &encoder, &seeds, &replay_failures)?;
@@ -154,11 +143,7 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
 
 /// `--encoder state`: tokens from the demos' recorded env states, nothing rendered.
 fn run_on_states(args: &FeaturesArgs) -> Result<()> {
-    let calibration = load_calibration(
-        args.calibration
-            .as_deref()
-            .unwrap_or(&default_calibration()),
-    )?;
+    let calibration = crate::session::calibration(args.calibration.as_deref())?;
     let demos_dir = args.demos.as_deref().expect("checked by run");
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;

@@ -10,9 +10,6 @@
 //! and the per-step columns of `features` ([`crate::data::StepColumns`]). Frame t is the
 //! observation the action at t was taken from. Existing shards are kept.
 
-use crate::data::save_atomic;
-use crate::data::StepColumns;
-use crate::session::{default_calibration, load_calibration};
 use crate::sim::demos::load_demos;
 use crate::sim::EnvId;
 use crate::sim::{Sim, SimConfig};
@@ -66,11 +63,7 @@ pub fn patch_labels(obs: &Observation, map: &SegmentationMap) -> Vec<u8> {
 }
 
 pub fn run(args: &FramesArgs) -> Result<()> {
-    let calibration = load_calibration(
-        args.calibration
-            .as_deref()
-            .unwrap_or(&default_calibration()),
-    )?;
+    let calibration = crate::session::calibration(args.calibration.as_deref())?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let mut demos = load_demos(&args.demos)?;
@@ -103,19 +96,15 @@ pub fn run(args: &FramesArgs) -> Result<()> {
         .unwrap(),
     );
     let start = Instant::now();
-    let (mut written, mut skipped, mut replay_failures) = (0usize, 0usize, Vec::new());
-    for (seed, actions) in &demos {
-        let shard = args.out.join(format!("demo_{seed:05}.safetensors"));
-        if shard.is_file() {
-            skipped += 1;
-            bar.inc(actions.len() as u64);
-            continue;
-        }
-        bar.set_message(format!("seed {seed}"));
-        let mut obs = sim.reset(*seed)?;
-        let mut cols = StepColumns::default();
-        let (mut rgb, mut labels) = (Vec::new(), Vec::new());
-        for a in actions {
+    let v = sim.camera_names().len();
+    let r = crate::data::replay_demos(
+        &mut sim,
+        &demos,
+        &args.out,
+        &calibration,
+        &bar,
+        || (Vec::new(), Vec::new()),
+        |(rgb, labels), obs, segmentation| {
             if obs
                 .cameras
                 .iter()
@@ -126,28 +115,24 @@ pub fn run(args: &FramesArgs) -> Result<()> {
             for c in &obs.cameras {
                 rgb.extend_from_slice(&c.rgb);
             }
-            labels.extend(patch_labels(&obs, sim.segmentation()));
-            cols.push(&obs, a, &calibration)?;
-            obs = sim.step(a)?;
-            bar.inc(1);
-        }
-        if !obs.success {
-            replay_failures.push(*seed);
-        }
-        let (t, v) = (actions.len(), obs.cameras.len());
-        let mut tensors = cols.into_tensors()?;
-        let s = IMAGE_SIZE;
-        tensors.insert(
-            "rgb".into(),
-            Tensor::from_vec(rgb, (t, v, s, s, 3), &Device::Cpu)?,
-        );
-        tensors.insert(
-            "labels".into(),
-            Tensor::from_vec(labels, (t, v, GRID * GRID), &Device::Cpu)?,
-        );
-        save_atomic(&tensors, &shard)?;
-        written += 1;
-    }
+            labels.extend(patch_labels(obs, segmentation));
+            Ok(())
+        },
+        |(rgb, labels), t| {
+            let s = IMAGE_SIZE;
+            Ok(std::collections::HashMap::from([
+                (
+                    "rgb".to_owned(),
+                    Tensor::from_vec(rgb, (t, v, s, s, 3), &Device::Cpu)?,
+                ),
+                (
+                    "labels".to_owned(),
+                    Tensor::from_vec(labels, (t, v, GRID * GRID), &Device::Cpu)?,
+                ),
+            ]))
+        },
+    )?;
+    let (written, skipped, replay_failures) = (r.written, r.skipped, r.replay_failures);
     bar.finish_and_clear();
     write_manifest(
         args,

@@ -6,7 +6,7 @@ use crate::args::{
 };
 use crate::recording::{EpisodeLog, Outcome, RrdFile};
 use crate::rollout::{run_episode, Actor, End, Loop};
-use crate::session::{check_run_matches, policy_encoder, Agent, CheckpointInfo};
+use crate::session::Agent;
 use crate::sim::trajectory::TrajectoryWriter;
 use crate::sim::{self, Sim, SimConfig};
 use crate::term::{episodes_table, EpisodeRow};
@@ -14,7 +14,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use slotscope_core::encoders::EncoderKind;
-use slotscope_core::taxonomy::{classify, EpisodeTrace, Label, Thresholds};
+use slotscope_core::taxonomy::{EpisodeTrace, Thresholds};
 use slotscope_core::EpisodeInfo;
 use std::io::Write;
 use std::path::PathBuf;
@@ -99,11 +99,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     }
     // Fail on the output paths, the config and the checkpoint before paying for the simulator.
     let file = RrdFile::create(&args.out)?;
-    let thresholds = crate::session::load_thresholds(
-        args.taxonomy_config
-            .as_deref()
-            .unwrap_or(&crate::session::default_thresholds()),
-    )?;
+    let thresholds = crate::session::thresholds(args.taxonomy_config.as_deref())?;
     // No policy given: the bundled one, unless other encoder weights were asked for (its
     // tokens are spot-small's); then the motion planner.
     let other_encoder = args.weights.is_some()
@@ -116,20 +112,23 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         None if other_encoder => PolicySource::Expert,
         None => crate::assets::default_policy(args.sim.env)?,
     };
-    let ckpt = match &policy {
+    let opened = match &policy {
         PolicySource::Expert => None,
-        PolicySource::Checkpoint(dir) => Some(CheckpointInfo::open(dir)?),
+        PolicySource::Checkpoint(dir) => Some(crate::session::open_policy(
+            dir,
+            args.goal.map(Into::into),
+            args.sim.env,
+            args.control.replan_every,
+            args.encoder.map(Into::into),
+            args.weights.as_deref(),
+        )?),
     };
-    let encoder_choice = match (&ckpt, args.encoder, &args.weights) {
-        (Some(c), e, w) => {
-            check_run_matches(
-                c,
-                args.goal.map(Into::into),
-                args.sim.env,
-                args.control.replan_every,
-            )?;
-            Some(policy_encoder(c, e.map(Into::into), w.as_deref())?)
-        }
+    let (ckpt, policy_encoder) = match opened {
+        Some((c, e)) => (Some(c), Some(e)),
+        None => (None, None),
+    };
+    let encoder_choice = match (policy_encoder, args.encoder, &args.weights) {
+        (Some(e), _, _) => Some(e),
         (None, Some(kind), Some(w)) => Some((kind.into(), w.clone())),
         (None, Some(kind), None) => match crate::assets::default_weights(kind.into()) {
             Some(w) => Some((kind.into(), w)),
@@ -181,12 +180,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     .into_iter()
     .map(|e| at_precision(e, precision))
     .collect::<Result<Vec<_>>>()?;
-    let calibration = crate::session::load_calibration(
-        args.control
-            .calibration
-            .as_deref()
-            .unwrap_or(&crate::session::default_calibration()),
-    )?;
+    let calibration = crate::session::calibration(args.control.calibration.as_deref())?;
     let mut agent = match (&ckpt, &encoder) {
         (Some(c), Some(enc)) => Some(Agent::load(
             c,
@@ -384,34 +378,9 @@ fn record_episode(
         &mut crate::rollout::no_frames,
     )?;
     let step = done.steps;
-    let verdict = if step > 0 {
-        Some(classify(&done.trace, thresholds)?)
-    } else {
-        None
-    };
-    let outcome = match (&verdict, done.end) {
-        (_, End::Interrupted) => Outcome::Interrupted { steps: step },
-        (Some(c), _) if c.label == Label::Success => Outcome::Success { steps: step },
-        (Some(c), end) => {
-            let cut = if end == End::StepLimit {
-                format!(", stopped at --max-steps {}", args.max_steps)
-            } else {
-                String::new()
-            };
-            Outcome::Failure {
-                steps: step,
-                reason: format!("{}{cut}", c.describe()),
-            }
-        }
-        (None, _) => Outcome::Failure {
-            steps: 0,
-            reason: "no steps".into(),
-        },
-    };
-    let label = verdict
-        .as_ref()
-        .filter(|c| c.label != Label::Success && done.end != End::Interrupted);
-    log.end(step, &outcome, verdict.as_ref(), label)?;
+    let v = done.verdict(thresholds, Some(args.max_steps))?;
+    v.end_log(log, step)?;
+    let (verdict, outcome) = (v.classification, v.outcome);
     file.flush()?;
     if done.end != End::Interrupted {
         trajectories.add(

@@ -2,7 +2,7 @@
 //! every step's env state against the recorded one, re-encode and log them again.
 
 use crate::args::EncoderArg;
-use crate::recording::{EpisodeLog, Outcome, RrdFile, Target};
+use crate::recording::{EpisodeLog, RrdFile, Target};
 use crate::rollout::{run_episode, Actor, Loop};
 use crate::sim::trajectory::{self, EpisodeEntry, Recorded};
 use crate::sim::{EnvId, Sim, SimConfig};
@@ -11,7 +11,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressStyle};
-use slotscope_core::taxonomy::{classify, Label};
+use slotscope_core::taxonomy::Label;
 use slotscope_core::EpisodeInfo;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -111,11 +111,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
     })?;
     let env = env_of(&env_id)?;
     let episodes = select(args, episodes)?;
-    let thresholds = crate::session::load_thresholds(
-        args.taxonomy_config
-            .as_deref()
-            .unwrap_or(&crate::session::default_thresholds()),
-    )?;
+    let thresholds = crate::session::thresholds(args.taxonomy_config.as_deref())?;
     let encoder = match (args.encoder, &args.weights) {
         (Some(k), Some(w)) => Some(crate::tokens::load_encoder(
             k.into(),
@@ -126,7 +122,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
         _ => None,
     };
     let compare = crate::tokens::load_compare(&args.compare, args.weights.as_deref())?;
-    let calibration = crate::session::load_calibration(&crate::session::default_calibration())?;
+    let calibration = crate::session::calibration(None)?;
     let target = if args.spawn {
         Target::Viewer(crate::recording::spawn_viewer(
             &crate::sim::python::venv_dir().join("bin/rerun"),
@@ -206,26 +202,9 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             }
         };
         log.event(0, format!("replay: {check}"))?;
-        let verdict = (done.steps > 0)
-            .then(|| classify(&done.trace, &thresholds))
-            .transpose()?;
-        let outcome = match &verdict {
-            Some(c) if c.label == Label::Success => Outcome::Success { steps: done.steps },
-            Some(c) => Outcome::Failure {
-                steps: done.steps,
-                reason: c.describe(),
-            },
-            None => Outcome::Failure {
-                steps: 0,
-                reason: "no actions".into(),
-            },
-        };
-        log.end(
-            done.steps,
-            &outcome,
-            verdict.as_ref(),
-            verdict.as_ref().filter(|c| c.label != Label::Success),
-        )?;
+        let v = done.verdict(&thresholds, None)?;
+        v.end_log(log, done.steps)?;
+        let outcome = v.outcome;
         if let Target::File(f) = &target {
             f.flush()?;
         }

@@ -11,7 +11,6 @@
 //!
 //! `slotscope record --traces FILE.jsonl` writes exactly this.
 
-use crate::session::load_thresholds;
 use anyhow::{Context, Result};
 use clap::Args;
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
@@ -79,11 +78,7 @@ pub fn class_table(rows: &[(u64, Classification)]) -> String {
 }
 
 pub fn run(args: &TaxonomyArgs) -> Result<()> {
-    let thresholds = load_thresholds(
-        args.config
-            .as_deref()
-            .unwrap_or(&crate::session::default_thresholds()),
-    )?;
+    let thresholds = crate::session::thresholds(args.config.as_deref())?;
     let traces = read_traces(&args.traces)?;
     let mut rows = Vec::with_capacity(traces.len());
     let mut per = Table::new();

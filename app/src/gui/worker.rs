@@ -5,15 +5,15 @@
 use super::state::{
     CameraView, Command, EpisodeView, PolicyChoice, RunSettings, StepView, WorkerEvent,
 };
-use crate::recording::{EpisodeLog, Outcome, RrdFile};
+use crate::recording::{EpisodeLog, RrdFile};
 use crate::rollout::{run_episode, Actor, End, FrameInfo, Loop};
-use crate::session::{Agent, CheckpointInfo};
+use crate::session::Agent;
 use crate::sim::trajectory::{Recorded, TrajectoryWriter};
 use crate::sim::{self, EnvId, Sim, SimConfig};
 use anyhow::{Context, Result};
 use slotscope_core::binding::{pool_segmentation, BindingTable};
 use slotscope_core::encoders::Encoder;
-use slotscope_core::taxonomy::{classify, Label};
+use slotscope_core::taxonomy::Label;
 use slotscope_core::{mask_stats, EpisodeInfo, ObjectClass, SegmentationMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
@@ -133,19 +133,24 @@ impl State {
         control: &Control,
         send: &dyn Fn(WorkerEvent),
     ) -> Result<Option<PathBuf>> {
-        let ckpt = match &s.policy {
+        let weights = (!s.weights.is_empty()).then(|| Path::new(&s.weights));
+        let opened = match &s.policy {
             PolicyChoice::Expert => None,
-            PolicyChoice::Checkpoint(dir) => Some(CheckpointInfo::open(Path::new(dir))?),
-        };
-        if let Some(c) = &ckpt {
-            crate::session::check_run_matches(c, s.goal, s.env, s.replan_every)?;
-        }
-        let enc_choice = match (&ckpt, s.encoder) {
-            (Some(c), e) => Some(crate::session::policy_encoder(
-                c,
-                e,
-                (!s.weights.is_empty()).then(|| Path::new(&s.weights)),
+            PolicyChoice::Checkpoint(dir) => Some(crate::session::open_policy(
+                Path::new(dir),
+                s.goal,
+                s.env,
+                s.replan_every,
+                s.encoder,
+                weights,
             )?),
+        };
+        let (ckpt, policy_encoder) = match opened {
+            Some((c, e)) => (Some(c), Some(e)),
+            None => (None, None),
+        };
+        let enc_choice = match (policy_encoder, s.encoder) {
+            (Some(e), _) => Some(e),
             (None, Some(k)) if !s.weights.is_empty() => Some((k, PathBuf::from(&s.weights))),
             (None, Some(_)) => {
                 anyhow::bail!("an encoder needs its weights file: fill in \"weights\"")
@@ -157,7 +162,7 @@ impl State {
         } else {
             self.encoder = None;
         }
-        let calibration = crate::session::load_calibration(&crate::session::default_calibration())?;
+        let calibration = crate::session::calibration(None)?;
         let mut agent = match (&ckpt, &self.encoder) {
             (Some(c), Some((_, enc))) => {
                 Some(Agent::load(c, enc, s.replan_every, calibration.clone())?)
@@ -175,7 +180,7 @@ impl State {
             s.max_steps,
             "slotscope gui",
         )?;
-        let thresholds = crate::session::load_thresholds(&crate::session::default_thresholds())?;
+        let thresholds = crate::session::thresholds(None)?;
         self.sim(s.env)?;
         let (sim, encoder) = (
             self.sim.as_mut().expect("made"),
@@ -248,27 +253,9 @@ impl State {
                 |_, _| Ok(()),
                 &mut on_frame,
             )?;
-            let verdict = (done.steps > 0)
-                .then(|| classify(&done.trace, &thresholds))
-                .transpose()?;
-            let outcome = match (&verdict, done.end) {
-                (_, End::Interrupted) => Outcome::Interrupted { steps: done.steps },
-                (Some(c), _) if c.label == Label::Success => Outcome::Success { steps: done.steps },
-                (Some(c), _) => Outcome::Failure {
-                    steps: done.steps,
-                    reason: c.describe(),
-                },
-                (None, _) => Outcome::Failure {
-                    steps: 0,
-                    reason: "no steps".into(),
-                },
-            };
-            log.end(
-                done.steps,
-                &outcome,
-                verdict.as_ref(),
-                verdict.as_ref().filter(|c| c.label != Label::Success),
-            )?;
+            let v = done.verdict(&thresholds, None)?;
+            v.end_log(log, done.steps)?;
+            let (verdict, outcome) = (v.classification, v.outcome);
             file.flush()?;
             let mut events = Vec::new();
             if let Some(c) = &verdict {

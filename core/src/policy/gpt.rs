@@ -3,9 +3,9 @@
 //! `transformer.h.{i}.{ln_1, attn.c_attn, attn.c_proj, ln_2, mlp.0, mlp.2}`,
 //! `transformer.ln_f`, `lm_head` (no bias). The `attn.bias` mask buffer is not a parameter.
 //!
-//! Training runs ops with gradients ([`crate::encoders::train_ops`]: candle 0.11's own fused
+//! Training runs ops with gradients ([`crate::nn::ops`]: candle 0.11's own fused
 //! LayerNorm and softmax pass none). Inference (`train = false`) takes the LayerNorm, MKL
-//! products and fused attention of [`crate::encoders::linear`], and a policy step
+//! products and fused attention of [`crate::nn`], and a policy step
 //! ([`Gpt::forward_last`], [`cpu`]) runs on plain buffers, the last block for the last token
 //! alone: the same function to fp32 rounding (tested against the training path), several
 //! times faster at batch 1.

@@ -190,11 +190,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     }
     let (kind, weights) =
         policy_encoder(first, args.encoder.map(Into::into), args.weights.as_deref())?;
-    let thresholds = crate::session::load_thresholds(
-        args.taxonomy_config
-            .as_deref()
-            .unwrap_or(&crate::session::default_thresholds()),
-    )?;
+    let thresholds = crate::session::thresholds(args.taxonomy_config.as_deref())?;
     let calibration = args
         .control
         .calibration

@@ -7,7 +7,7 @@ use super::EvalArgs;
 use super::{BlockReport, Plan, Report, Settings};
 use crate::args::parse_shard;
 use crate::args::EXIT_INTERRUPTED;
-use crate::recording::{Deferred, EpisodeLog, Outcome, RrdFile};
+use crate::recording::{Deferred, EpisodeLog, RrdFile};
 use crate::rollout::{run_episode, Actor, End, Loop};
 use crate::session::{Agent, CheckpointInfo};
 use crate::sim::trajectory::TrajectoryWriter;
@@ -17,7 +17,6 @@ use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressStyle};
 use slotscope_core::encoders::{Encoder, EncoderKind};
 use slotscope_core::evaluation::{shard, BlockSummary, EpisodeResult};
-use slotscope_core::taxonomy::{classify, Label};
 use slotscope_core::EpisodeInfo;
 use std::collections::HashMap;
 use std::io::Write;
@@ -317,7 +316,10 @@ impl Executor {
         if done.end == End::Interrupted {
             return Ok(None);
         }
-        let c = classify(&done.trace, &thresholds)?;
+        let v = done.verdict(&thresholds, Some(max_steps))?;
+        let Some(c) = v.classification.clone() else {
+            anyhow::bail!("seed {seed}: the episode ended before its first step");
+        };
         let end = match done.end {
             End::Success => "success",
             _ => "step-limit",
@@ -342,16 +344,7 @@ impl Executor {
             }),
         )?;
         if !result.success {
-            let outcome = Outcome::Failure {
-                steps: done.steps,
-                reason: format!("{}, stopped at the step limit {max_steps}", c.describe()),
-            };
-            log.end(
-                done.steps,
-                &outcome,
-                Some(&c),
-                (c.label != Label::Success).then_some(&c),
-            )?;
+            v.end_log(log, done.steps)?;
             self.file.commit(&deferred);
             self.file.flush()?;
             self.episodes_logged += 1;
