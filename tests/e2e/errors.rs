@@ -1,0 +1,259 @@
+//! Bad input and interruptions: one-line causes with the fix, nothing finished lost.
+
+use super::*;
+
+#[test]
+fn unknown_env_lists_the_valid_ids() {
+    let o = run(&["record", "--env", "PushCube-v1", "--out", "/tmp/never.rrd"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("PickCube-v1") && err.contains("StackCube-v1"),
+        "{err}"
+    );
+}
+
+/// Counts that would panic, train nothing or overflow the seed range: one line naming the
+/// flag, exit 1, nothing written.
+#[test]
+fn bad_counts_and_rates_are_refused_before_any_work() {
+    let dir = scratch("bad-counts");
+    let out = dir.join("out");
+    let o_ = out.to_str().unwrap();
+    let cases: [(&[&str], &str); 8] = [
+        (&["record", "--out", "x.h5"], "pass --out x.rrd"),
+        (
+            &[
+                "train",
+                "--features",
+                "nowhere",
+                "--batch-size",
+                "0",
+                "--out",
+                o_,
+            ],
+            "--batch-size 0",
+        ),
+        (
+            &[
+                "train",
+                "--features",
+                "nowhere",
+                "--save-every",
+                "0",
+                "--out",
+                o_,
+            ],
+            "--save-every 0",
+        ),
+        (
+            &["train", "--features", "nowhere", "--lr", "NaN", "--out", o_],
+            "--lr NaN",
+        ),
+        (&["eval", "--episodes", "0", "--out", o_], "--episodes 0"),
+        (&["eval", "--max-steps", "0", "--out", o_], "--max-steps 0"),
+        (&["eval", "--runs", "0", "--out", o_], "--runs 0"),
+        (
+            &[
+                "eval",
+                "--first-seed",
+                "4294967290",
+                "--runs",
+                "2",
+                "--out",
+                o_,
+            ],
+            "below 2^32",
+        ),
+    ];
+    for (args, want) in cases {
+        let o = run(args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+}
+
+/// `features --device cuda` on a CPU-only build: the rebuild command, before any input is
+/// read or output written.
+#[test]
+fn features_on_cuda_without_a_cuda_build_names_the_rebuild() {
+    if cfg!(feature = "cuda") {
+        return;
+    }
+    let out = scratch("features-cuda").join("out");
+    let o = run(&[
+        "features",
+        "--frames",
+        "/nonexistent-frames",
+        "--encoder",
+        "spot",
+        "--weights",
+        "/nonexistent.pt.tar",
+        "--device",
+        "cuda",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--features cuda") && !err.contains("nonexistent"),
+        "{err}"
+    );
+    assert!(!out.exists(), "a refused run made {}", out.display());
+}
+
+#[test]
+fn unwritable_out_fails_before_simulating() {
+    // Without a venv the simulator could not even start: failing on --out proves the order.
+    let o = bin()
+        .args(["record", "--out", "/proc/slotscope/out.rrd"])
+        .env("SLOTSCOPE_VENV", "/nonexistent-venv")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--out") && !err.contains("venv"), "{err}");
+}
+
+#[test]
+fn missing_venv_names_the_setup_command() {
+    let dir = scratch("novenv");
+    let o = bin()
+        .args([
+            "record",
+            "--policy",
+            "expert",
+            "--no-encoder",
+            "--out",
+            dir.join("x.rrd").to_str().unwrap(),
+        ])
+        .env("SLOTSCOPE_VENV", "/nonexistent-venv")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("/nonexistent-venv") && err.contains("scripts/setup.sh"),
+        "{err}"
+    );
+}
+
+#[test]
+fn no_vulkan_device_names_the_mesa_package() {
+    let dir = scratch("novulkan");
+    let o = bin()
+        .args([
+            "record",
+            "--policy",
+            "expert",
+            "--no-encoder",
+            "--episodes",
+            "1",
+            "--out",
+            dir.join("x.rrd").to_str().unwrap(),
+        ])
+        .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("mesa-vulkan-drivers") && err.contains("bookworm-backports"),
+        "{err}"
+    );
+}
+
+#[test]
+fn python_exceptions_carry_their_traceback() {
+    let dir = scratch("traceback");
+    let o = run(&[
+        "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
+        "--resolution",
+        "100",
+        "--episodes",
+        "1",
+        "--out",
+        dir.join("x.rrd").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("ValueError: resolution must be 128 or 224"),
+        "{err}"
+    );
+    assert!(
+        err.contains("Traceback (most recent call last)") && err.contains("session.py"),
+        "{err}"
+    );
+}
+
+#[test]
+fn ctrl_c_keeps_finished_episodes_readable() {
+    interrupt_keeps_finished_episodes(libc::SIGINT, "sigint");
+}
+
+/// `timeout`, `docker stop` and batch schedulers send SIGTERM: handled as Ctrl-C is.
+#[test]
+fn sigterm_keeps_finished_episodes_readable() {
+    interrupt_keeps_finished_episodes(libc::SIGTERM, "sigterm");
+}
+
+fn interrupt_keeps_finished_episodes(signal: i32, name: &str) {
+    use std::io::{BufRead, BufReader};
+    let dir = scratch(name);
+    let out = dir.join("int.rrd");
+    let mut child = bin()
+        .args([
+            "record",
+            "--policy",
+            "expert",
+            "--no-encoder",
+            "--episodes",
+            "3",
+            "--resolution",
+            "128",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let mut seen = Vec::new();
+    for line in BufReader::new(stderr).lines() {
+        let line = line.unwrap();
+        seen.push(line.clone());
+        if line.starts_with("seed 10000:") {
+            // The first episode is finished: interrupt the second.
+            unsafe { libc::kill(child.id() as i32, signal) };
+        }
+    }
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130), "{seen:?}");
+    let recs = recordings(&out);
+    assert!(
+        !recs.is_empty() && recs.len() < 3,
+        "{} recordings",
+        recs.len()
+    );
+    let finished = recs.iter().filter(|s| {
+        rows::<rerun::components::Text>(
+            s,
+            "episode/outcome",
+            rerun::TextLog::descriptor_text().component,
+        )
+        .iter()
+        .any(|(_, t)| t[0].as_str().starts_with("success"))
+    });
+    assert!(
+        finished.count() >= 1,
+        "the finished episode is not in the file"
+    );
+}

@@ -1,0 +1,114 @@
+//! The desktop app through egui_kittest, on the real app state and the real worker.
+use egui_kittest::kittest::Queryable;
+use slotscope::gui::app::GuiApp;
+use slotscope::gui::state::{CameraView, EpisodeView, Layer, StepView};
+use slotscope::gui::worker::Worker;
+
+fn harness(app: GuiApp) -> egui_kittest::Harness<'static, GuiApp> {
+    egui_kittest::Harness::builder()
+        .with_size(egui::vec2(1500.0, 900.0))
+        .build_ui_state(|ui, app: &mut GuiApp| app.ui(ui), app)
+}
+
+fn step(t: u32) -> StepView {
+    StepView {
+        step: t,
+        cameras: vec![CameraView {
+            name: "base_camera".into(),
+            width: 224,
+            height: 224,
+            rgb: vec![90; 224 * 224 * 3],
+            classes: vec![slotscope_core::ObjectClass::Table; 224 * 224],
+            winners: Some(vec![2; 196]),
+            patch_counts: Some(vec![0, 0, 196, 0, 0, 0, 0]),
+            binding: None,
+            goal_px: Some([100.0, 90.0]),
+            marker_px: Some([101.0, 90.0]),
+        }],
+        tcp_to_goal: 0.2 - t as f64 * 0.01,
+        is_grasped: t > 3,
+        action: Some([t as f32 * 0.01; 8]),
+    }
+}
+
+#[test]
+fn pressing_run_with_the_expert_adds_an_episode() {
+    let app = GuiApp::new(Some(Worker::spawn(super::scratch("gui"), || {})));
+    let mut h = harness(app);
+    h.state_mut().state.settings.episodes = 1;
+    h.state_mut().state.settings.max_steps = 4;
+    h.run_steps(2);
+    h.get_by_label("Run").click();
+    let t0 = std::time::Instant::now();
+    while !h.state().state.episodes.iter().any(|e| e.outcome.is_some()) {
+        assert!(
+            t0.elapsed().as_secs() < 300,
+            "no episode finished: {:?}",
+            h.state().state.error
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        h.step();
+    }
+    // The run's Done (with its finished recording) follows the episode's outcome.
+    while h.state().state.recording.is_none() {
+        assert!(t0.elapsed().as_secs() < 300, "the run never finished");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        h.step();
+    }
+    h.run_steps(3);
+    let s = &h.state().state;
+    assert_eq!(s.episodes.len(), 1, "{:?}", s.error);
+    let e = &s.episodes[0];
+    assert_eq!((e.seed, e.length), (10000, 4));
+    assert_eq!(
+        e.steps.len(),
+        5,
+        "frames for steps 0..=4, loaded for scrubbing"
+    );
+    assert_eq!(e.steps[0].cameras.len(), 2, "both cameras");
+    assert!(e.trajectory.is_some(), "recorded for replay");
+    h.get_by_label_contains("seed 10000 · 4 steps");
+    assert!(s.recording.as_ref().is_some_and(|p| p.is_file()));
+}
+
+#[test]
+fn toggles_change_what_is_drawn_and_selecting_loads_the_scrubber() {
+    let mut app = GuiApp::new(None);
+    for (seed, n) in [(1u64, 3u32), (2, 7)] {
+        app.state.episodes.push(EpisodeView {
+            seed,
+            steps: (0..=n).map(step).collect(),
+            outcome: Some("failure".into()),
+            label: Some(slotscope_core::taxonomy::Label::NoGrasp),
+            length: n,
+            ..Default::default()
+        });
+    }
+    let mut h = harness(app);
+    h.run_steps(2);
+    h.get_by_label_contains("seed 2 · 7 steps").click();
+    h.run_steps(2);
+    assert_eq!(h.state().state.selected, Some(1));
+    assert_eq!(
+        h.state().state.scrub_max(),
+        7,
+        "the scrubber spans the selected episode"
+    );
+    let cam = h.state().state.current().unwrap().cameras[0].clone();
+    let before = h.state().state.layers(&cam);
+    assert!(before.contains(&Layer::Slots));
+    let drawn = slotscope::gui::app::compose(&cam, &before);
+    h.get_by_label("slot masks").click();
+    h.get_by_label("segmentation").click();
+    h.run_steps(2);
+    let after = h.state().state.layers(&cam);
+    assert!(
+        !after.contains(&Layer::Slots) && after.contains(&Layer::Segmentation),
+        "{after:?}"
+    );
+    assert_ne!(
+        drawn.pixels,
+        slotscope::gui::app::compose(&cam, &after).pixels,
+        "the composed camera image changes"
+    );
+}
