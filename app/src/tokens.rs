@@ -73,7 +73,7 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
     let out = encoder.encode(&preprocess(&refs, encoder.device())?)?;
     let (c, n, d) = out.tokens.dims3()?;
     let tokens = out.tokens.reshape((c * n, d))?;
-    let grid = IMAGE_SIZE / 16;
+    let grid = slotscope_core::encoders::PATCH_GRID;
     let winners = match &out.masks {
         Some(m) => Some(
             m.argmax(candle_core::D::Minus1)?
@@ -103,6 +103,7 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
     let cameras = (0..obs.cameras.len())
         .map(|i| crate::recording::CameraEncoding {
             grid,
+            slots: encoder.kind().slot_config().map_or(0, |c| c.num_slots),
             winners: winners.as_ref().map(|w| w[i].clone()),
             soft_masks: soft.as_ref().map(|m| m[i].clone()),
             patch_counts: counts.as_ref().map(|c| c[i].clone()),

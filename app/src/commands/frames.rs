@@ -19,7 +19,7 @@ use clap::Args;
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use indicatif::{ProgressBar, ProgressStyle};
 use slotscope_core::binding::pool_segmentation;
-use slotscope_core::encoders::IMAGE_SIZE;
+use slotscope_core::encoders::{IMAGE_SIZE, PATCH_GRID};
 use slotscope_core::segmentation::{ObjectClass, SegmentationMap};
 use slotscope_core::Observation;
 use std::path::PathBuf;
@@ -48,14 +48,13 @@ pub struct FramesArgs {
 }
 
 /// The patch grid the labels are pooled to (the encoders' 224 / 16).
-pub const GRID: usize = IMAGE_SIZE / 16;
 
-/// Each camera's pooled segmentation, `[V, GRID²]` as `ObjectClass::ALL` indices.
+/// Each camera's pooled segmentation, `[V, PATCH_GRID²]` as `ObjectClass::ALL` indices.
 pub fn patch_labels(obs: &Observation, map: &SegmentationMap) -> Vec<u8> {
     obs.cameras
         .iter()
         .flat_map(|c| {
-            pool_segmentation(&c.segmentation, c.width(), c.height(), GRID, map)
+            pool_segmentation(&c.segmentation, c.width(), c.height(), PATCH_GRID, map)
                 .into_iter()
                 .map(|l| ObjectClass::ALL.iter().position(|x| *x == l).unwrap() as u8)
         })
@@ -127,7 +126,7 @@ pub fn run(args: &FramesArgs) -> Result<()> {
                 ),
                 (
                     "labels".to_owned(),
-                    Tensor::from_vec(labels, (t, v, GRID * GRID), &Device::Cpu)?,
+                    Tensor::from_vec(labels, (t, v, PATCH_GRID * PATCH_GRID), &Device::Cpu)?,
                 ),
             ]))
         },

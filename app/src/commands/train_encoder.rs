@@ -18,6 +18,7 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use slotscope_core::binding::{BindingTable, OBJECTS};
 use slotscope_core::encoders::supervision::{class_weights, mask_loss, slot_of};
+use slotscope_core::encoders::PATCHES;
 use slotscope_core::encoders::{plain_error, preprocess_u8, Encoder, EncoderKind, IMAGE_SIZE};
 use slotscope_core::nn::init::{seeded, Fill};
 use slotscope_core::nn::optim::AdamW;
@@ -74,8 +75,6 @@ pub struct TrainEncoderArgs {
 }
 
 const PIXELS: usize = IMAGE_SIZE * IMAGE_SIZE * 3;
-const PATCHES: usize = 196;
-
 /// Images (one camera each) with their patch roles, from one or more frames folders.
 pub struct ImageSet {
     rgb: Vec<u8>,
@@ -195,7 +194,7 @@ pub fn binding_report(
             .to_vec2::<u32>()?;
         for (w, &i) in winners.iter().zip(chunk) {
             let labels = &set.labels[i * PATCHES..(i + 1) * PATCHES];
-            let table = BindingTable::new(w, labels, 7);
+            let table = BindingTable::new(w, labels, encoder.kind().tokens_per_image());
             let e = acc
                 .entry(set.source[i].clone())
                 .or_insert((0, [(0.0, 0); OBJECTS.len()]));

@@ -376,7 +376,7 @@ impl GuiApp {
                 .iter()
                 .enumerate()
                 .map(|(k, &c)| {
-                    let [r, g, b] = SLOT_COLORS[k % 7];
+                    let [r, g, b] = SLOT_COLORS[k % SLOT_COLORS.len()];
                     Bar::new(k as f64, c as f64).fill(Color32::from_rgb(r, g, b))
                 })
                 .collect();
@@ -437,8 +437,9 @@ pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
     if let (true, Some(winners)) = (layers.contains(&Layer::Slots), &cam.winners) {
         for y in 0..h {
             for x in 0..w {
-                let k = winners[(y * 14 / h) * 14 + x * 14 / w] as usize;
-                blend(&mut px[y * w + x], SLOT_COLORS[k % 7], 0.45);
+                let g = slotscope_core::encoders::PATCH_GRID;
+                let k = winners[(y * g / h) * g + x * g / w] as usize;
+                blend(&mut px[y * w + x], SLOT_COLORS[k % SLOT_COLORS.len()], 0.45);
             }
         }
     }

@@ -100,7 +100,7 @@ impl CameraView {
         if x < 0.0 || y < 0.0 || x >= self.width as f32 || y >= self.height as f32 {
             return None;
         }
-        let grid = 14;
+        let grid = slotscope_core::encoders::PATCH_GRID;
         let (r, c) = (
             y as usize * grid / self.height as usize,
             x as usize * grid / self.width as usize,
@@ -361,8 +361,16 @@ mod tests {
             height: 224,
             rgb: vec![0; 224 * 224 * 3],
             classes: vec![ObjectClass::Table; 224 * 224],
-            winners: Some(vec![3; 196]),
-            patch_counts: Some(vec![0, 0, 0, 196, 0, 0, 0]),
+            winners: Some(vec![3; slotscope_core::encoders::PATCHES]),
+            patch_counts: Some(vec![
+                0,
+                0,
+                0,
+                slotscope_core::encoders::PATCHES as u32,
+                0,
+                0,
+                0,
+            ]),
             binding: None,
             goal_px: Some([100.0, 80.0]),
             marker_px: None,

@@ -377,9 +377,10 @@ pub fn step_view(f: &FrameInfo, seg: &SegmentationMap) -> StepView {
             let enc = f.encoded.map(|e| &e.cameras[i]);
             let winners = enc.and_then(|e| e.winners.clone());
             let binding = winners.as_ref().map(|w| {
+                let e = enc.expect("winners come with an encoding");
                 let labels =
-                    pool_segmentation(&cam.segmentation, cam.width(), cam.height(), 14, seg);
-                BindingTable::new(w, &labels, 7)
+                    pool_segmentation(&cam.segmentation, cam.width(), cam.height(), e.grid, seg);
+                BindingTable::new(w, &labels, e.slots)
             });
             CameraView {
                 name: cam.name.clone(),

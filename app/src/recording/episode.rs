@@ -37,6 +37,8 @@ pub fn camera_entity(name: &str) -> &str {
 /// What an encoder said about one camera image.
 pub struct CameraEncoding {
     pub grid: usize,
+    /// Slots per image (0 without slots).
+    pub slots: usize,
     /// Per-patch winning slot (row-major), SPOT only.
     pub winners: Option<Vec<u32>>,
     /// Per slot, its soft mask over the patches (slot attention, sums to 1 per patch), SPOT only.

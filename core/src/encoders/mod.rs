@@ -27,6 +27,11 @@ pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// The encoders' input size.
 pub const IMAGE_SIZE: usize = 224;
+/// Patches per side of every encoder's ViT (224 / 16): the grid slot masks, CLS attention
+/// and pooled segmentation labels live on (checked against each kind's `vit::Config`).
+pub const PATCH_GRID: usize = IMAGE_SIZE / 16;
+/// Patches per image.
+pub const PATCHES: usize = PATCH_GRID * PATCH_GRID;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum EncoderKind {
@@ -352,4 +357,18 @@ pub fn preprocess_u8(images: &Tensor) -> Result<Tensor> {
     let refs: Vec<&[u8]> = bytes.chunks_exact(h * w * c).collect();
     debug_assert_eq!(refs.len(), b);
     preprocess(&refs, images.device())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn every_vit_has_the_patch_grid() {
+        for k in super::EncoderKind::ALL
+            .into_iter()
+            .filter(|k| k.needs_pixels())
+        {
+            assert_eq!(k.vit_config().grid(), super::PATCH_GRID, "{k}");
+            assert_eq!(k.vit_config().num_patches(), super::PATCHES, "{k}");
+        }
+    }
 }
