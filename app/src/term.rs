@@ -1,7 +1,40 @@
-//! The table printed at the end of long work.
+//! The terminal side of long work: one progress style, one table style, one Ctrl-C handler,
+//! and the episode table printed at the end.
 
+use anyhow::{Context, Result};
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
+
+/// A bar over `len` `unit`s with the elapsed time and a message (hidden when stderr is not
+/// a terminal: long jobs also print a line per finished item).
+pub fn bar(len: u64, unit: &str) -> ProgressBar {
+    ProgressBar::new(len).with_style(
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} {unit}  {{msg}}  (eta {{eta}})"
+        ))
+        .expect("a valid template"),
+    )
+}
+
+/// The summary-table style of every command.
+pub fn table(header: impl Into<comfy_table::Row>) -> Table {
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED).set_header(header);
+    t
+}
+
+/// Sets the returned flag on Ctrl-C or SIGTERM (`timeout`, `docker stop`, batch schedulers):
+/// the loop finishes its item, saves and exits with [`crate::args::EXIT_INTERRUPTED`].
+pub fn on_interrupt() -> Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let set = flag.clone();
+    ctrlc::set_handler(move || set.store(true, Ordering::SeqCst))
+        .context("installing the Ctrl-C handler")?;
+    Ok(flag)
+}
 
 /// One finished (or interrupted) episode.
 #[derive(Clone, Debug)]

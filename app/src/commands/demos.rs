@@ -5,12 +5,9 @@ use crate::args::{parse_seeds, EXIT_INTERRUPTED};
 use crate::sim::{demos, EnvId};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 /// Held-out evaluation seeds start here; demonstrations come from below it.
@@ -45,12 +42,7 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
-    let interrupted = Arc::new(AtomicBool::new(false));
-    {
-        let flag = interrupted.clone();
-        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
-            .context("installing the Ctrl-C handler")?;
-    }
+    let interrupted = crate::term::on_interrupt()?;
     let start = Instant::now();
     {
         let done = demos::attempted(&args.out)?;
@@ -62,12 +54,7 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
             .collect();
         let previously = kept.len();
         let todo: Vec<u64> = seeds.clone().filter(|s| !attempted.contains(s)).collect();
-        let bar = ProgressBar::new(args.count as u64).with_style(
-            ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} demos  {msg}",
-            )
-            .unwrap(),
-        );
+        let bar = crate::term::bar(args.count as u64, "demos");
         bar.set_position(kept.len().min(args.count as usize) as u64);
         let mut tried = 0usize;
         // Only open a part file when there is work: RecordEpisode leaves empty files behind.
@@ -91,8 +78,7 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
             writer.close()?;
         }
         bar.finish_and_clear();
-        let mut t = Table::new();
-        t.load_preset(UTF8_FULL_CONDENSED).set_header([
+        let mut t = crate::term::table([
             "env",
             "demos kept",
             "tried this run",

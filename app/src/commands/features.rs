@@ -14,7 +14,6 @@ use crate::sim::{Sim, SimConfig};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -97,12 +96,7 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         ..SimConfig::new(args.env)
     })?;
     let total: u64 = demos.iter().map(|d| d.1.len() as u64).sum();
-    let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames  {msg}",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar(total, "frames");
     let start = Instant::now();
     let r = crate::data::replay_demos(
         &mut sim,
@@ -234,8 +228,7 @@ fn summary(
     replay_failures: usize,
     start: Instant,
 ) {
-    let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+    let mut t = crate::term::table([
         "demos",
         "written",
         "kept from earlier",
@@ -289,12 +282,7 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path, dev: &Device) -> Result<()>
         );
     }
     let replay_failures: Vec<u64> = serde_json::from_value(manifest["replay_failures"].clone())?;
-    let bar = ProgressBar::new(shards.len() as u64).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} demos  {msg}  (eta {eta})",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar(shards.len() as u64, "demos");
     let start = Instant::now();
     let (mut written, mut skipped, mut total, mut seeds) = (0usize, 0usize, 0u64, Vec::new());
     for path in &shards {

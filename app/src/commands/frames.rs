@@ -16,8 +16,6 @@ use crate::sim::{Sim, SimConfig};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
-use indicatif::{ProgressBar, ProgressStyle};
 use slotscope_core::binding::pool_segmentation;
 use slotscope_core::encoders::{IMAGE_SIZE, PATCH_GRID};
 use slotscope_core::segmentation::{ObjectClass, SegmentationMap};
@@ -88,12 +86,7 @@ pub fn run(args: &FramesArgs) -> Result<()> {
     // Written first too, so readers can use the shards of a run still going.
     write_manifest(args, sim.camera_names(), &all, &demos, Vec::new())?;
     let total: u64 = demos.iter().map(|d| d.1.len() as u64).sum();
-    let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}  (eta {eta})",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar(total, "steps");
     let start = Instant::now();
     let v = sim.camera_names().len();
     let r = crate::data::replay_demos(
@@ -140,8 +133,7 @@ pub fn run(args: &FramesArgs) -> Result<()> {
         &demos,
         replay_failures.clone(),
     )?;
-    let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+    let mut t = crate::term::table([
         "demos",
         "written",
         "kept from earlier",

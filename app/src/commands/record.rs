@@ -12,7 +12,7 @@ use crate::sim::{self, Sim, SimConfig};
 use crate::term::{episodes_table, EpisodeRow};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use slotscope_core::encoders::EncoderKind;
 use slotscope_core::taxonomy::{EpisodeTrace, Thresholds};
 use slotscope_core::EpisodeInfo;
@@ -20,7 +20,6 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(Args, Debug)]
@@ -197,19 +196,9 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         )),
         None => None,
     };
-    let interrupted = Arc::new(AtomicBool::new(false));
-    {
-        let flag = interrupted.clone();
-        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
-            .context("installing the Ctrl-C handler")?;
-    }
+    let interrupted = crate::term::on_interrupt()?;
 
-    let bar = ProgressBar::new(args.episodes as u64).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar(args.episodes as u64, "episodes");
     bar.set_message("starting the simulator");
     bar.enable_steady_tick(std::time::Duration::from_millis(200));
     let mut config = SimConfig::new(args.sim.env);

@@ -10,7 +10,6 @@ use crate::term::{episodes_table, EpisodeRow};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use clap::ValueEnum;
-use indicatif::{ProgressBar, ProgressStyle};
 use slotscope_core::taxonomy::Label;
 use slotscope_core::EpisodeInfo;
 use std::path::PathBuf;
@@ -134,12 +133,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
     config.resolution = args.resolution;
     config.max_episode_steps = 10_000;
     let mut sim = Sim::new(config)?;
-    let bar = ProgressBar::new(episodes.len() as u64).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar(episodes.len() as u64, "episodes");
     let run_id = format!("replay{:x}", std::process::id());
     let never = AtomicBool::new(false);
     let start = Instant::now();

@@ -13,7 +13,6 @@
 
 use anyhow::{Context, Result};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use slotscope_core::taxonomy::{classify, Classification, EpisodeTrace, Label};
 use std::collections::BTreeMap;
 use std::io::BufRead;
@@ -53,13 +52,7 @@ pub fn class_table(rows: &[(u64, Classification)]) -> String {
         .iter()
         .filter(|(_, c)| c.label != Label::Success)
         .count();
-    let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header([
-        "class",
-        "episodes",
-        "share of all",
-        "share of failures",
-    ]);
+    let mut t = crate::term::table(["class", "episodes", "share of all", "share of failures"]);
     for label in Label::ALL {
         let n = counts.get(&label).copied().unwrap_or(0);
         let of_failed = if label == Label::Success || failed == 0 {
@@ -81,9 +74,7 @@ pub fn run(args: &TaxonomyArgs) -> Result<()> {
     let thresholds = crate::session::thresholds(args.config.as_deref())?;
     let traces = read_traces(&args.traces)?;
     let mut rows = Vec::with_capacity(traces.len());
-    let mut per = Table::new();
-    per.load_preset(UTF8_FULL_CONDENSED)
-        .set_header(["seed", "steps", "label", "evidence"]);
+    let mut per = crate::term::table(["seed", "steps", "label", "evidence"]);
     for t in &traces {
         let c = classify(t, &thresholds)?;
         per.add_row([

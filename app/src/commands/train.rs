@@ -14,8 +14,6 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use clap::{Args, ValueEnum};
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use slotscope_core::nn::init::{seeded, Fill};
@@ -356,12 +354,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .flat_map(|(i, dm)| (0..dm.actions.len()).map(move |t| (i, t)))
         .collect();
     let steps_per_epoch = samples.len().div_ceil(args.batch_size);
-    let bar = ProgressBar::new((args.epochs as usize * steps_per_epoch) as u64).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar((args.epochs as usize * steps_per_epoch) as u64, "steps");
     bar.set_position(((first_epoch - 1) as usize * steps_per_epoch) as u64);
     let start = Instant::now();
     for epoch in first_epoch..=args.epochs {
@@ -410,9 +403,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         }
     }
     bar.finish_and_clear();
-    let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED)
-        .set_header(["epoch", "mean loss"]);
+    let mut t = crate::term::table(["epoch", "mean loss"]);
     let trained = args.epochs + 1 - first_epoch;
     for (e, l) in &history {
         t.add_row([e.to_string(), format!("{l:.5}")]);

@@ -13,7 +13,6 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use clap::Args;
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use slotscope_core::binding::{BindingTable, OBJECTS};
@@ -356,12 +355,7 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
     )?;
     let steps_per_epoch = train.len().div_ceil(args.batch_size);
     let total_steps = args.epochs as usize * steps_per_epoch;
-    let bar = ProgressBar::new(total_steps as u64).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}  (eta {eta})",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar(total_steps as u64, "steps");
     eprintln!(
         "train-encoder: {} training images, {} held-out, role weights {:?}",
         train.len(),
@@ -420,10 +414,7 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
     } else {
         binding_report(&loaded, &heldout, &cameras)?
     };
-    let mut losses = Table::new();
-    losses
-        .load_preset(UTF8_FULL_CONDENSED)
-        .set_header(["epoch", "mean loss"]);
+    let mut losses = crate::term::table(["epoch", "mean loss"]);
     for (e, l) in &curve {
         losses.add_row([e.to_string(), format!("{l:.4}")]);
     }

@@ -9,7 +9,6 @@ use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use indicatif::{ProgressBar, ProgressStyle};
 use slotscope_core::encoders::Precision;
 use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
@@ -130,8 +129,7 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let version = torch.torch.clone();
     torch.finish()?;
     let [infer, torch_infer, infer_bf16, torch_bf16, train, torch_train] = t.map(median);
-    let mut table = Table::new();
-    table.load_preset(UTF8_FULL_CONDENSED).set_header([
+    let mut table = crate::term::table([
         format!("{preset} policy (2d-exact)"),
         "candle (ms)".into(),
         "PyTorch (ms)".into(),

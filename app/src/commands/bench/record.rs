@@ -8,7 +8,6 @@ use crate::rollout::{run_episode, Actor, Loop};
 use crate::sim::{self, EnvId, Sim, SimConfig};
 use anyhow::{bail, Result};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use slotscope_core::encoders::{Encoder, EncoderKind};
 use slotscope_core::EpisodeInfo;
 use std::path::PathBuf;
@@ -92,8 +91,7 @@ pub fn run(args: &BenchRecordArgs) -> Result<()> {
     let dir = std::env::temp_dir().join("slotscope-bench-record");
     std::fs::create_dir_all(&dir)?;
     episode_plain(&mut s, &actions, None)?; // warm-up
-    let mut table = Table::new();
-    table.load_preset(UTF8_FULL_CONDENSED).set_header([
+    let mut table = crate::term::table([
         "episode",
         "without logging (ms/step)",
         "with logging (ms/step)",

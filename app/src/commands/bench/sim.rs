@@ -7,7 +7,6 @@
 use crate::sim::{self, EnvId, Sim, SimConfig};
 use anyhow::{bail, Result};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use std::time::Instant;
 
 #[derive(Args, Debug)]
@@ -28,8 +27,7 @@ pub fn run(args: &BenchSimArgs) -> Result<()> {
     let Some(actions) = sim::plan_expert(args.env, SEED)? else {
         bail!("the motion planner found no solution for seed {SEED}");
     };
-    let mut table = Table::new();
-    table.load_preset(UTF8_FULL_CONDENSED).set_header([
+    let mut table = crate::term::table([
         "env",
         "cameras",
         "resolution",

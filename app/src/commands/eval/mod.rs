@@ -16,7 +16,6 @@ use crate::session::{check_run_matches, policy_encoder, CheckpointInfo};
 use crate::sim::EnvId;
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use slotscope_core::evaluation::held_out_block;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -309,8 +308,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
 }
 
 pub fn summary_table(r: &Report) -> String {
-    let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+    let mut t = crate::term::table([
         "block",
         "checkpoint",
         "episodes",

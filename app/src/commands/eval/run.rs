@@ -14,7 +14,7 @@ use crate::sim::trajectory::TrajectoryWriter;
 use crate::sim::{EnvId, Sim, SimConfig};
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use slotscope_core::encoders::{Encoder, EncoderKind};
 use slotscope_core::evaluation::{shard, BlockSummary, EpisodeResult};
 use slotscope_core::EpisodeInfo;
@@ -67,12 +67,7 @@ impl Executor {
             std::fs::File::create(&path)
                 .with_context(|| format!("cannot write {}", path.display()))?,
         );
-        let interrupted = Arc::new(AtomicBool::new(false));
-        {
-            let flag = interrupted.clone();
-            ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
-                .context("installing the Ctrl-C handler")?;
-        }
+        let interrupted = crate::term::on_interrupt()?;
         Ok(Executor {
             settings,
             shard,
@@ -189,12 +184,7 @@ impl Executor {
             })
             .collect();
         let total: usize = todo.iter().map(|t| t.1.len()).sum();
-        let bar = ProgressBar::new(total as u64).with_style(
-            ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
-            )
-            .unwrap(),
-        );
+        let bar = crate::term::bar(total as u64, "episodes");
         bar.set_message("loading the encoder and the simulator");
         bar.enable_steady_tick(std::time::Duration::from_millis(200));
         self.load()?;

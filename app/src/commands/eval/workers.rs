@@ -5,7 +5,6 @@
 use super::run::{EpisodeLine, Executor};
 use super::{merge_reports, BlockReport, Plan, Report};
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -92,12 +91,7 @@ pub fn run(
         });
     }
     let total: usize = plan.blocks.iter().map(|b| b.seeds.len()).sum();
-    let bar = ProgressBar::new(total as u64).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
-        )
-        .unwrap(),
-    );
+    let bar = crate::term::bar(total as u64, "episodes");
     bar.enable_steady_tick(Duration::from_millis(200));
     loop {
         for w in workers.iter_mut().filter(|w| w.status.is_none()) {
