@@ -44,6 +44,92 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
     result.with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// An output written over time (a `.rrd` that grows episode by episode): the bytes go to
+/// [`Staged::path`], a temporary name beside the target, until [`Staged::promote`] renames it
+/// over the target — so a run that fails before its first result leaves the old file intact.
+/// A device or FIFO is written in place; a symlink is written through to its target.
+pub struct Staged {
+    write_to: PathBuf,
+    target: PathBuf,
+    promoted: std::sync::atomic::AtomicBool,
+}
+
+impl Staged {
+    pub fn new(path: &Path) -> Staged {
+        let target = resolved(path);
+        let special = std::fs::metadata(&target).is_ok_and(|m| !m.is_file() && !m.is_dir());
+        let write_to = if special {
+            target.clone()
+        } else {
+            let name = target
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "out".into());
+            target.with_file_name(format!(".{name}.partial-{}", std::process::id()))
+        };
+        Staged {
+            promoted: (write_to == target).into(),
+            write_to,
+            target,
+        }
+    }
+
+    /// Where the bytes go now.
+    pub fn path(&self) -> &Path {
+        &self.write_to
+    }
+
+    /// Moves the output to its target (once; later calls do nothing). An open writer keeps
+    /// writing to the same file, now under the target's name.
+    pub fn promote(&self) -> Result<()> {
+        use std::sync::atomic::Ordering;
+        if !self.promoted.swap(true, Ordering::SeqCst) {
+            std::fs::rename(&self.write_to, &self.target).with_context(|| {
+                format!("cannot move {} to {}", self.write_to.display(), self.target.display())
+            })?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Staged {
+    /// A output never promoted (nothing finished) is removed: the old file stays as it was.
+    fn drop(&mut self) {
+        if !*self.promoted.get_mut() {
+            let _ = std::fs::remove_file(&self.write_to);
+        }
+    }
+}
+
+/// Bytes free (for this user) on the file system holding `path`, if it can be asked.
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: a valid C string and a zeroed out-parameter of the right type.
+    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
+}
+
+/// Whether the file system holding `path` has no space left (what a writer thread that only
+/// says "shut down prematurely" most often means).
+pub fn disk_full(path: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_bytes()) else {
+        return false;
+    };
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: a valid C string and a zeroed out-parameter of the right type.
+    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0) && st.f_bavail == 0
+}
+
 /// [`write_atomic`] for bytes in memory.
 pub fn write_bytes(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
     write_atomic(path, |tmp| Ok(std::fs::write(tmp, bytes.as_ref())?))

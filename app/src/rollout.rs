@@ -52,8 +52,9 @@ pub struct Verdict {
 }
 
 impl Finished {
-    /// Classifies the episode; a failure cut at the step limit `limit` says so.
-    pub fn verdict(&self, thresholds: &Thresholds, limit: Option<u32>) -> Result<Verdict> {
+    /// Classifies the episode; a failure cut at the step limit says so, naming it as
+    /// `limit` does (`--max-steps 20`).
+    pub fn verdict(&self, thresholds: &Thresholds, limit: Option<&str>) -> Result<Verdict> {
         let steps = self.steps;
         let classification = (steps > 0)
             .then(|| classify(&self.trace, thresholds))
@@ -64,9 +65,7 @@ impl Finished {
             (Some(c), end) => Outcome::Failure {
                 steps,
                 reason: match (end, limit) {
-                    (End::StepLimit, Some(n)) => {
-                        format!("{}, stopped at the step limit {n}", c.describe())
-                    }
+                    (End::StepLimit, Some(n)) => format!("{}, stopped at {n}", c.describe()),
                     _ => c.describe(),
                 },
             },

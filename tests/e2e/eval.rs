@@ -88,11 +88,75 @@ fn eval_runs_held_out_episodes_and_shards_merge_to_the_same_report() {
         merged.to_str().unwrap(),
     ]);
     assert!(!o.status.success(), "a shard merged twice must be refused");
+    let o = run(&["merge", s0.to_str().unwrap(), s1.to_str().unwrap(), "--out", s0.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("one of the shards"), "{}", text(&o));
+    assert_eq!(episodes(&s0).len(), 1, "the shard is untouched");
     // Workers run one thread each (the others two): MKL sums in another order, so the
     // kinematic metrics may differ in the last digits; everything else is exact.
     let workers = eval(&["--workers", "2"], "workers");
     same_rows(&episodes(&workers), &want);
     assert_eq!(recordings(&workers.join("failures.rrd")).len(), 2);
+
+    // kill -9 after the first episode: the rerun keeps it, runs only the second, and the
+    // report is the uninterrupted one's; other settings are refused, --restart starts over.
+    let resumed = dir.join("resumed");
+    let mut child = bin()
+        .args([
+            "eval",
+            "--policy",
+            ckpt.to_str().unwrap(),
+            "--episodes",
+            "2",
+        ])
+        .args(["--max-steps", "12", "--out", resumed.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let jsonl = resumed.join("episodes.jsonl");
+    let lines = || std::fs::read_to_string(&jsonl).map_or(0, |t| t.lines().count());
+    while lines() == 0 {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "eval ended before it was killed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert_eq!(lines(), 1);
+    let again = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--policy",
+            ckpt.to_str().unwrap(),
+            "--episodes",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--out", resumed.to_str().unwrap()]);
+        run(&args)
+    };
+    let o = again(&["--max-steps", "12"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("resuming: 1 episodes"), "{}", text(&o));
+    assert_eq!(episodes(&resumed), want);
+    assert_eq!(lines(), 2, "nothing duplicated");
+    let failures = recordings(&resumed.join("failures.rrd")).len();
+    assert!((1..=2).contains(&failures), "{failures} failures logged");
+    let o = again(&["--max-steps", "13"]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("other settings") && text(&o).contains("--restart"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(episodes(&resumed), want, "a refused run changes nothing");
+    let o = again(&["--max-steps", "12", "--restart"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(!text(&o).contains("resuming"), "{}", text(&o));
+    assert_eq!(episodes(&resumed), want);
+    assert_eq!(recordings(&resumed.join("failures.rrd")).len(), 2);
 }
 
 #[test]

@@ -362,12 +362,12 @@ fn record_episode(
         Some(&mut log),
         |step, _| {
             bar.set_message(format!("seed {seed}: step {step}"));
-            Ok(())
+            file.check_space()
         },
         &mut crate::rollout::no_frames,
     )?;
     let step = done.steps;
-    let v = done.verdict(thresholds, Some(args.max_steps))?;
+    let v = done.verdict(thresholds, Some(&format!("--max-steps {}", args.max_steps)))?;
     v.end_log(log, step)?;
     let (verdict, outcome) = (v.classification, v.outcome);
     file.flush()?;

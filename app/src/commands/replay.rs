@@ -171,6 +171,9 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             &lp,
             Some(&mut log),
             |step, sim| {
+                if let Target::File(f) = &target {
+                    f.check_space()?;
+                }
                 match rec.state_diff(sim, step)? {
                     Some(d) => {
                         worst = worst.max(d);

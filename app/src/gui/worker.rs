@@ -250,7 +250,7 @@ impl State {
                 seed,
                 &lp,
                 Some(&mut log),
-                |_, _| Ok(()),
+                |_, _| file.check_space(),
                 &mut on_frame,
             )?;
             let v = done.verdict(&thresholds, None)?;

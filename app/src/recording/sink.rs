@@ -6,11 +6,16 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-/// The output file. Opening it creates (truncates) the file, so an unwritable path fails
-/// before any simulation starts. The footer is written when the last handle is dropped.
+/// The output file, written under a temporary name beside it until the first episode is
+/// flushed ([`crate::files::Staged`]): a run that fails before that (a bad checkpoint, a bad
+/// resolution) leaves an existing recording untouched. Creating it probes writability, so an
+/// unwritable path fails before any simulation starts. The footer is written when the last
+/// handle is dropped.
 #[derive(Clone)]
 pub struct RrdFile {
+    // Field order: the sink (and its footer) is dropped before an unpromoted stage is removed.
     sink: Arc<FileSink>,
+    stage: Arc<crate::files::Staged>,
     path: PathBuf,
 }
 
@@ -21,17 +26,22 @@ impl RrdFile {
                 format!("cannot create the folder for --out {}", path.display())
             })?;
         }
+        if path.is_dir() {
+            anyhow::bail!("--out {} is a folder: give a .rrd file path", path.display());
+        }
+        let stage = crate::files::Staged::new(path);
         // Probe writability ourselves: the sink would only log a failure on its thread.
-        std::fs::File::create(path).with_context(|| {
+        std::fs::File::create(stage.path()).with_context(|| {
             format!(
                 "cannot write --out {}: choose a writable path",
                 path.display()
             )
         })?;
-        let sink =
-            FileSink::new(path).with_context(|| format!("cannot open --out {}", path.display()))?;
+        let sink = FileSink::new(stage.path())
+            .with_context(|| format!("cannot open --out {}", path.display()))?;
         Ok(RrdFile {
             sink: Arc::new(sink),
+            stage: Arc::new(stage),
             path: path.to_owned(),
         })
     }
@@ -63,11 +73,39 @@ impl RrdFile {
         self.sink.send_all(msgs);
     }
 
-    /// Waits until everything sent so far is on disk.
+    /// Fails while there is still room to stop cleanly when the file's device is nearly full:
+    /// Rerun's writer thread dies on ENOSPC and the log calls after it wait forever.
+    pub fn check_space(&self) -> Result<()> {
+        const MARGIN: u64 = 16 << 20;
+        match crate::files::free_bytes(&self.path) {
+            Some(free) if free < MARGIN => anyhow::bail!(
+                "cannot write {}: no space left on the device (ENOSPC; {} KiB free, slotscope stops at {} MiB): \
+                 free space and run again (the episodes finished before this one are in the file)",
+                self.path.display(),
+                free >> 10,
+                MARGIN >> 20
+            ),
+            _ => Ok(()),
+        }
+    }
+
+    /// Waits until everything sent so far is on disk, then (the first time) moves the file
+    /// to its path: from here on it holds finished work.
     pub fn flush(&self) -> Result<()> {
         self.sink
             .flush_blocking(Duration::from_secs(60))
-            .map_err(|e| anyhow::anyhow!("flushing {}: {e:?}", self.path.display()))
+            .map_err(|e| {
+                if crate::files::disk_full(&self.path) {
+                    anyhow::anyhow!(
+                        "cannot write {}: no space left on the device (ENOSPC); free space and run again \
+                         (the episodes before this one are in the file)",
+                        self.path.display()
+                    )
+                } else {
+                    anyhow::anyhow!("cannot write {}: {e:?}", self.path.display())
+                }
+            })?;
+        self.stage.promote()
     }
 }
 

@@ -4,6 +4,7 @@
 //! `slotscope merge` joins the parts; `--workers N` does both on this machine.
 
 mod report;
+mod resume;
 mod run;
 mod workers;
 
@@ -69,6 +70,10 @@ pub struct EvalArgs {
     /// Failure-taxonomy thresholds (default: assets/config/taxonomy.toml).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
+    /// Start over in --out instead of resuming: by default the episodes an earlier run with
+    /// the same settings finished there (`episodes.jsonl`) are kept and not run again.
+    #[arg(long)]
+    pub restart: bool,
     /// Internal (`--workers`): run the blocks of this plan file.
     #[arg(long, hide = true)]
     pub plan: Option<PathBuf>,
@@ -236,14 +241,38 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
 
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let earlier = resume::open(&args.out, &settings, args.restart)?;
+    if !earlier.is_empty() {
+        eprintln!(
+            "resuming: {} episodes an earlier run finished in {} are kept (--restart starts over)",
+            earlier.len(),
+            args.out.display()
+        );
+    }
+    resume::save_settings(&args.out, &settings)?;
     let file = RrdFile::create(&args.out.join("failures.rrd"))?;
-    let mut exec = run::Executor::new(settings.clone(), &args.out, file, shard)?;
-    let mut phase = |plan: Plan| -> Result<(Vec<BlockReport>, bool)> {
-        if args.workers > 1 {
-            workers::run(&plan, args.workers, &args.out, &mut exec)
-        } else {
-            exec.run(&plan)
+    for f in &earlier.failures {
+        if let Err(e) = file.append_rrd(f) {
+            eprintln!(
+                "warning: {} could not be joined ({e:#}); it stays there",
+                f.display()
+            );
         }
+    }
+    let resumed = (!earlier.is_empty()).then(|| earlier.trajectories.clone());
+    let mut exec = run::Executor::new(settings.clone(), &args.out, file, shard, resumed)?;
+    let mut phase = |plan: Plan| -> Result<(Vec<BlockReport>, bool)> {
+        let (new, stop) = if args.workers > 1 {
+            workers::run(
+                &earlier.remaining(&plan),
+                args.workers,
+                &args.out,
+                &mut exec,
+            )?
+        } else {
+            exec.run(&plan, &earlier)?
+        };
+        Ok((earlier.complete(&plan, new), stop))
     };
     let mut done = Vec::new();
     let mut interrupted = false;
@@ -344,6 +373,19 @@ pub fn summary_table(r: &Report) -> String {
 
 /// `slotscope merge`: shard reports (and their failures.rrd) into one folder.
 pub fn merge(args: &MergeArgs) -> Result<()> {
+    // Merging into one of the shards would overwrite it while it is read.
+    let out = std::path::absolute(&args.out)?;
+    let same = |d: &Path| {
+        std::fs::canonicalize(d).ok() == std::fs::canonicalize(&out).ok() || std::path::absolute(d).ok().as_ref() == Some(&out)
+    };
+    if let Some(d) = args.shards.iter().find(|d| same(d)) {
+        bail!(
+            "--out {} is one of the shards being merged ({}): give a new folder, e.g. --out {}-merged",
+            args.out.display(),
+            d.display(),
+            args.out.display()
+        );
+    }
     let parts: Vec<Report> = args
         .shards
         .iter()

@@ -3,6 +3,7 @@
 //! Ctrl-C loses nothing, and `--workers` reads progress from it); failed episodes go to
 //! `failures.rrd` with their taxonomy label.
 
+use super::resume::Earlier;
 use super::EvalArgs;
 use super::{BlockReport, Plan, Report, Settings};
 use crate::args::parse_shard;
@@ -49,6 +50,8 @@ pub struct Executor {
     trajectories: Option<TrajectoryWriter>,
     /// `--workers`: their trajectory files, merged into `episodes.h5` at the end.
     pub worker_trajectories: Vec<PathBuf>,
+    /// A resumed run's earlier trajectory files, merged with the new ones at the end.
+    earlier_trajectories: Vec<PathBuf>,
     out: PathBuf,
     interrupted: Arc<AtomicBool>,
     run_id: String,
@@ -56,16 +59,24 @@ pub struct Executor {
 }
 
 impl Executor {
+    /// `earlier`: a resumed run's trajectory files (its episodes.jsonl is appended to).
     pub fn new(
         settings: Settings,
         out: &Path,
         file: RrdFile,
         shard: Option<(usize, usize)>,
+        earlier: Option<Vec<PathBuf>>,
     ) -> Result<Executor> {
         let path = out.join("episodes.jsonl");
+        let opened = match earlier {
+            Some(_) => std::fs::File::options()
+                .append(true)
+                .create(true)
+                .open(&path),
+            None => std::fs::File::create(&path),
+        };
         let jsonl = std::io::BufWriter::new(
-            std::fs::File::create(&path)
-                .with_context(|| format!("cannot write {}", path.display()))?,
+            opened.with_context(|| format!("cannot write {}", path.display()))?,
         );
         let interrupted = crate::term::on_interrupt()?;
         Ok(Executor {
@@ -79,6 +90,7 @@ impl Executor {
             calibration: None,
             trajectories: None,
             worker_trajectories: Vec::new(),
+            earlier_trajectories: earlier.unwrap_or_default(),
             out: out.to_owned(),
             interrupted,
             run_id: format!(
@@ -117,12 +129,49 @@ impl Executor {
         Ok(self.jsonl.flush()?)
     }
 
-    /// Writes the footer of failures.rrd and joins the workers' trajectory files.
+    /// Where this process's trajectories go: `episodes.h5`, or beside it when earlier or
+    /// workers' files are joined into it at the end.
+    fn own_stem(&self) -> PathBuf {
+        match self.earlier_trajectories.is_empty() {
+            true => self.out.join("episodes"),
+            false => self.out.join("episodes-new"),
+        }
+    }
+
+    /// Writes the footer of failures.rrd and joins the trajectory files (earlier runs',
+    /// this one's, the workers') into `episodes.h5`.
     pub fn finish(self) -> Result<()> {
         self.file.flush()?;
+        let own = self
+            .trajectories
+            .is_some()
+            .then(|| self.own_stem().with_extension("h5"));
         drop(self.trajectories);
-        if !self.worker_trajectories.is_empty() {
-            crate::sim::trajectory::merge(&self.worker_trajectories, &self.out.join("episodes"))?;
+        if self.worker_trajectories.is_empty() && self.earlier_trajectories.is_empty() {
+            return Ok(());
+        }
+        let new: Vec<PathBuf> = own.into_iter().chain(self.worker_trajectories).collect();
+        let all: Vec<PathBuf> = self
+            .earlier_trajectories
+            .iter()
+            .cloned()
+            .chain(new.clone())
+            .collect();
+        let stem = self.out.join("episodes");
+        if let Err(e) = crate::sim::trajectory::merge(&all, &stem) {
+            // An earlier run killed inside a write can leave an unreadable file: keep it
+            // aside, join the rest.
+            eprintln!(
+                "warning: the earlier runs' trajectories could not be joined ({e:#}); they stay in {}",
+                self.out.display()
+            );
+            crate::sim::trajectory::merge(&new, &stem)?;
+        }
+        for p in new.iter().filter(|p| {
+            p.starts_with(&self.out) && p.file_stem().is_some_and(|s| s == "episodes-new")
+        }) {
+            let _ = std::fs::remove_file(p);
+            let _ = std::fs::remove_file(p.with_extension("json"));
         }
         Ok(())
     }
@@ -144,7 +193,7 @@ impl Executor {
             self.sim = Some(Sim::new(cfg)?);
             self.calibration = Some(crate::session::load_calibration(&s.calibration)?);
             self.trajectories = Some(TrajectoryWriter::create(
-                &self.out.join("episodes"),
+                &self.own_stem(),
                 env,
                 s.max_steps,
                 "slotscope eval",
@@ -170,20 +219,31 @@ impl Executor {
 
     /// Runs this process's shard of every block. Returns the block reports and whether
     /// Ctrl-C stopped it early.
-    pub fn run(&mut self, plan: &Plan) -> Result<(Vec<BlockReport>, bool)> {
+    /// `earlier`: episodes a resumed run finished, skipped (after sharding, so a shard keeps
+    /// its seeds).
+    pub fn run(&mut self, plan: &Plan, earlier: &Earlier) -> Result<(Vec<BlockReport>, bool)> {
         let todo: Vec<(usize, Vec<u64>)> = plan
             .blocks
             .iter()
             .enumerate()
             .map(|(i, b)| {
-                let seeds = match self.shard {
+                let mut seeds = match self.shard {
                     Some((k, n)) => shard(&b.seeds, k, n),
                     None => b.seeds.clone(),
                 };
+                seeds.retain(|&s| !earlier.done(&b.name, &b.checkpoint, s));
                 (i, seeds)
             })
             .collect();
         let total: usize = todo.iter().map(|t| t.1.len()).sum();
+        if total == 0 {
+            let reports = plan.blocks.iter().map(|b| BlockReport {
+                block: b.clone(),
+                episodes: Vec::new(),
+                summary: BlockSummary::of(&[]),
+            });
+            return Ok((reports.collect(), false));
+        }
         let bar = crate::term::bar(total as u64, "episodes");
         bar.set_message("loading the encoder and the simulator");
         bar.enable_steady_tick(std::time::Duration::from_millis(200));
@@ -265,6 +325,7 @@ impl Executor {
         let interrupted = self.interrupted.clone();
         let index = self.episodes_logged;
         let run_id = self.run_id.clone();
+        self.file.check_space()?;
         self.agent(ckpt)?;
         let (sim, encoder, agent) = (
             self.sim.as_mut().expect("loaded"),
@@ -306,7 +367,7 @@ impl Executor {
         if done.end == End::Interrupted {
             return Ok(None);
         }
-        let v = done.verdict(&thresholds, Some(max_steps))?;
+        let v = done.verdict(&thresholds, Some(&format!("the step limit {max_steps}")))?;
         let Some(c) = v.classification.clone() else {
             anyhow::bail!("seed {seed}: the episode ended before its first step");
         };
@@ -351,8 +412,8 @@ pub fn child(plan_path: &Path, args: &EvalArgs) -> Result<ExitCode> {
     let shard = args.shard.as_deref().map(parse_shard).transpose()?;
     std::fs::create_dir_all(&args.out)?;
     let file = RrdFile::create(&args.out.join("failures.rrd"))?;
-    let mut exec = Executor::new(plan.settings.clone(), &args.out, file, shard)?;
-    let (blocks, interrupted) = exec.run(&plan)?;
+    let mut exec = Executor::new(plan.settings.clone(), &args.out, file, shard, None)?;
+    let (blocks, interrupted) = exec.run(&plan, &Earlier::default())?;
     exec.finish()?;
     Report::new(
         plan.settings,
