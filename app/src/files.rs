@@ -85,7 +85,11 @@ impl Staged {
         use std::sync::atomic::Ordering;
         if !self.promoted.swap(true, Ordering::SeqCst) {
             std::fs::rename(&self.write_to, &self.target).with_context(|| {
-                format!("cannot move {} to {}", self.write_to.display(), self.target.display())
+                format!(
+                    "cannot move {} to {}",
+                    self.write_to.display(),
+                    self.target.display()
+                )
             })?;
         }
         Ok(())
@@ -111,7 +115,8 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
     let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
     let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
     // SAFETY: a valid C string and a zeroed out-parameter of the right type.
-    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
+    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0)
+        .then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
 
 /// Whether the file system holding `path` has no space left (what a writer thread that only

@@ -257,3 +257,67 @@ fn interrupt_keeps_finished_episodes(signal: i32, name: &str) {
         "the finished episode is not in the file"
     );
 }
+
+/// A record run that fails before its first episode (here: a checkpoint that is not one)
+/// leaves an existing recording as it was, and no temporary file beside it.
+#[test]
+fn a_failed_record_keeps_the_old_recording() {
+    let dir = scratch("keep-old-rrd");
+    let out = dir.join("old.rrd");
+    std::fs::write(&out, b"an earlier recording").unwrap();
+    let o = run(&[
+        "record",
+        "--policy",
+        dir.join("no-such-ckpt").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("not a checkpoint folder"), "{}", text(&o));
+    assert_eq!(std::fs::read(&out).unwrap(), b"an earlier recording");
+    let left: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(left, ["old.rrd"], "{left:?}");
+}
+
+/// A full disk: one line naming the file and ENOSPC, a non-zero exit, no hang (Rerun's
+/// writer thread dies on ENOSPC and later log calls would wait forever). Needs a small
+/// tmpfs: skipped, saying so, where mounting is not allowed.
+#[test]
+fn a_full_disk_names_enospc_and_the_file() {
+    let dir = scratch("full-disk");
+    let mnt = dir.join("mnt");
+    std::fs::create_dir_all(&mnt).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=256k", "tmpfs"])
+        .arg(&mnt)
+        .output();
+    if !mounted.as_ref().is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: cannot mount a 256 KiB tmpfs here (needs root): {mounted:?}");
+        return;
+    }
+    let out = mnt.join("x.rrd");
+    let o = run(&[
+        "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
+        "--episodes",
+        "1",
+        "--resolution",
+        "128",
+        "--max-steps",
+        "30",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let _ = std::process::Command::new("umount").arg(&mnt).status();
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(
+        t.contains("ENOSPC") && t.contains(out.to_str().unwrap()),
+        "{t}"
+    );
+}

@@ -88,8 +88,18 @@ fn eval_runs_held_out_episodes_and_shards_merge_to_the_same_report() {
         merged.to_str().unwrap(),
     ]);
     assert!(!o.status.success(), "a shard merged twice must be refused");
-    let o = run(&["merge", s0.to_str().unwrap(), s1.to_str().unwrap(), "--out", s0.to_str().unwrap()]);
-    assert!(!o.status.success() && text(&o).contains("one of the shards"), "{}", text(&o));
+    let o = run(&[
+        "merge",
+        s0.to_str().unwrap(),
+        s1.to_str().unwrap(),
+        "--out",
+        s0.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && text(&o).contains("one of the shards"),
+        "{}",
+        text(&o)
+    );
     assert_eq!(episodes(&s0).len(), 1, "the shard is untouched");
     // Workers run one thread each (the others two): MKL sums in another order, so the
     // kinematic metrics may differ in the last digits; everything else is exact.

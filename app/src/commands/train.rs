@@ -23,6 +23,14 @@ use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// Whether `train` Z-scores the visual tokens.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TokenNorm {
+    Auto,
+    On,
+    Off,
+}
+
 /// The initialisation of the policy's layers outside the GPT.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Init {
@@ -61,6 +69,13 @@ pub struct TrainArgs {
     /// How the layers outside the GPT start (the GPT itself always gets LeRobot's init).
     #[arg(long, value_enum, default_value = "gpt-only")]
     pub init: Init,
+    /// Z-score the visual tokens per token and component (statistics in normalization.json,
+    /// applied at rollout too). `auto`: for `state` tokens only, the paper's encoders' tokens
+    /// enter unchanged. Slot tokens vary little over an episode against their offsets between
+    /// slots (spot-small: ~0.15 of a 0.62 std), so `on` puts the cube's motion on the scale the
+    /// learner sees.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub normalize_tokens: TokenNorm,
     /// Dropout in training (default: the config's, 0.1). With 0 a run is fully
     /// deterministic, so a resumed run is bit-identical to an uninterrupted one.
     #[arg(long)]
@@ -244,11 +259,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .flat_map(|dm| dm.proprio.iter().map(|p| &p[..]))
         .collect();
     let manifest_json = read_manifest(&args.features)?;
-    let state_tokens = manifest_json["encoder"] == "state";
+    let zscore_tokens = match args.normalize_tokens {
+        TokenNorm::Auto => manifest_json["encoder"] == "state",
+        TokenNorm::On => true,
+        TokenNorm::Off => false,
+    };
     let norm = Normalization {
         action_joints: ZScore::fit(&all_actions),
         proprio: ZScore::fit(&all_proprio),
-        visual: state_tokens.then(|| fit_visual(&demos)).transpose()?,
+        visual: zscore_tokens.then(|| fit_visual(&demos)).transpose()?,
     };
     if let Some(z) = &norm.visual {
         for dm in demos.iter_mut() {

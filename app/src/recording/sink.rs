@@ -27,7 +27,10 @@ impl RrdFile {
             })?;
         }
         if path.is_dir() {
-            anyhow::bail!("--out {} is a folder: give a .rrd file path", path.display());
+            anyhow::bail!(
+                "--out {} is a folder: give a .rrd file path",
+                path.display()
+            );
         }
         let stage = crate::files::Staged::new(path);
         // Probe writability ourselves: the sink would only log a failure on its thread.

@@ -376,7 +376,8 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     // Merging into one of the shards would overwrite it while it is read.
     let out = std::path::absolute(&args.out)?;
     let same = |d: &Path| {
-        std::fs::canonicalize(d).ok() == std::fs::canonicalize(&out).ok() || std::path::absolute(d).ok().as_ref() == Some(&out)
+        std::fs::canonicalize(d).ok() == std::fs::canonicalize(&out).ok()
+            || std::path::absolute(d).ok().as_ref() == Some(&out)
     };
     if let Some(d) = args.shards.iter().find(|d| same(d)) {
         bail!(
