@@ -61,7 +61,8 @@ def modules(src_dir: Path) -> dict:
 
 def expand(tree: str):
     """`a::{b, c::{d, e}}` → ['a::b', 'a::c::d', 'a::c::e']."""
-    tree = tree.replace(" ", "").replace("\n", "")
+    tree = re.sub(r"\s+", " ", tree)
+    tree = re.sub(r"\s*(::|[{},])\s*", r"\1", tree).strip()
     depth, start = 0, None
     for i, ch in enumerate(tree):
         if ch == "{":
@@ -165,8 +166,8 @@ def graph(crate: str, src_dir: Path):
                 if re.search(rf"\b{name}::", text):
                     foreign[mod].add(name)
             for p in paths:
-                p = re.sub(r"\bas\s*\w+$", "", p.replace("as", " as ")).strip().rstrip(":*")
-                target = resolve(p.split(" ")[0], here, mods)
+                p = re.sub(r"\s+as\s+\w+$", "", p).strip().rstrip(":*")
+                target = resolve(p, here, mods)
                 if target is None:
                     continue
                 target = file_module(target, mods)

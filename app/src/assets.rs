@@ -109,18 +109,6 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(format!("{:x}", Sha256::digest(&bytes)))
 }
 
-/// `record`'s policy when none is given: the bundled one where it was trained (PickCube-v1,
-/// checked first), else the motion planner.
-pub fn default_policy(env: crate::sim::EnvId) -> Result<crate::args::PolicySource> {
-    Ok(match env {
-        crate::sim::EnvId::PickCube => {
-            verify()?;
-            crate::args::PolicySource::Checkpoint(policy_checkpoint())
-        }
-        crate::sim::EnvId::StackCube => crate::args::PolicySource::Expert,
-    })
-}
-
 /// The weights an encoder takes when none are given: the bundled file for `spot-small`.
 pub fn default_weights(kind: slotscope_core::encoders::EncoderKind) -> Option<PathBuf> {
     use slotscope_core::encoders::EncoderKind as K;

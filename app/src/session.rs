@@ -284,6 +284,18 @@ pub fn open_policy(
     Ok((ckpt, choice))
 }
 
+/// `record`'s policy when none is given: the bundled one where it was trained (PickCube-v1,
+/// checked first), else the motion planner.
+pub fn default_policy(env: EnvId) -> Result<crate::args::PolicySource> {
+    Ok(match env {
+        EnvId::PickCube => {
+            crate::assets::verify()?;
+            crate::args::PolicySource::Checkpoint(crate::assets::policy_checkpoint())
+        }
+        EnvId::StackCube => crate::args::PolicySource::Expert,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

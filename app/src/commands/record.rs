@@ -109,7 +109,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     let policy = match &args.policy {
         Some(p) => p.clone(),
         None if other_encoder => PolicySource::Expert,
-        None => crate::assets::default_policy(args.sim.env)?,
+        None => crate::session::default_policy(args.sim.env)?,
     };
     let opened = match &policy {
         PolicySource::Expert => None,

@@ -9,6 +9,15 @@ use slotscope_core::taxonomy::Thresholds;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+/// One line of `episodes.jsonl`.
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct EpisodeLine {
+    pub block: String,
+    pub checkpoint: PathBuf,
+    #[serde(flatten)]
+    pub result: EpisodeResult,
+}
+
 /// Everything that must be equal for two shard reports to be merged.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Settings {

@@ -2,7 +2,7 @@
 //! `episodes.jsonl`) are kept and not run again; its failures and trajectories are kept
 //! beside the new ones and joined at the end. A run with other settings is refused.
 
-use super::run::EpisodeLine;
+use super::report::EpisodeLine;
 use super::{BlockReport, Plan, Settings};
 use anyhow::{bail, Context, Result};
 use slotscope_core::evaluation::EpisodeResult;

@@ -3,6 +3,7 @@
 //! Ctrl-C loses nothing, and `--workers` reads progress from it); failed episodes go to
 //! `failures.rrd` with their taxonomy label.
 
+use super::report::EpisodeLine;
 use super::resume::Earlier;
 use super::EvalArgs;
 use super::{BlockReport, Plan, Report, Settings};
@@ -25,15 +26,6 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-
-/// One line of `episodes.jsonl`.
-#[derive(serde::Serialize, serde::Deserialize)]
-pub struct EpisodeLine {
-    pub block: String,
-    pub checkpoint: PathBuf,
-    #[serde(flatten)]
-    pub result: EpisodeResult,
-}
 
 pub struct Executor {
     settings: Settings,

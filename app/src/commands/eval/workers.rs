@@ -2,7 +2,8 @@
 //! one encoder each, the cores split between them), their progress read from their
 //! `episodes.jsonl`, their reports merged and their failures copied into this run's file.
 
-use super::run::{EpisodeLine, Executor};
+use super::report::EpisodeLine;
+use super::run::Executor;
 use super::{merge_reports, BlockReport, Plan, Report};
 use anyhow::{bail, Context, Result};
 use std::io::BufRead;
