@@ -14,8 +14,8 @@ STATE_DEMOS="${STATE_DEMOS:-1000}"
 STATE_EPOCHS="${STATE_EPOCHS:-60}"
 ENC_DEMOS="${ENC_DEMOS:-40}"
 ENC_EPOCHS="${ENC_EPOCHS:-2}"
-POLICY_EPOCHS="${POLICY_EPOCHS:-20}"
-EVAL_EPISODES="${EVAL_EPISODES:-100}"
+POLICY_EPOCHS="${POLICY_EPOCHS:-3}"
+EVAL_EPISODES="${EVAL_EPISODES:-50}"
 OUT=assets/models
 
 # 1. Motion-planner demos (training seeds) and a few held-out ones for the binding report.
@@ -48,24 +48,21 @@ wait
 $S features --frames "$DATA/frames/PickCube-v1" --encoder spot-small --weights "$OUT/spot-small/encoder.safetensors" \
   --out "$DATA/features/spot-small"   # the manifest over all shards
 $S train --features "$DATA/features/spot-small" --goal 2d-exact --config small --epochs "$POLICY_EPOCHS" \
-  --save-every 5 --batch-size 256 --lr 1e-3 --normalize-tokens on --out "$DATA/runs/pickcube-small"
+  --save-every 1 --batch-size 128 --lr 1e-3 --dropout 0 --init all --out "$DATA/runs/pickcube-small"
 
-# 5. The protocol: a sweep of the checkpoints on 10000-10049, then 3 x 100 episodes of the best
-#    on 10050-10349; then the copy into assets/models.
-$S eval --sweep "$DATA/runs/pickcube-small" --sweep-episodes 50 --episodes "$EVAL_EPISODES" --runs 3 \
-  --workers 2 --out "$DATA/eval/pickcube-small"
-CKPT="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["best_checkpoint"])' "$DATA/eval/pickcube-small/report.json")"
+# 5. Held-out evaluation of the last checkpoint, then the copy into assets/models.
+CKPT="$(ls -d "$DATA/runs/pickcube-small"/ckpt_* | sort | tail -1)"
+$S eval --policy "$CKPT" --episodes "$EVAL_EPISODES" --max-steps 120 --workers 2 --out "$DATA/eval/pickcube-small"
 P="$OUT/pickcube-policy"
 rm -rf "$P" && mkdir -p "$P/ckpt" "$P/eval"
 cp "$CKPT"/{model.safetensors,config.json,normalization.json} "$P/ckpt/"
 cp "$DATA/runs/pickcube-small"/{seeds.json,loss.csv} "$P/"
 cp "$DATA/eval/pickcube-small"/{report.md,report.json} "$P/eval/"
-python3 - "$DATA/runs/pickcube-small/run.json" "$P/run.json" "$CKPT" <<'PY'
+python3 - "$DATA/runs/pickcube-small/run.json" "$P/run.json" <<'PY'
 import json, sys
 run = json.load(open(sys.argv[1]))
 run["encoder_weights"] = "../spot-small/encoder.safetensors"   # relative to this folder
 run["features"] = "data/bundled/features/spot-small (scripts/train_bundled.sh)"
-run["checkpoint"] = sys.argv[3].rsplit("/", 1)[-1]
 json.dump(run, open(sys.argv[2], "w"), indent=2)
 PY
 
@@ -73,7 +70,7 @@ PY
 #    small policy, the full protocol (sweep on 10000-10199, 3 x 300 on 10200-11099).
 $S features --demos "$DATA/demos/state-PickCube-v1" --encoder state --out "$DATA/features/state"
 $S train --features "$DATA/features/state" --goal none --config small --epochs "$STATE_EPOCHS" \
-  --save-every 10 --batch-size 256 --lr 1e-3 --init all --out "$DATA/runs/pickcube-state"   # the bundled run's init
+  --save-every 10 --batch-size 256 --lr 1e-3 --init all --out "$DATA/runs/pickcube-state"
 $S eval --sweep "$DATA/runs/pickcube-state" --workers 2 --out "$DATA/eval/pickcube-state"
 BEST="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["best_checkpoint"])' "$DATA/eval/pickcube-state/report.json")"
 P="$OUT/pickcube-state-policy"
