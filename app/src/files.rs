@@ -97,7 +97,7 @@ impl Staged {
 }
 
 impl Drop for Staged {
-    /// A output never promoted (nothing finished) is removed: the old file stays as it was.
+    /// An output never promoted (nothing finished) is removed: the old file stays as it was.
     fn drop(&mut self) {
         if !*self.promoted.get_mut() {
             let _ = std::fs::remove_file(&self.write_to);
@@ -122,17 +122,7 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 /// Whether the file system holding `path` has no space left (what a writer thread that only
 /// says "shut down prematurely" most often means).
 pub fn disk_full(path: &Path) -> bool {
-    use std::os::unix::ffi::OsStrExt;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_bytes()) else {
-        return false;
-    };
-    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
-    // SAFETY: a valid C string and a zeroed out-parameter of the right type.
-    (unsafe { libc::statvfs(c.as_ptr(), &mut st) } == 0) && st.f_bavail == 0
+    free_bytes(path) == Some(0)
 }
 
 /// [`write_atomic`] for bytes in memory.
