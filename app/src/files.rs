@@ -21,6 +21,9 @@ fn resolved(path: &Path) -> PathBuf {
 }
 
 /// Writes `path` through `write(tmp)`, which creates the file it is given; see the module doc.
+/// The bytes are on disk (fsync) before the rename makes them the result, and the rename is
+/// on disk before this returns: a progress marker written after it never points at data a
+/// power cut could still take.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let target = resolved(path);
     if let Ok(m) = std::fs::metadata(&target) {
@@ -29,19 +32,97 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
             return write(&target).with_context(|| format!("cannot write {}", path.display()));
         }
     }
-    let name = target
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    let tmp = target.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    remove_stale_partials(&target);
+    let tmp = partial(&target);
     let result = write(&tmp).and_then(|()| {
+        std::fs::File::open(&tmp)
+            .and_then(|f| f.sync_all())
+            .with_context(|| format!("cannot flush {} to disk", tmp.display()))?;
+        crate::fault::point("files:before-rename");
         std::fs::rename(&tmp, &target)
-            .with_context(|| format!("cannot move {} to {}", tmp.display(), target.display()))
+            .with_context(|| format!("cannot move {} to {}", tmp.display(), target.display()))?;
+        sync_parent(&target);
+        Ok(())
     });
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result.with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Writes the folder `path` (a checkpoint) through `write(tmp)`, which fills the empty folder
+/// it is given; the folder appears under its name only complete. One already there (the same
+/// epoch of a run being redone) is replaced.
+pub fn write_dir_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    remove_stale_partials(path);
+    let tmp = partial(path);
+    let result = std::fs::create_dir_all(&tmp)
+        .with_context(|| format!("cannot create {}", tmp.display()))
+        .and_then(|()| write(&tmp))
+        .and_then(|()| {
+            crate::fault::point("files:before-dir-rename");
+            let old = path.with_file_name(format!(
+                ".{}.old-{}",
+                path.file_name().unwrap_or_default().to_string_lossy(),
+                std::process::id()
+            ));
+            let had = std::fs::rename(path, &old).is_ok();
+            std::fs::rename(&tmp, path)
+                .with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+            if had {
+                let _ = std::fs::remove_dir_all(&old);
+            }
+            sync_parent(path);
+            Ok(())
+        });
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    result.with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// `.NAME.partial-PID` beside `target`.
+fn partial(target: &Path) -> PathBuf {
+    let name = target
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    target.with_file_name(format!(".{name}.partial-{}", std::process::id()))
+}
+
+/// Removes what killed runs left of `target` (`.NAME.partial-PID` of a process that is gone).
+fn remove_stale_partials(target: &Path) {
+    let (Some(dir), Some(name)) = (target.parent(), target.file_name()) else {
+        return;
+    };
+    let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+    let prefix = format!(".{}.partial-", name.to_string_lossy());
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let n = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = n.strip_prefix(&prefix).and_then(|p| p.parse::<i32>().ok()) else {
+            continue;
+        };
+        // SAFETY: signal 0 only asks whether the process exists.
+        let alive = unsafe { libc::kill(pid, 0) } == 0;
+        if !alive || pid == std::process::id() as i32 {
+            let p = e.path();
+            let _ = std::fs::remove_file(&p).or_else(|_| std::fs::remove_dir_all(&p));
+        }
+    }
+}
+
+/// Makes a rename in `path`'s folder durable (best effort: not every file system can).
+fn sync_parent(path: &Path) {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
 }
 
 /// An output written over time (a `.rrd` that grows episode by episode): the bytes go to
@@ -61,11 +142,8 @@ impl Staged {
         let write_to = if special {
             target.clone()
         } else {
-            let name = target
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "out".into());
-            target.with_file_name(format!(".{name}.partial-{}", std::process::id()))
+            remove_stale_partials(&target);
+            partial(&target)
         };
         Staged {
             promoted: (write_to == target).into(),

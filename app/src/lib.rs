@@ -3,7 +3,7 @@
 //!
 //! Layers (ARCHITECTURE.md at the root has the rules): `cli` dispatches to `commands`; a
 //! command never imports another one; what two share lives beneath them (`session`,
-//! `rollout`, `tokens`, `data`, `args`, `term`, `assets`, `files`), and only `sim` talks to
+//! `rollout`, `tokens`, `data`, `args`, `term`, `assets`, `files`, `fault`), and only `sim` talks to
 //! Python, only `recording` to Rerun.
 
 pub mod args;
@@ -11,6 +11,7 @@ pub mod assets;
 pub mod cli;
 pub mod commands;
 pub mod data;
+pub mod fault;
 pub mod files;
 pub mod gui;
 pub mod recording;

@@ -226,9 +226,11 @@ pub fn load_checkpoint(
     };
     let cfg: PolicyConfig = serde_json::from_str(&read("config.json")?)?;
     let norm: Normalization = serde_json::from_str(&read("normalization.json")?)?;
-    let vb = unsafe {
-        VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, device)?
-    };
+    let weights = dir.join("model.safetensors");
+    let tensors = candle_core::safetensors::load(&weights, device)
+        .with_context(|| format!("cannot read {}", weights.display()))?;
+    slotscope_core::nn::check_finite(&tensors, &weights.display().to_string())?;
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
     Ok((Policy::new(&cfg, vb)?, cfg, norm))
 }
 

@@ -18,20 +18,20 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 ROBOT = {"PickCube-v1": "panda", "StackCube-v1": "panda"}
 
 
-def _readable_seeds(js: str) -> set:
-    """The seeds of a part file whose trajectories can be read back; raises if the .h5 is
-    unreadable as a whole (a hard kill while ManiSkill's writer held it open)."""
+def _readable_seeds(js: str) -> dict:
+    """{seed: steps} of a part file's trajectories that can be read back; raises if the .h5
+    is unreadable as a whole (a hard kill while ManiSkill's writer held it open)."""
     import h5py
 
     with open(js) as f:
         meta = json.load(f)
-    seeds = set()
+    seeds = {}
     with h5py.File(js[: -len(".json")] + ".h5", "r") as h5:
         for ep in meta["episodes"]:
             try:
                 g = h5[f"traj_{ep['episode_id']}"]
                 if len(g["actions"]) > 0 and "env_states" in g:
-                    seeds.add(int(ep["episode_seed"]))
+                    seeds[int(ep["episode_seed"])] = len(g["actions"])
             except (KeyError, OSError, ValueError):
                 pass
     return seeds
@@ -48,25 +48,62 @@ def recover(out_dir: str) -> list:
         return []
     with open(path) as f:
         done = {int(k): v for k, v in json.load(f).items()}
-    readable, repaired = set(), []
+    readable, repaired = {}, []
     for js in sorted(glob.glob(os.path.join(out_dir, "part-*.json"))):
         try:
-            readable |= _readable_seeds(js)
+            readable.update(_readable_seeds(js))
         except (OSError, ValueError, KeyError) as e:
             for p in (js, js[: -len(".json")] + ".h5"):
                 if os.path.exists(p):
                     os.replace(p, p + ".broken")
             repaired.append((os.path.basename(js[: -len(".json")]), str(e).splitlines()[0]))
     lost = [s for s, v in done.items() if v["ok"] and s not in readable]
+    # A kill between a demo's flush and its mark leaves it kept but not marked: mark it, so
+    # the next run does not plan it into a second part file.
+    unmarked = sorted(set(readable) - set(done))
+    for s in lost:
+        del done[s]
+    for s in unmarked:
+        done[s] = {"ok": True, "steps": readable[s]}
+    if lost or unmarked:
+        _write_json(path, {str(k): v for k, v in sorted(done.items())})
     if lost:
-        for s in lost:
-            del done[s]
-        tmp = path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({str(k): v for k, v in sorted(done.items())}, f)
-        os.replace(tmp, path)
         repaired.append(("attempted.json", f"{len(lost)} kept seed(s) without a readable trajectory will be planned again"))
+    if unmarked:
+        repaired.append(("attempted.json", f"{len(unmarked)} kept seed(s) written but not yet marked are marked done"))
     return repaired
+
+
+def _write_json(path: str, value) -> None:
+    """Atomically and durably: the data is on disk before the rename makes it the record."""
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(value, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fault(name: str) -> None:
+    """`SLOTSCOPE_FAULT=NAME[@N]`: SIGKILL the N-th time here (the crash tests; see app/src/fault.rs)."""
+    want = os.environ.get("SLOTSCOPE_FAULT", "")
+    point, _, n = want.partition("@")
+    if point != name:
+        return
+    _HITS[name] = _HITS.get(name, 0) + 1
+    if _HITS[name] == int(n or 1):
+        import signal
+
+        print(f"fault injection: SIGKILL at {name}", flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+_HITS: dict = {}
 
 
 def attempted(out_dir: str) -> list:
@@ -129,11 +166,10 @@ class DemoWriter:
         # The .h5 stays open in ManiSkill's writer: flush its metadata before the seed is
         # marked done, so a hard kill (kill -9, the OOM killer) leaves every kept demo readable.
         self.env._h5_file.flush()
+        os.fsync(self.env._h5_file.id.get_vfd_handle())
+        _fault("demos:before-marker")
         self.attempted[int(seed)] = {"ok": ok, "steps": steps}
-        tmp = self.attempted_path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({str(k): v for k, v in sorted(self.attempted.items())}, f)
-        os.replace(tmp, self.attempted_path)
+        _write_json(self.attempted_path, {str(k): v for k, v in sorted(self.attempted.items())})
         return ok, steps
 
     def close(self) -> None:

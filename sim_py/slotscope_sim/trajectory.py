@@ -153,7 +153,9 @@ def _read(group):
 
 
 def merge(parts: list, stem: str) -> int:
-    """Concatenates trajectory files (same env) into `<stem>.h5/.json`, renumbering episodes."""
+    """Concatenates trajectory files (same env) into `<stem>.h5/.json`, renumbering episodes.
+    An episode (seed and policy) in more than one part keeps its last copy: a resumed eval
+    runs again an episode whose trajectory a killed run had already written."""
     import h5py
 
     metas = []
@@ -162,11 +164,17 @@ def merge(parts: list, stem: str) -> int:
             metas.append(json.load(f))
     if len({m["env_info"]["env_id"] for m in metas}) > 1:
         raise ValueError("trajectory files of different envs cannot be merged")
+    def key(ep):
+        return (ep.get("episode_seed"), json.dumps((ep.get("slotscope") or {}).get("policy")))
+
+    last = {key(ep): (k, ep["episode_id"]) for k, m in enumerate(metas) for ep in m["episodes"]}
     out = dict(metas[0], episodes=[])
     with h5py.File(stem + ".h5", "w") as dst:
-        for p, m in zip(parts, metas):
+        for k, (p, m) in enumerate(zip(parts, metas)):
             with h5py.File(p, "r") as src:
                 for ep in m["episodes"]:
+                    if last[key(ep)] != (k, ep["episode_id"]):
+                        continue
                     i = len(out["episodes"])
                     src.copy(src[f"traj_{ep['episode_id']}"], dst, name=f"traj_{i}")
                     out["episodes"].append(dict(ep, episode_id=i))

@@ -321,3 +321,77 @@ fn a_full_disk_names_enospc_and_the_file() {
         "{t}"
     );
 }
+
+#[test]
+fn weights_with_a_nan_are_refused_by_name() {
+    use candle_core::{Device, Tensor};
+    let dir = scratch("nan-weights");
+    let ckpt = dir.join("run/ckpt_0002");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    let src = trained_run().join("run/ckpt_0002");
+    for f in ["config.json", "normalization.json"] {
+        std::fs::copy(src.join(f), ckpt.join(f)).unwrap();
+    }
+    for e in std::fs::read_dir(trained_run().join("run")).unwrap().flatten() {
+        if e.path().is_file() {
+            std::fs::copy(e.path(), dir.join("run").join(e.file_name())).unwrap();
+        }
+    }
+    let mut w = candle_core::safetensors::load(src.join("model.safetensors"), &Device::Cpu).unwrap();
+    let name = w.keys().filter(|k| k.ends_with(".weight")).min().unwrap().clone();
+    let name = name.as_str();
+    let t = &w[name];
+    let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v[3] = f32::NAN;
+    w.insert(name.into(), Tensor::from_vec(v, t.dims(), &Device::Cpu).unwrap());
+    candle_core::safetensors::save(&w, ckpt.join("model.safetensors")).unwrap();
+    let out = dir.join("eval");
+    let o = run(&[
+        "eval",
+        "--policy",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(name) && err.contains("1 non-finite"),
+        "{}",
+        text(&o)
+    );
+    assert!(!err.contains("Traceback"), "refused before the simulator started: {err}");
+
+    // The encoders' loader refuses the same way (a SPOT-named file with an infinity).
+    let weights = encoder_weights().join("dino_official.pth");
+    let mut enc = candle_core::pickle::read_all(&weights)
+        .unwrap()
+        .into_iter()
+        .collect::<std::collections::HashMap<_, _>>();
+    let key = "blocks.0.attn.qkv.weight";
+    let t = &enc[key];
+    let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v[0] = f32::INFINITY;
+    enc.insert(key.into(), Tensor::from_vec(v, t.dims(), &Device::Cpu).unwrap());
+    let bad = dir.join("dino-inf.safetensors");
+    candle_core::safetensors::save(&enc, &bad).unwrap();
+    let image = dir.join("gray.png");
+    image::RgbImage::from_pixel(224, 224, image::Rgb([128, 128, 128]))
+        .save(&image)
+        .unwrap();
+    let o = run(&[
+        "encode",
+        "--encoder",
+        "dino-cls",
+        "--weights",
+        bad.to_str().unwrap(),
+        "--image",
+        image.to_str().unwrap(),
+        "--out",
+        dir.join("enc.safetensors").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains(key) && text(&o).contains("non-finite"), "{}", text(&o));
+}

@@ -407,18 +407,24 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             .collect();
         crate::files::write_bytes(&args.out.join("loss.csv"), curve)?;
         if epoch % args.save_every == 0 || epoch == args.epochs {
+            // The checkpoint folder appears only complete: a kill inside the save leaves
+            // the previous checkpoint the newest, and --resume redoes this epoch.
             let dir = args.out.join(format!("ckpt_{epoch:04}"));
-            save_checkpoint(&dir, &varmap, &cfg, &norm)?;
-            save_trainer_state(
-                &dir,
-                &opt,
-                &TrainerState {
-                    epoch,
-                    optimizer_steps: opt.steps(),
-                    batch_size: args.batch_size,
-                    seed: args.seed,
-                },
-            )?;
+            crate::files::write_dir_atomic(&dir, |tmp| {
+                save_checkpoint(tmp, &varmap, &cfg, &norm)?;
+                crate::fault::point("train:checkpoint-half-saved");
+                save_trainer_state(
+                    tmp,
+                    &opt,
+                    &TrainerState {
+                        epoch,
+                        optimizer_steps: opt.steps(),
+                        batch_size: args.batch_size,
+                        seed: args.seed,
+                    },
+                )
+            })?;
+            crate::fault::point("train:checkpoint-saved");
         }
     }
     bar.finish_and_clear();

@@ -3,7 +3,7 @@
 //!
 //! Objective: slot-mask supervision from the simulator segmentation
 //! ([`slotscope_core::encoders::supervision`]; privileged, training only). Output
-//! (`--out`, default `assets/models/spot-small`): `encoder.safetensors` in SPOT's key naming
+//! (`--out`): `encoder.safetensors` in SPOT's key naming
 //! (`encoder.*`, `slot_attn.*`, loaded by the same code as the released SPOT checkpoint),
 //! `train.json` (command, data, time, loss curve, binding), `binding.md`.
 
@@ -69,7 +69,9 @@ pub struct TrainEncoderArgs {
     pub lr: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, default_value = "assets/models/spot-small")]
+    /// Output folder (required: the bundled encoder is never overwritten by default; see
+    /// scripts/train_bundled.sh for that).
+    #[arg(long)]
     pub out: PathBuf,
 }
 
@@ -323,8 +325,6 @@ pub fn run(args: &TrainEncoderArgs) -> Result<()> {
 }
 
 fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let weights = args.out.join("encoder.safetensors");
     let start = Instant::now();
     let train = ImageSet::load(&args.frames, args.stride, args.max_demos)?;
@@ -332,6 +332,9 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
     if train.is_empty() {
         bail!("no training images in --frames");
     }
+    // Created only once the data is there: a run refused above leaves no empty folder.
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let cameras = CAMERAS.map(String::from);
     let dev = Device::Cpu;
     let kind = EncoderKind::SpotSmall;
@@ -403,7 +406,7 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
                 start.elapsed().as_secs_f64()
             );
         }
-        candle_core::safetensors::save(&spot_named(&varmap)?, &weights)?;
+        crate::data::save_atomic(&spot_named(&varmap)?, &weights)?;
     }
     bar.finish_and_clear();
     let train_secs = start.elapsed().as_secs_f64();

@@ -58,14 +58,17 @@ impl RrdFile {
         Box::new(SharedFileSink(self.sink.clone()))
     }
 
-    /// Copies every recording of another `.rrd` file into this one (shard merges).
-    pub fn append_rrd(&self, path: &Path) -> Result<()> {
+    /// Copies the recordings of another `.rrd` file whose recording id `keep` accepts into
+    /// this one (shard merges keep all; a resumed eval drops episodes it runs again).
+    pub fn append_rrd(&self, path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
         use rerun::external::re_log_encoding::DecoderApp;
         let f =
             std::fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
         for msg in DecoderApp::decode_lazy(std::io::BufReader::new(f)) {
             let msg = msg.with_context(|| format!("{}: not a readable .rrd", path.display()))?;
-            self.sink.send(msg);
+            if keep(msg.store_id().recording_id().as_str()) {
+                self.sink.send(msg);
+            }
         }
         Ok(())
     }

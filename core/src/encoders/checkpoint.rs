@@ -39,8 +39,15 @@ pub struct RawWeights {
     pub container: String,
 }
 
-/// Reads a `.pth`/`.pt`/`.pt.tar` (zip) or `.safetensors` file onto the CPU.
+/// Reads a `.pth`/`.pt`/`.pt.tar` (zip) or `.safetensors` file onto the CPU; a tensor with
+/// a NaN or an infinity is refused by name.
 pub fn read(path: &Path) -> Result<RawWeights> {
+    let raw = read_any(path)?;
+    crate::nn::check_finite(&raw.tensors, &path.display().to_string())?;
+    Ok(raw)
+}
+
+fn read_any(path: &Path) -> Result<RawWeights> {
     use std::io::Read;
     let mut magic = [0u8; 9];
     let n = std::fs::File::open(path)

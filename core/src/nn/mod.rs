@@ -11,6 +11,39 @@ pub mod matmul;
 pub mod ops;
 pub mod optim;
 
+use candle_core::{DType, Result, Tensor};
+
+/// Fails, naming the first tensor (in name order) with a NaN or an infinity: a model with
+/// non-finite weights still acts (a constant action, an "Idle" episode), so it must be
+/// refused where it is loaded. `what` names the file.
+pub fn check_finite<'a>(
+    tensors: impl IntoIterator<Item = (&'a String, &'a Tensor)>,
+    what: &str,
+) -> Result<()> {
+    let mut named: Vec<_> = tensors.into_iter().collect();
+    named.sort_by(|a, b| a.0.cmp(b.0));
+    for (name, t) in named {
+        if !t.dtype().is_float() {
+            continue;
+        }
+        // x − x is 0 for every finite x and NaN for NaN and ±inf.
+        let t = t.to_dtype(DType::F32)?;
+        let s = (&t - &t)?.sum_all()?.to_scalar::<f32>()?;
+        if s != 0.0 {
+            let bad = t
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .into_iter()
+                .filter(|v| !v.is_finite())
+                .count();
+            candle_core::bail!(
+                "{what}: tensor {name} holds {bad} non-finite value(s) (NaN or infinity): the file is corrupt or its training diverged"
+            );
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use candle_core::Tensor;

@@ -252,7 +252,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     resume::save_settings(&args.out, &settings)?;
     let file = RrdFile::create(&args.out.join("failures.rrd"))?;
     for f in &earlier.failures {
-        if let Err(e) = file.append_rrd(f) {
+        if let Err(e) = file.append_rrd(f, |id| earlier.keeps_recording(id)) {
             eprintln!(
                 "warning: {} could not be joined ({e:#}); it stays there",
                 f.display()
@@ -397,7 +397,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let file = RrdFile::create(&args.out.join("failures.rrd"))?;
     for d in &args.shards {
-        file.append_rrd(&d.join("failures.rrd"))?;
+        file.append_rrd(&d.join("failures.rrd"), |_| true)?;
     }
     file.flush()?;
     drop(file);

@@ -87,6 +87,17 @@ pub fn open(out: &Path, settings: &Settings, restart: bool) -> Result<Earlier> {
     Ok(earlier)
 }
 
+/// A short stable name of a block (name and checkpoint), the last part of its episodes'
+/// recording ids (`{env}-seed{seed}-{run}-{tag}`).
+pub fn episode_tag(block: &str, checkpoint: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(block.as_bytes());
+    h.update([0]);
+    h.update(checkpoint.to_string_lossy().as_bytes());
+    h.finalize()[..6].iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// Writes the settings a later run must match.
 pub fn save_settings(out: &Path, settings: &Settings) -> Result<()> {
     crate::files::write_bytes(
@@ -102,6 +113,28 @@ impl Earlier {
 
     pub fn is_empty(&self) -> bool {
         self.episodes.is_empty()
+    }
+
+    /// Whether an earlier run's recording (by its id) belongs to an episode kept here: the
+    /// one of an episode killed before it was marked done is dropped, as that episode runs
+    /// again. Ids without a tag (older files) are kept.
+    pub fn keeps_recording(&self, recording_id: &str) -> bool {
+        let Some(rest) = recording_id.rsplit_once("-seed").map(|(_, r)| r) else {
+            return true;
+        };
+        let (Some((seed, _)), Some((_, tag))) = (rest.split_once('-'), rest.rsplit_once('-'))
+        else {
+            return true;
+        };
+        let Ok(seed) = seed.parse::<u64>() else {
+            return true;
+        };
+        if tag.len() != 12 || !tag.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return true;
+        }
+        self.episodes
+            .keys()
+            .any(|(b, c, s)| *s == seed && episode_tag(b, c) == tag)
     }
 
     pub fn done(&self, block: &str, checkpoint: &Path, seed: u64) -> bool {

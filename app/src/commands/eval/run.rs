@@ -275,7 +275,8 @@ impl Executor {
                         String::new()
                     }
                 ));
-                let Some(result) = self.episode(&block.checkpoint, seed, &bar)? else {
+                let tag = super::resume::episode_tag(&block.name, &block.checkpoint);
+                let Some(result) = self.episode(&block.checkpoint, &tag, seed, &bar)? else {
                     break 'blocks; // interrupted mid-episode: not counted
                 };
                 (steps, seconds, episodes) = (
@@ -297,6 +298,8 @@ impl Executor {
                 )?;
                 self.jsonl.write_all(b"\n")?;
                 self.jsonl.flush()?;
+                self.jsonl.get_ref().sync_data()?;
+                crate::fault::point("eval:episode-marked");
                 reports[i].episodes.push(result);
                 bar.inc(1);
             }
@@ -309,6 +312,7 @@ impl Executor {
     fn episode(
         &mut self,
         ckpt: &Path,
+        tag: &str,
         seed: u64,
         bar: &ProgressBar,
     ) -> Result<Option<EpisodeResult>> {
@@ -316,7 +320,9 @@ impl Executor {
         let max_steps = self.settings.max_steps;
         let interrupted = self.interrupted.clone();
         let index = self.episodes_logged;
-        let run_id = self.run_id.clone();
+        // The block's tag in the recording id lets a resumed run drop an earlier recording
+        // of an episode it runs again.
+        let run_id = format!("{}-{tag}", self.run_id);
         self.file.check_space()?;
         self.agent(ckpt)?;
         let (sim, encoder, agent) = (
@@ -392,6 +398,7 @@ impl Executor {
             self.file.flush()?;
             self.episodes_logged += 1;
         }
+        crate::fault::point("eval:episode-recorded");
         Ok(Some(result))
     }
 }

@@ -1,0 +1,266 @@
+//! Crash tests: every long job killed with SIGKILL at its worst instants
+//! (`SLOTSCOPE_FAULT=POINT@N`, see `app/src/fault.rs`) and run again must keep what was
+//! finished, redo what was not, and end with what an uninterrupted run writes — nothing lost,
+//! nothing duplicated, no temporary left behind.
+
+#[path = "../support/mod.rs"]
+mod support;
+
+use std::os::unix::process::ExitStatusExt;
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use support::*;
+
+/// Runs the binary with a fault armed; it must die of SIGKILL there.
+fn killed_at(point: &str, args: &[&str]) -> Output {
+    let o = bin()
+        .env("SLOTSCOPE_FAULT", point)
+        .args(args)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.signal(),
+        Some(libc::SIGKILL),
+        "not killed at {point}: {}",
+        text(&o)
+    );
+    o
+}
+
+fn ok(args: &[&str]) -> Output {
+    let o = run(args);
+    assert!(o.status.success(), "{}", text(&o));
+    o
+}
+
+/// Files a killed run may leave and the next must clear: `.NAME.partial-PID`.
+fn partials(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".partial-") || n.contains(".old-"))
+        .collect()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Two PickCube demos (seeds 2 and 3), their state-token features, a tiny policy: made once.
+fn state_run() -> &'static Path {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch("faults-state-run");
+        let (demos, feats) = (dir.join("demos"), dir.join("features"));
+        ok(&["demos", "--count", "2", "--seeds", "2..40", "--out", s(&demos)]);
+        ok(&[
+            "features",
+            "--demos",
+            s(&demos),
+            "--encoder",
+            "state",
+            "--out",
+            s(&feats),
+        ]);
+        train_tiny(&feats, &dir.join("run"), &[]);
+        dir
+    })
+}
+
+/// Every (seed) of a demos folder's part files, in file order.
+fn demo_seeds(dir: &Path) -> Vec<u64> {
+    let mut parts: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            let n = p.file_name().unwrap().to_string_lossy();
+            n.starts_with("part-") && n.ends_with(".json")
+        })
+        .collect();
+    parts.sort();
+    parts
+        .iter()
+        .flat_map(|p| {
+            let j: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+            j["episodes"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|e| e["episode_seed"].as_u64().unwrap())
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+#[test]
+fn demos_killed_between_a_demo_and_its_mark_keep_it_once() {
+    let dir = scratch("faults-demos");
+    let out = dir.join("demos");
+    let args = ["demos", "--count", "2", "--seeds", "2..40", "--out", s(&out)];
+    // The second seed's trajectory is in the part file, attempted.json does not list it yet.
+    killed_at("demos:before-marker@2", &args);
+    let o = ok(&args);
+    assert!(
+        text(&o).contains("written but not yet marked") && text(&o).contains("2/2"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        demo_seeds(&out),
+        demo_seeds(&state_run().join("demos")),
+        "the seeds of an uninterrupted run, each once"
+    );
+    // A third run has nothing to do.
+    let o = ok(&args);
+    assert!(text(&o).contains("2/2"), "{}", text(&o));
+    assert_eq!(demo_seeds(&out).len(), 2);
+}
+
+#[test]
+fn features_killed_before_a_shard_is_renamed_redo_only_that_shard() {
+    let dir = scratch("faults-features");
+    let want = state_run().join("features");
+    let out = dir.join("features");
+    let args = [
+        "features",
+        "--demos",
+        state_run().join("demos").to_str().unwrap(),
+        "--encoder",
+        "state",
+        "--out",
+        s(&out),
+    ]
+    .map(String::from);
+    let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
+    // The first shard is saved, the second written under its temporary name only.
+    killed_at("files:before-rename@2", &args);
+    assert_eq!(partials(&out).len(), 1, "{:?}", partials(&out));
+    let o = ok(&args);
+    assert!(text(&o).contains("│ 2     ┆ 1       ┆ 1"), "{}", text(&o));
+    assert!(partials(&out).is_empty(), "{:?}", partials(&out));
+    for name in ["demo_00002.safetensors", "demo_00003.safetensors"] {
+        assert!(
+            std::fs::read(out.join(name)).unwrap() == std::fs::read(want.join(name)).unwrap(),
+            "{name} differs from an uninterrupted run's"
+        );
+    }
+}
+
+#[test]
+fn frames_killed_before_a_shard_is_renamed_render_it_again() {
+    let dir = scratch("faults-frames");
+    let demos = dir.join("demos");
+    short_demo(&demos);
+    let out = dir.join("frames");
+    let args = ["frames", "--demos", s(&demos), "--out", s(&out)];
+    killed_at("files:before-rename@1", &args);
+    assert!(!out.join("demo_00002.safetensors").exists());
+    assert_eq!(partials(&out).len(), 1, "{:?}", partials(&out));
+    let o = ok(&args);
+    assert!(text(&o).contains("│ 1     ┆ 1       ┆ 0"), "{}", text(&o));
+    assert!(partials(&out).is_empty(), "{:?}", partials(&out));
+    let t = candle_core::safetensors::load(out.join("demo_00002.safetensors"), &candle_core::Device::Cpu)
+        .unwrap();
+    assert_eq!(t["rgb"].dim(0).unwrap(), 50, "every step of the demo");
+}
+
+#[test]
+fn train_killed_inside_a_checkpoint_save_resumes_to_the_same_weights() {
+    let dir = scratch("faults-train");
+    let feats = state_run().join("features");
+    let args = |out: &Path| {
+        [
+            "train",
+            "--features",
+            s(&feats),
+            "--config",
+            "tiny",
+            "--epochs",
+            "3",
+            "--save-every",
+            "1",
+            "--batch-size",
+            "16",
+            "--dropout",
+            "0",
+            "--out",
+            s(out),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let (whole, cut) = (dir.join("whole"), dir.join("cut"));
+    ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
+    let cut_args = args(&cut);
+    let cut_args: Vec<&str> = cut_args.iter().map(|a| a.as_str()).collect();
+    // Epoch 2's weights are saved, its optimizer state and trainer.json not yet.
+    killed_at("train:checkpoint-half-saved@2", &cut_args);
+    assert!(cut.join("ckpt_0001/trainer.json").is_file());
+    assert!(
+        !cut.join("ckpt_0002").exists(),
+        "a half-saved checkpoint is visible"
+    );
+    let mut resume = cut_args.clone();
+    resume.push("--resume");
+    let o = ok(&resume);
+    assert!(text(&o).contains("resuming"), "{}", text(&o));
+    assert!(partials(&cut).is_empty(), "{:?}", partials(&cut));
+    // Without dropout training is deterministic: the resumed run is the uninterrupted one.
+    for f in ["model.safetensors", "optimizer.safetensors"] {
+        assert!(
+            std::fs::read(cut.join("ckpt_0003").join(f)).unwrap()
+                == std::fs::read(whole.join("ckpt_0003").join(f)).unwrap(),
+            "{f}: the resumed run differs from the uninterrupted one"
+        );
+    }
+}
+
+#[test]
+fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
+    let dir = scratch("faults-eval");
+    let ckpt = state_run().join("run/ckpt_0002");
+    let out = dir.join("eval");
+    let args = [
+        "eval",
+        "--policy",
+        s(&ckpt),
+        "--episodes",
+        "2",
+        "--max-steps",
+        "12",
+        "--out",
+        s(&out),
+    ];
+    // The second episode is in failures.rrd and episodes.h5, not yet in episodes.jsonl.
+    killed_at("eval:episode-recorded@2", &args);
+    let o = ok(&args);
+    assert!(text(&o).contains("resuming: 1 episodes"), "{}", text(&o));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let seeds: Vec<u64> = r["blocks"][0]["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [10000, 10001]);
+    assert_eq!(
+        recordings(&out.join("failures.rrd")).len(),
+        2,
+        "each failed episode recorded once"
+    );
+    let traj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap())
+            .unwrap();
+    let mut kept: Vec<u64> = traj["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["episode_seed"].as_u64().unwrap())
+        .collect();
+    kept.sort();
+    assert_eq!(kept, [10000, 10001], "each trajectory once");
+}
