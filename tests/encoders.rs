@@ -321,4 +321,33 @@ fn spot_small_matches_pytorch_on_the_bundled_weights() {
     assert!(d <= TOKENS_TOL, "slots: max |Δ| = {d}");
     let d = max_abs_diff(&got["masks"], &refs["masks"]);
     assert!(d <= MASKS_TOL, "masks: max |Δ| = {d}");
+
+    // The study's tokenizations of the same frozen ViT: `dense` is the patch tokens slot
+    // attention reads, `global` their mean, `grid-4x4` torch's adaptive_avg_pool2d of them.
+    for (kind, key, shape) in [
+        ("dense", "patches", [2, 196, 96]),
+        ("global", "global", [2, 1, 96]),
+        ("grid-4x4", "grid_4x4", [2, 16, 96]),
+    ] {
+        let out = dir.join(format!("ours-{kind}.safetensors"));
+        let o = run(&[
+            "encode",
+            "--encoder",
+            kind,
+            "--weights",
+            weights.to_str().unwrap(),
+            "--image",
+            dir.join("a.png").to_str().unwrap(),
+            "--image",
+            dir.join("b.png").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{kind}: {}", text(&o));
+        let got = load(&out);
+        assert_eq!(got["tokens"].dims(), &shape, "{kind}");
+        assert!(!got.contains_key("masks"), "{kind} has no slots");
+        let d = max_abs_diff(&got["tokens"], &refs[key]);
+        assert!(d <= TOKENS_TOL, "{kind}: max |Δ| = {d} against PyTorch");
+    }
 }

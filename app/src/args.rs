@@ -58,6 +58,16 @@ pub enum EncoderArg {
     /// The bundled small model (assets/models/spot-small), SPOT's structure at 1/60 the cost.
     #[value(name = "spot-small")]
     SpotSmall,
+    /// spot-small's ViT, its patch tokens averaged to one token per camera (the study's
+    /// global-token arm; default weights: spot-small's).
+    #[value(name = "global")]
+    Global,
+    /// spot-small's ViT, its patch tokens pooled to a 4×4 grid per camera.
+    #[value(name = "grid-4x4")]
+    Grid4x4,
+    /// spot-small's ViT, all 196 patch tokens per camera.
+    #[value(name = "dense")]
+    Dense,
     /// Ground-truth object tokens from the simulator (cube, goal, TCP poses): the control
     /// experiment, no pixels and no weights.
     #[value(name = "state")]
@@ -73,6 +83,9 @@ impl From<EncoderArg> for slotscope_core::encoders::EncoderKind {
             EncoderArg::Dino4x4 => K::Dino4x4,
             EncoderArg::DinoDense => K::DinoDense,
             EncoderArg::SpotSmall => K::SpotSmall,
+            EncoderArg::Global => K::Global,
+            EncoderArg::Grid4x4 => K::Grid4x4,
+            EncoderArg::Dense => K::Dense,
             EncoderArg::State => K::State,
         }
     }

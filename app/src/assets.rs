@@ -113,7 +113,7 @@ pub fn sha256_file(path: &Path) -> Result<String> {
 pub fn default_weights(kind: slotscope_core::encoders::EncoderKind) -> Option<PathBuf> {
     use slotscope_core::encoders::EncoderKind as K;
     match kind {
-        K::SpotSmall => Some(encoder_weights()),
+        K::SpotSmall | K::Global | K::Grid4x4 | K::Dense => Some(encoder_weights()),
         K::State => Some(PathBuf::new()), // no weights: the simulator's poses
         _ => None,
     }

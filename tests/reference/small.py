@@ -1,8 +1,10 @@
 """PyTorch reference for the bundled `spot-small` encoder: timm's VisionTransformer at the
 small size (96 wide, 3 blocks, 4 heads, MLP 192, LayerNorm eps 1e-6, exact GELU) and the
 same SlotAttentionEncoder as SPOT's (96 → 7 slots of 64, MLP 128), loaded from the bundled
-safetensors (SPOT naming). Writes a.png/b.png and small.safetensors (tokens, masks) to
---out; with --bench, prints ms per step (both views) instead."""
+safetensors (SPOT naming). Writes a.png/b.png and small.safetensors (tokens, masks, and the
+study's tokenizations of the same ViT: patches [B, 196, 96] — what slot attention reads —,
+global = their mean, grid_4x4 = torch's adaptive_avg_pool2d to 4×4) to --out; with --bench,
+prints ms per step (both views) instead."""
 
 import argparse
 import json
@@ -34,12 +36,16 @@ def build(weights):
     sa = SlotAttentionEncoder(d_in=96, d_slot=64, hidden=128).eval()
     sa.load_state_dict({k[len("slot_attn."):]: v for k, v in sd.items() if k.startswith("slot_attn.")})
 
-    def forward(x):
+    def patches(x):
         t = vit._pos_embed(vit.patch_embed(x))
         for blk in vit.blocks:
             t = blk(t)
-        return sa(t[:, 1:])  # before the final norm, CLS dropped, as SPOT
+        return t[:, 1:]  # before the final norm, CLS dropped, as SPOT
 
+    def forward(x):
+        return sa(patches(x))
+
+    forward.patches = patches
     return forward
 
 
@@ -67,7 +73,20 @@ def main():
             print(json.dumps({"spot-small": statistics.median(times), "_torch": torch.__version__}))
             return
         slots, masks = forward(x)
-    save_file({"tokens": slots.contiguous(), "masks": masks.contiguous()}, os.path.join(args.out, "small.safetensors"))
+        p = forward.patches(x)
+        b, n, c = p.shape
+        grid = p.transpose(1, 2).reshape(b, c, 14, 14)
+        grid_4x4 = torch.nn.functional.adaptive_avg_pool2d(grid, 4).flatten(2).transpose(1, 2)
+    save_file(
+        {
+            "tokens": slots.contiguous(),
+            "masks": masks.contiguous(),
+            "patches": p.contiguous(),
+            "global": p.mean(1, keepdim=True).contiguous(),
+            "grid_4x4": grid_4x4.contiguous(),
+        },
+        os.path.join(args.out, "small.safetensors"),
+    )
 
 
 if __name__ == "__main__":

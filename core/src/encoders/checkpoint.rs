@@ -125,6 +125,8 @@ pub enum SpotVit {
     FineTuned,
     /// `second_encoder.*`: the original frozen DINO, for the DINO baselines.
     Original,
+    /// `encoder.*` with `slot_attn.*` left unused: the pooled tokenizations of spot-small.
+    FineTunedWithoutSlots,
 }
 
 impl Source {
@@ -157,7 +159,7 @@ impl Source {
         match naming {
             Naming::Spot => {
                 let vit_prefix = match spot_vit {
-                    SpotVit::FineTuned => "encoder.",
+                    SpotVit::FineTuned | SpotVit::FineTunedWithoutSlots => "encoder.",
                     SpotVit::Original => "second_encoder.",
                 };
                 for (k, t) in raw.tensors {

@@ -45,18 +45,31 @@ pub enum EncoderKind {
     DinoDense,
     #[serde(rename = "spot-small")]
     SpotSmall,
+    /// spot-small's ViT without its slot attention, pooled to one token per camera: the mean
+    /// of the patch tokens slot attention reads (see [`EncoderKind::pools_small_vit`]).
+    #[serde(rename = "global")]
+    Global,
+    /// The same patch tokens, adaptive-average-pooled to a 4×4 grid (16 per camera).
+    #[serde(rename = "grid-4x4")]
+    Grid4x4,
+    /// The same patch tokens unpooled (196 per camera).
+    #[serde(rename = "dense")]
+    Dense,
     /// Ground-truth object tokens (privileged; no pixels, no weights).
     #[serde(rename = "state")]
     State,
 }
 
 impl EncoderKind {
-    pub const ALL: [EncoderKind; 6] = [
+    pub const ALL: [EncoderKind; 9] = [
         EncoderKind::Spot,
         EncoderKind::DinoCls,
         EncoderKind::Dino4x4,
         EncoderKind::DinoDense,
         EncoderKind::SpotSmall,
+        EncoderKind::Global,
+        EncoderKind::Grid4x4,
+        EncoderKind::Dense,
         EncoderKind::State,
     ];
 
@@ -67,7 +80,26 @@ impl EncoderKind {
             EncoderKind::Dino4x4 => "dino-4x4",
             EncoderKind::DinoDense => "dino-dense",
             EncoderKind::SpotSmall => "spot-small",
+            EncoderKind::Global => "global",
+            EncoderKind::Grid4x4 => "grid-4x4",
+            EncoderKind::Dense => "dense",
             EncoderKind::State => "state",
+        }
+    }
+
+    /// The study's matched tokenizations (`global`, `grid-4x4`, `dense`): spot-small's frozen
+    /// ViT with the slot attention replaced by a pooling of the very tokens it reads (the last
+    /// block's patch tokens, before the unused final norm), so only the tokenization differs
+    /// from `spot-small`. `global` is their mean rather than the CLS token: spot-small's CLS
+    /// is never trained (its mask loss reads the patches only), while DINO's CLS is the
+    /// model's learned summary of the image — the mean of the same patch features is the fair
+    /// analogue here. Their side of a grid of pooled cells: 1, 4 or 14.
+    pub fn pools_small_vit(self) -> Option<usize> {
+        match self {
+            EncoderKind::Global => Some(1),
+            EncoderKind::Grid4x4 => Some(4),
+            EncoderKind::Dense => Some(PATCH_GRID),
+            _ => None,
         }
     }
 
@@ -92,6 +124,7 @@ impl EncoderKind {
     pub fn vit_config(self) -> vit::Config {
         match self {
             EncoderKind::SpotSmall => vit::Config::small(),
+            k if k.pools_small_vit().is_some() => vit::Config::small(),
             _ => vit::Config::vit_base_16(),
         }
     }
@@ -113,6 +146,7 @@ impl EncoderKind {
     pub fn tokens_per_image(self) -> usize {
         match (self, self.slot_config()) {
             (_, Some(sa)) => sa.num_slots,
+            (k, _) if k.pools_small_vit().is_some() => k.pools_small_vit().unwrap().pow(2),
             (EncoderKind::DinoCls, _) => 1,
             (EncoderKind::Dino4x4, _) => 16,
             _ => self.vit_config().num_patches(),
@@ -166,6 +200,13 @@ impl Encoder {
             return Ok(Encoder::state(device));
         }
         let raw = checkpoint::read(path)?;
+        if kind.pools_small_vit().is_some() && raw.naming() != Some(checkpoint::Naming::Spot) {
+            bail!(
+                "{}: the {kind} tokenization pools spot-small's ViT: give it spot-small's encoder.safetensors \
+                 (SPOT-format keys encoder.*; the default --weights)",
+                path.display()
+            );
+        }
         if kind.has_slots() && raw.naming() != Some(checkpoint::Naming::Spot) {
             bail!(
                 "{}: the {kind} encoder needs a SPOT checkpoint (SPOT-format keys encoder.* and slot_attn.*); stock DINO \
@@ -182,6 +223,8 @@ impl Encoder {
         }
         let spot_vit = if kind.has_slots() {
             SpotVit::FineTuned
+        } else if kind.pools_small_vit().is_some() {
+            SpotVit::FineTunedWithoutSlots
         } else {
             SpotVit::Original
         };
@@ -284,6 +327,20 @@ impl Encoder {
                     attention: None,
                 })
             }
+            None if self.kind.pools_small_vit().is_some() => {
+                let side = self.kind.pools_small_vit().expect("a pooled kind");
+                let patches = vit::patch_tokens(&out.tokens)?;
+                let tokens = match side {
+                    PATCH_GRID => patches,
+                    s => vit::adaptive_avg_pool_grid(&patches, PATCH_GRID, s)?,
+                };
+                Ok(EncoderOutput {
+                    tokens: tokens.contiguous()?,
+                    masks: None,
+                    patch_counts: None,
+                    attention: out.cls_attention,
+                })
+            }
             None => {
                 let normed = vit.final_norm(&out.tokens)?;
                 let tokens = match self.kind {
@@ -294,9 +351,7 @@ impl Encoder {
                         vit.config().grid(),
                         4,
                     )?,
-                    EncoderKind::Spot | EncoderKind::SpotSmall | EncoderKind::State => {
-                        unreachable!()
-                    }
+                    _ => unreachable!("slots, pooled and state kinds are handled above"),
                 };
                 Ok(EncoderOutput {
                     tokens: tokens.contiguous()?,
