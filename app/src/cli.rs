@@ -13,6 +13,7 @@ use crate::commands::{
     frames::FramesArgs,
     record::RecordArgs,
     replay::ReplayArgs,
+    study::StudyArgs,
     taxonomy::TaxonomyArgs,
     train::TrainArgs,
     train_encoder::{BindingArgs, TrainEncoderArgs},
@@ -56,6 +57,9 @@ pub enum Command {
     Replay(ReplayArgs),
     /// Classify recorded episode traces (JSON lines) with the failure taxonomy.
     Taxonomy(TaxonomyArgs),
+    /// Run a grid of arms (encoder × goal × env × seed) under one budget: features → train →
+    /// sweep → held-out blocks, resumable; report.md/json and figures.
+    Study(StudyArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
     Encode(EncodeArgs),
     /// The desktop debugger: drive episodes, scrub them, inspect slots and the goal projection.
@@ -86,6 +90,7 @@ pub fn main() -> ExitCode {
         Command::Encode(args) => commands::encode::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Taxonomy(args) => commands::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => commands::eval::run(&args),
+        Command::Study(args) => commands::study::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Replay(args) => commands::replay::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Gui(args) => crate::gui::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Merge(args) => commands::eval::merge(&args).map(|()| ExitCode::SUCCESS),

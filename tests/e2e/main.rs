@@ -12,6 +12,7 @@ mod features;
 mod gui;
 mod record;
 mod replay;
+mod study;
 
 use rerun::components::{AnnotationContext, ImageBuffer, ImageFormat, Position2D, TextLogLevel};
 use slotscope::sim::{plan_expert, EnvId, Sim, SimConfig};

@@ -31,6 +31,9 @@ pub struct FeaturesArgs {
     /// a last run without it writes the manifest over all of them (encoding nothing again).
     #[arg(long, requires = "frames")]
     pub shard: Option<String>,
+    /// Only the first N demos (in seed order), as `frames --limit`: a study's demo budget.
+    #[arg(long)]
+    pub limit: Option<usize>,
     #[arg(long, value_enum, default_value = "PickCube-v1")]
     pub env: EnvId,
     #[arg(long, value_enum)]
@@ -67,6 +70,9 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     let dev = crate::args::device(args.device)?;
     let state = args.encoder == crate::args::EncoderArg::State;
     weights(args)?;
+    if args.limit == Some(0) {
+        bail!("--limit 0: nothing to encode (give N ≥ 1, or leave it out for every demo)");
+    }
     match (&args.demos, &args.frames) {
         (Some(_), None) => {}
         (None, Some(_)) if state => bail!(
@@ -83,7 +89,8 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::tokens::load_encoder(args.encoder.into(), weights(args)?, &dev)?;
     let demos_dir = args.demos.as_deref().expect("checked above");
-    let demos = load_demos(demos_dir)?;
+    let mut demos = load_demos(demos_dir)?;
+    demos.truncate(args.limit.unwrap_or(usize::MAX));
     if demos.is_empty() {
         bail!(
             "no demos in {} (make them with `slotscope demos --out {}`)",
@@ -163,7 +170,11 @@ fn run_on_states(args: &FeaturesArgs) -> Result<()> {
         })
         .collect();
     let (mut written, mut skipped, mut total, mut seeds) = (0usize, 0usize, 0u64, Vec::new());
+    let limit = args.limit.unwrap_or(usize::MAX);
     sim.for_each_demo_state(demos_dir, &done, |seed, actions, observations| {
+        if seeds.len() >= limit {
+            return Ok(());
+        }
         bar.set_message(format!("seed {seed}"));
         total += actions.len() as u64;
         seeds.push((seed, actions.len()));
@@ -257,6 +268,9 @@ const FRAME_BATCH: usize = 16;
 /// `--frames`: encode the cached renders of a `slotscope frames` folder, no simulator.
 fn run_on_frames(args: &FeaturesArgs, frames: &Path, dev: &Device) -> Result<()> {
     let mut shards = crate::data::shards(frames)?;
+    if let Some(n) = args.limit {
+        shards.truncate(n);
+    }
     if let Some(s) = &args.shard {
         let (i, n) = crate::args::parse_shard(s)?;
         shards = slotscope_core::evaluation::shard(&shards, i, n);

@@ -9,6 +9,7 @@ pub mod features;
 pub mod frames;
 pub mod record;
 pub mod replay;
+pub mod study;
 pub mod taxonomy;
 pub mod train;
 pub mod train_encoder;

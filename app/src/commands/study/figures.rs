@@ -1,0 +1,173 @@
+//! The study's figures (plotters): success per arm with std bars and the paper's number, and
+//! each arm's episodes by outcome stacked (the paper's failure-analysis figure).
+
+use super::plan::Plan;
+use super::report::{Row, CLASSES};
+use anyhow::{Context, Result};
+use plotters::coord::ranged1d::SegmentValue;
+use plotters::prelude::*;
+use std::path::Path;
+
+const FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+const SIZE: (u32, u32) = (960, 540);
+
+/// Plotters draws text with a font it is given: Debian's DejaVu Sans (fonts-dejavu-core,
+/// installed by scripts/setup.sh).
+fn register_font() -> Result<()> {
+    static DONE: std::sync::OnceLock<std::result::Result<(), String>> = std::sync::OnceLock::new();
+    DONE.get_or_init(|| {
+        let bytes = std::fs::read(FONT).map_err(|e| {
+            format!("cannot read the font {FONT} ({e}): apt-get install fonts-dejavu-core (scripts/setup.sh does)")
+        })?;
+        plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(bytes.into_boxed_slice()))
+            .map_err(|_| format!("{FONT} is not a usable TrueType font"))
+    })
+    .clone()
+    .map_err(anyhow::Error::msg)
+}
+
+pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
+    register_font()?;
+    let staged = |name: &str, draw: &dyn Fn(&Path) -> Result<()>| {
+        let path = out.join(name);
+        // The bitmap backend writes by extension: stage under a name that keeps `.png`.
+        crate::files::write_atomic(&path, |tmp| {
+            let png = tmp.with_extension("png");
+            draw(&png)?;
+            std::fs::rename(&png, tmp)?;
+            Ok(())
+        })
+        .with_context(|| format!("cannot draw {}", path.display()))
+    };
+    staged("success.png", &|p| success(plan, rows, p))?;
+    staged("taxonomy.png", &|p| taxonomy(plan, rows, p))
+}
+
+fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
+    move |v| match v {
+        SegmentValue::CenterOf(i) if (*i as usize) < rows.len() => rows[*i as usize].arm.clone(),
+        _ => String::new(),
+    }
+}
+
+fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE)?;
+    let n = rows.len() as i32;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("{}: success per arm", plan.name), ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(60)
+        .y_label_area_size(56)
+        .build_cartesian_2d((0..(n - 1).max(0)).into_segmented(), 0f64..100f64)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .light_line_style(WHITE)
+        .x_labels(rows.len())
+        .x_label_formatter(&label(rows))
+        .y_desc("success (%), mean ± std over the blocks")
+        .label_style(("sans-serif", 15))
+        .draw()?;
+    let ours = RGBColor(31, 119, 180);
+    chart
+        .draw_series(rows.iter().enumerate().filter(|(_, r)| r.done).map(|(i, r)| {
+            let i = i as i32;
+            let mut bar = Rectangle::new(
+                [(SegmentValue::Exact(i), 0.0), (SegmentValue::Exact(i + 1), r.mean)],
+                ours.mix(0.8).filled(),
+            );
+            bar.set_margin(0, 0, 18, 18);
+            bar
+        }))?
+        .label("slotscope (this machine)")
+        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], ours.filled()));
+    chart.draw_series(rows.iter().enumerate().filter(|(_, r)| r.done).map(|(i, r)| {
+        let (lo, hi) = ((r.mean - r.std).max(0.0), (r.mean + r.std).min(100.0));
+        PathElement::new(
+            vec![(SegmentValue::CenterOf(i as i32), lo), (SegmentValue::CenterOf(i as i32), hi)],
+            BLACK.stroke_width(2),
+        )
+    }))?;
+    chart
+        .draw_series(rows.iter().enumerate().filter_map(|(i, r)| {
+            r.paper_mean.map(|m| {
+                Cross::new((SegmentValue::CenterOf(i as i32), m), 8, RED.stroke_width(3))
+            })
+        }))?
+        .label("the paper (its analogue)")
+        .legend(|(x, y)| Cross::new((x + 7, y), 6, RED.stroke_width(3)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+fn taxonomy(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE)?;
+    let n = rows.len() as i32;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("{}: episodes by outcome", plan.name), ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(60)
+        .y_label_area_size(56)
+        .build_cartesian_2d((0..(n - 1).max(0)).into_segmented(), 0f64..100f64)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .light_line_style(WHITE)
+        .x_labels(rows.len())
+        .x_label_formatter(&label(rows))
+        .y_desc("share of the blocks' episodes (%)")
+        .label_style(("sans-serif", 15))
+        .draw()?;
+    let colors = [
+        RGBColor(44, 160, 44),   // success
+        RGBColor(127, 127, 127), // Idle
+        RGBColor(214, 39, 40),   // No-Grasp
+        RGBColor(255, 127, 14),  // Drop
+        RGBColor(148, 103, 189), // Near-Miss
+        RGBColor(188, 189, 34),  // Unknown
+    ];
+    let names: Vec<&str> = std::iter::once("Success").chain(CLASSES).collect();
+    for (k, name) in names.iter().enumerate() {
+        let color = colors[k];
+        chart
+            .draw_series(rows.iter().enumerate().filter(|(_, r)| r.episodes > 0).map(
+                |(i, r)| {
+                    let count = |j: usize| match j {
+                        0 => r.successes,
+                        j => r.failures[CLASSES[j - 1]],
+                    };
+                    let share = |j: usize| 100.0 * count(j) as f64 / r.episodes as f64;
+                    let below: f64 = (0..k).map(share).sum();
+                    let i = i as i32;
+                    let mut bar = Rectangle::new(
+                        [
+                            (SegmentValue::Exact(i), below),
+                            (SegmentValue::Exact(i + 1), below + share(k)),
+                        ],
+                        color.filled(),
+                    );
+                    bar.set_margin(0, 0, 18, 18);
+                    bar
+                },
+            ))?
+            .label(*name)
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()?;
+    root.present()?;
+    Ok(())
+}

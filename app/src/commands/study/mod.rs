@@ -1,0 +1,241 @@
+//! `slotscope study PLAN.toml`: runs a grid of arms (encoder × goal mode × env × training
+//! seed) under one budget — features → train → checkpoint sweep → stability blocks per arm —
+//! and writes `report.md`, `report.json` and the figures. Each stage is this binary run as a
+//! child process (`features`, `train`, `eval`), each resumable on its own, so a killed study
+//! continues where it stopped: a stage whose result is complete is skipped, a half-done one
+//! resumes (`train --resume`, eval's `episodes.jsonl`). `--shard I/N` runs every N-th arm for
+//! many machines (docs/study/slurm.sh); a last run with `--report` joins them.
+
+mod figures;
+mod plan;
+mod report;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use plan::{Arm, Plan};
+use slotscope_core::encoders::EncoderKind;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct StudyArgs {
+    /// The plan (docs/study/*.toml).
+    pub plan: PathBuf,
+    /// Study folder: features/, arms/<arm>/{run, eval, logs}, report.md, report.json, *.png.
+    /// Default: runs/study/<plan file stem>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Run only every N-th arm from the I-th (`I/N`, I from 0): one machine of N.
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Only join what the arms' folders hold into the report and figures (after the shards).
+    #[arg(long)]
+    pub report: bool,
+}
+
+pub fn run(args: &StudyArgs) -> Result<()> {
+    let plan = Plan::load(&args.plan)?;
+    let out = match &args.out {
+        Some(o) => o.clone(),
+        None => crate::assets::path("runs/study").join(
+            args.plan
+                .file_stem()
+                .context("the plan needs a file name")?,
+        ),
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::files::write_bytes(&out.join("plan.toml"), toml::to_string(&plan)?)?;
+    if !args.report {
+        let arms = match &args.shard {
+            Some(s) => {
+                let (i, n) = crate::args::parse_shard(s)?;
+                plan.shard(i, n)
+            }
+            None => plan.arms.iter().collect(),
+        };
+        let interrupted = crate::term::on_interrupt()?;
+        let bar = crate::term::bar(3 * arms.len() as u64, "stages");
+        for arm in arms {
+            if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
+                bail!("interrupted: run the same command again to continue");
+            }
+            run_arm(&plan, arm, &out, &bar)?;
+            crate::fault::point("study:arm-done");
+        }
+        bar.finish_and_clear();
+        if args.shard.is_some() {
+            eprintln!(
+                "study: shard {} done; after every shard, `slotscope study {} --out {} --report`",
+                args.shard.as_deref().unwrap_or(""),
+                args.plan.display(),
+                out.display()
+            );
+            return Ok(());
+        }
+    }
+    let rows = report::collect(&plan, &out)?;
+    report::write(&plan, &rows, &out)?;
+    figures::write(&plan, &rows, &out)?;
+    println!("{}", report::table(&rows));
+    println!(
+        "study: {} (report.md, report.json, success.png, taxonomy.png)",
+        out.display()
+    );
+    Ok(())
+}
+
+/// Where an arm's stages write.
+pub struct ArmDirs {
+    pub features: PathBuf,
+    pub run: PathBuf,
+    pub eval: PathBuf,
+    pub logs: PathBuf,
+}
+
+impl ArmDirs {
+    pub fn of(arm: &Arm, out: &Path) -> ArmDirs {
+        let dir = out.join("arms").join(&arm.name);
+        ArmDirs {
+            // Features do not depend on the goal mode or the seed: arms share them.
+            features: out.join("features").join(&arm.env).join(&arm.encoder),
+            run: dir.join("run"),
+            eval: dir.join("eval"),
+            logs: dir.join("logs"),
+        }
+    }
+}
+
+fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> Result<()> {
+    let d = ArmDirs::of(arm, out);
+    std::fs::create_dir_all(&d.logs)?;
+    let kind = arm.kind()?;
+    let b = &plan.budget;
+    let s = |p: &Path| p.to_string_lossy().into_owned();
+
+    bar.set_message(format!("{}: features", arm.name));
+    if features_done(&d.features, b.demos) {
+        skipped(arm, "features");
+    } else {
+        let mut a: Vec<String> = vec!["features".into(), "--env".into(), arm.env.clone()];
+        a.extend(["--encoder".into(), arm.encoder.clone()]);
+        a.extend(["--limit".into(), b.demos.to_string(), "--out".into(), s(&d.features)]);
+        if kind == EncoderKind::State {
+            a.extend(["--demos".into(), s(&plan.demos[&arm.env])]);
+        } else {
+            a.extend(["--frames".into(), s(&plan.frames[&arm.env])]);
+            let w = plan
+                .weights
+                .clone()
+                .or_else(|| crate::assets::default_weights(kind))
+                .with_context(|| format!("arm {}: the plan needs weights = FILE", arm.name))?;
+            a.extend(["--weights".into(), s(&w)]);
+        }
+        stage(arm, "features", &a, &d.logs)?;
+    }
+    bar.inc(1);
+
+    bar.set_message(format!("{}: train", arm.name));
+    let last = d.run.join(format!("ckpt_{:04}", b.epochs)).join("trainer.json");
+    if last.is_file() {
+        skipped(arm, "train");
+    } else {
+        let mut a: Vec<String> = ["train", "--features"].map(String::from).to_vec();
+        a.push(s(&d.features));
+        for (k, v) in [
+            ("--goal", arm.goal.clone()),
+            ("--config", b.preset.clone()),
+            ("--epochs", b.epochs.to_string()),
+            ("--save-every", b.save_every.to_string()),
+            ("--batch-size", arm.batch_size.unwrap_or(b.batch_size).to_string()),
+            ("--lr", b.lr.to_string()),
+            ("--seed", arm.seed.to_string()),
+            ("--normalize-tokens", b.normalize_tokens.clone()),
+            ("--out", s(&d.run)),
+        ] {
+            a.extend([k.to_owned(), v]);
+        }
+        if has_checkpoint(&d.run) {
+            a.push("--resume".into());
+        }
+        stage(arm, "train", &a, &d.logs)?;
+    }
+    bar.inc(1);
+
+    bar.set_message(format!("{}: eval", arm.name));
+    if report::eval_done(&d.eval, b.blocks) {
+        skipped(arm, "eval");
+    } else {
+        let mut a: Vec<String> = ["eval", "--sweep"].map(String::from).to_vec();
+        a.push(s(&d.run));
+        for (k, v) in [
+            ("--env", arm.env.clone()),
+            ("--sweep-episodes", b.sweep_episodes.to_string()),
+            ("--runs", b.blocks.to_string()),
+            ("--episodes", b.block_episodes.to_string()),
+            ("--max-steps", b.max_steps.to_string()),
+            ("--workers", b.workers.to_string()),
+            ("--out", s(&d.eval)),
+        ] {
+            a.extend([k.to_owned(), v]);
+        }
+        stage(arm, "eval", &a, &d.logs)?;
+    }
+    bar.inc(1);
+    Ok(())
+}
+
+fn skipped(arm: &Arm, stage: &str) {
+    eprintln!("study: {}: {stage} done earlier, kept", arm.name);
+}
+
+/// `features.json` written over exactly the budget's demos.
+fn features_done(dir: &Path, demos: usize) -> bool {
+    std::fs::read_to_string(dir.join("features.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|m| m["demos"].as_array().map(|a| a.len() == demos))
+        .unwrap_or(false)
+}
+
+fn has_checkpoint(run: &Path) -> bool {
+    std::fs::read_dir(run).is_ok_and(|r| {
+        r.flatten().any(|e| {
+            e.file_name().to_string_lossy().starts_with("ckpt_")
+                && e.path().join("trainer.json").is_file()
+        })
+    })
+}
+
+/// Runs this binary with `args`, its output into `logs/<stage>.log`; the seconds it took are
+/// added to `logs/seconds.json` (so a resumed stage's time is its parts' sum).
+fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path) -> Result<()> {
+    let log_path = logs.join(format!("{name}.log"));
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("cannot write {}", log_path.display()))?;
+    eprintln!("study: {}: {name} (log: {})", arm.name, log_path.display());
+    let start = Instant::now();
+    let status = Command::new(std::env::current_exe()?)
+        .args(args)
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .status()
+        .with_context(|| format!("cannot start slotscope {name}"))?;
+    report::add_seconds(logs, name, start.elapsed().as_secs_f64())?;
+    if !status.success() {
+        let text = std::fs::read_to_string(&log_path).unwrap_or_default();
+        let tail: Vec<&str> = text.lines().rev().take(6).collect();
+        let tail: Vec<&str> = tail.into_iter().rev().collect();
+        bail!(
+            "arm {}: `slotscope {}` failed ({status}); its log {} ends:\n{}\n(fix it and run the study again: finished stages are kept)",
+            arm.name,
+            args.join(" "),
+            log_path.display(),
+            tail.join("\n")
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,175 @@
+//! A study plan (`PLAN.toml`): arms (encoder × goal mode × env × training seed) under one
+//! budget. Only the tokenization, the goal or the env differs between arms; the demos, the
+//! policy preset, the epochs and the evaluation seeds are the same for all.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use slotscope_core::encoders::EncoderKind;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    /// Shown in the report's title.
+    pub name: String,
+    pub budget: Budget,
+    /// Per env id: the `slotscope frames` folder the pixel arms encode.
+    #[serde(default)]
+    pub frames: BTreeMap<String, PathBuf>,
+    /// Per env id: the `slotscope demos` folder the `state` arms replay.
+    #[serde(default)]
+    pub demos: BTreeMap<String, PathBuf>,
+    /// Encoder weights for the pixel arms (default: the bundled spot-small, which `global`,
+    /// `grid-4x4` and `dense` pool).
+    pub weights: Option<PathBuf>,
+    #[serde(rename = "arm")]
+    pub arms: Vec<Arm>,
+}
+
+/// One budget for every arm: what makes the comparison fair.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    /// The first N demos (seed order) of each env's folder.
+    pub demos: usize,
+    pub epochs: u32,
+    pub save_every: u32,
+    /// `train --config` (tiny, small, paper).
+    pub preset: String,
+    pub batch_size: usize,
+    #[serde(default = "default_lr")]
+    pub lr: f64,
+    /// `train --normalize-tokens` (auto, on, off): one setting for all arms.
+    #[serde(default = "default_norm")]
+    pub normalize_tokens: String,
+    /// Seeds 10000.. the checkpoint sweep uses (never a reported block).
+    pub sweep_episodes: u64,
+    /// Stability blocks after the sweep block, each `block_episodes` seeds.
+    pub blocks: u64,
+    pub block_episodes: u64,
+    pub max_steps: u32,
+    /// `eval --workers`.
+    #[serde(default = "one")]
+    pub workers: usize,
+}
+
+fn default_lr() -> f64 {
+    1e-3
+}
+fn default_norm() -> String {
+    "on".into()
+}
+fn one() -> usize {
+    1
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Arm {
+    /// Folder name under `OUT/arms/` and the report's row.
+    pub name: String,
+    pub encoder: String,
+    pub goal: String,
+    #[serde(default = "pick")]
+    pub env: String,
+    /// Training seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Overrides the budget's batch size (the dense arm's 392 tokens per frame).
+    pub batch_size: Option<usize>,
+}
+
+fn pick() -> String {
+    "PickCube-v1".into()
+}
+
+impl Plan {
+    pub fn load(path: &Path) -> Result<Plan> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the study plan {}", path.display()))?;
+        let plan: Plan = toml::from_str(&text)
+            .with_context(|| format!("bad study plan {} (see docs/study/*.toml)", path.display()))?;
+        plan.check(path)?;
+        Ok(plan)
+    }
+
+    /// Everything checkable before the first job starts.
+    fn check(&self, path: &Path) -> Result<()> {
+        let p = path.display();
+        let b = &self.budget;
+        if b.demos == 0 || b.epochs == 0 || b.save_every == 0 || b.batch_size == 0 {
+            bail!("{p}: budget.demos, epochs, save_every and batch_size must be ≥ 1");
+        }
+        if b.sweep_episodes == 0 || b.blocks == 0 || b.block_episodes == 0 || b.max_steps == 0 {
+            bail!("{p}: budget.sweep_episodes, blocks, block_episodes and max_steps must be ≥ 1");
+        }
+        if !(b.lr.is_finite() && b.lr > 0.0) {
+            bail!("{p}: budget.lr must be a positive finite number");
+        }
+        if self.arms.is_empty() {
+            bail!("{p}: no [[arm]]");
+        }
+        let mut names = std::collections::BTreeSet::new();
+        for a in &self.arms {
+            if !names.insert(&a.name) || a.name.is_empty() || a.name.contains('/') {
+                bail!("{p}: arm name {:?} is empty, has a '/' or is used twice", a.name);
+            }
+            let kind = a.kind().with_context(|| format!("{p}: arm {}", a.name))?;
+            if !["none", "2d-approx", "2d-exact", "3d-oracle"].contains(&a.goal.as_str()) {
+                bail!("{p}: arm {}: goal {:?} (none, 2d-approx, 2d-exact, 3d-oracle)", a.name, a.goal);
+            }
+            let (table, what) = match kind {
+                EncoderKind::State => (&self.demos, "demos"),
+                _ => (&self.frames, "frames"),
+            };
+            if !table.contains_key(&a.env) {
+                bail!("{p}: arm {} needs [{what}] \"{}\" = FOLDER", a.name, a.env);
+            }
+        }
+        Ok(())
+    }
+
+    /// The arms shard `i` of `n` runs (round robin, in plan order).
+    pub fn shard(&self, i: usize, n: usize) -> Vec<&Arm> {
+        self.arms.iter().skip(i).step_by(n).collect()
+    }
+}
+
+impl Arm {
+    pub fn kind(&self) -> Result<EncoderKind> {
+        EncoderKind::parse(&self.encoder).with_context(|| {
+            let ids: Vec<&str> = EncoderKind::ALL.iter().map(|k| k.id()).collect();
+            format!("unknown encoder {:?} (one of {})", self.encoder, ids.join(", "))
+        })
+    }
+
+    /// The paper's success rate (mean, std; percent) for this arm's analogue, where it has one:
+    /// Table I (PickCube-v1, 2D approx goal), the grounding ablation, StackCube-v1.
+    pub fn paper(&self) -> Option<(f64, Option<f64>)> {
+        let kind = self.kind().ok()?;
+        match (self.env.as_str(), kind, self.goal.as_str()) {
+            ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "2d-approx") => {
+                Some((55.0, Some(2.9)))
+            }
+            ("PickCube-v1", EncoderKind::Global | EncoderKind::DinoCls, "2d-approx") => {
+                Some((32.6, Some(1.5)))
+            }
+            ("PickCube-v1", EncoderKind::Grid4x4 | EncoderKind::Dino4x4, "2d-approx") => {
+                Some((31.7, Some(3.0)))
+            }
+            ("PickCube-v1", EncoderKind::Dense | EncoderKind::DinoDense, "2d-approx") => {
+                Some((1.0, None))
+            }
+            ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "none") => Some((31.0, None)),
+            ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "2d-exact") => {
+                Some((58.7, None))
+            }
+            ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "3d-oracle") => {
+                Some((71.7, None))
+            }
+            ("StackCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, _) => Some((5.3, None)),
+            _ => None,
+        }
+    }
+}

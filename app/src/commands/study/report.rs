@@ -1,0 +1,216 @@
+//! The study's results: one row per arm from its eval report, `report.md` / `report.json`.
+
+use super::plan::{Arm, Plan};
+use super::ArmDirs;
+use anyhow::{Context, Result};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// The taxonomy's classes, in the report's order.
+pub const CLASSES: [&str; 5] = ["Idle", "No-Grasp", "Drop", "Near-Miss", "Unknown"];
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Row {
+    pub arm: String,
+    pub encoder: String,
+    pub goal: String,
+    pub env: String,
+    pub seed: u64,
+    pub tokens_per_frame: usize,
+    /// False while the arm's evaluation is not finished (a shard still running).
+    pub done: bool,
+    /// Percent per stability block, their mean and sample std.
+    pub success_rates: Vec<f64>,
+    pub mean: f64,
+    pub std: f64,
+    pub checkpoint: Option<String>,
+    /// Over the stability blocks: episodes counted, successes, failures per class.
+    pub episodes: u64,
+    pub successes: u64,
+    pub failures: BTreeMap<String, u64>,
+    /// Wall seconds per stage (features, train, eval) on this machine.
+    pub seconds: BTreeMap<String, f64>,
+    pub paper_mean: Option<f64>,
+    pub paper_std: Option<f64>,
+}
+
+/// Whether an eval folder holds its finished report with `blocks` stability blocks.
+pub fn eval_done(dir: &Path, blocks: u64) -> bool {
+    read_json(&dir.join("report.json")).is_some_and(|r| {
+        r["stability"]["success_rates"]
+            .as_array()
+            .is_some_and(|a| a.len() as u64 == blocks)
+    })
+}
+
+fn read_json(path: &Path) -> Option<serde_json::Value> {
+    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+}
+
+pub fn add_seconds(logs: &Path, stage: &str, s: f64) -> Result<()> {
+    let path = logs.join("seconds.json");
+    let mut m: BTreeMap<String, f64> = read_json(&path)
+        .and_then(|v| serde_json::from_value(v).ok())
+        .unwrap_or_default();
+    *m.entry(stage.to_owned()).or_default() += s;
+    crate::files::write_bytes(&path, serde_json::to_string_pretty(&m)?)
+}
+
+pub fn collect(plan: &Plan, out: &Path) -> Result<Vec<Row>> {
+    plan.arms.iter().map(|a| row(plan, a, out)).collect()
+}
+
+fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
+    let d = ArmDirs::of(arm, out);
+    let paper = arm.paper();
+    let mut row = Row {
+        arm: arm.name.clone(),
+        encoder: arm.encoder.clone(),
+        goal: arm.goal.clone(),
+        env: arm.env.clone(),
+        seed: arm.seed,
+        tokens_per_frame: arm.kind()?.tokens_per_frame(),
+        done: eval_done(&d.eval, plan.budget.blocks),
+        success_rates: Vec::new(),
+        mean: f64::NAN,
+        std: f64::NAN,
+        checkpoint: None,
+        episodes: 0,
+        successes: 0,
+        failures: CLASSES.iter().map(|c| (c.to_string(), 0)).collect(),
+        seconds: read_json(&d.logs.join("seconds.json"))
+            .and_then(|v| serde_json::from_value(v).ok())
+            .unwrap_or_default(),
+        paper_mean: paper.map(|p| p.0),
+        paper_std: paper.and_then(|p| p.1),
+    };
+    if !row.done {
+        return Ok(row);
+    }
+    let r = read_json(&d.eval.join("report.json"))
+        .with_context(|| format!("cannot read {}", d.eval.join("report.json").display()))?;
+    let st = &r["stability"];
+    row.success_rates = st["success_rates"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|v| v.as_f64()).map(|v| 100.0 * v).collect())
+        .unwrap_or_default();
+    row.mean = 100.0 * st["mean"].as_f64().unwrap_or(f64::NAN);
+    row.std = 100.0 * st["std"].as_f64().unwrap_or(f64::NAN);
+    row.checkpoint = st["checkpoint"].as_str().map(|c| {
+        Path::new(c)
+            .file_name()
+            .map_or(c.to_owned(), |n| n.to_string_lossy().into_owned())
+    });
+    for b in r["blocks"].as_array().into_iter().flatten() {
+        if !b["name"].as_str().is_some_and(|n| n.starts_with("run ")) {
+            continue; // the sweep block chose the checkpoint; it is not reported
+        }
+        let s = &b["summary"];
+        row.episodes += s["counted"].as_u64().unwrap_or(0);
+        row.successes += s["successes"].as_u64().unwrap_or(0);
+        for f in s["failures"].as_array().into_iter().flatten() {
+            if let (Some(label), Some(n)) = (f[0].as_str(), f[1].as_u64()) {
+                *row.failures.entry(label.to_owned()).or_default() += n;
+            }
+        }
+    }
+    Ok(row)
+}
+
+fn pct(mean: f64, std: Option<f64>) -> String {
+    match std {
+        _ if mean.is_nan() => "—".into(),
+        Some(s) if !s.is_nan() => format!("{mean:.1} ± {s:.1}"),
+        _ => format!("{mean:.1}"),
+    }
+}
+
+fn minutes(row: &Row, stage: &str) -> String {
+    row.seconds
+        .get(stage)
+        .map_or("—".into(), |s| format!("{:.1}", s / 60.0))
+}
+
+pub fn table(rows: &[Row]) -> comfy_table::Table {
+    let mut t = crate::term::table([
+        "arm", "encoder", "goal", "env", "tokens/frame", "success %", "paper %", "No-Grasp",
+        "Drop", "Near-Miss", "Idle", "train min", "eval min",
+    ]);
+    for r in rows {
+        t.add_row(cells(r));
+    }
+    t
+}
+
+fn cells(r: &Row) -> Vec<String> {
+    vec![
+        r.arm.clone(),
+        r.encoder.clone(),
+        r.goal.clone(),
+        r.env.clone(),
+        r.tokens_per_frame.to_string(),
+        if r.done { pct(r.mean, Some(r.std)) } else { "pending".into() },
+        r.paper_mean.map_or("—".into(), |m| pct(m, r.paper_std)),
+        r.failures["No-Grasp"].to_string(),
+        r.failures["Drop"].to_string(),
+        r.failures["Near-Miss"].to_string(),
+        r.failures["Idle"].to_string(),
+        minutes(r, "train"),
+        minutes(r, "eval"),
+    ]
+}
+
+pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
+    let b = &plan.budget;
+    let mut md = String::new();
+    let _ = writeln!(md, "# slotscope study: {}\n", plan.name);
+    let _ = writeln!(
+        md,
+        "Budget (every arm): the first {} demos, `train --config {} --epochs {} --save-every {} \
+         --batch-size {} --lr {} --normalize-tokens {}`; the checkpoint sweep on seeds 10000–{} \
+         (chooses the checkpoint, not reported), then {} blocks × {} held-out episodes on the \
+         seeds after it, {} steps at most. Success is mean ± std over the blocks (percent); \
+         the taxonomy counts are summed over the blocks.\n",
+        b.demos,
+        b.preset,
+        b.epochs,
+        b.save_every,
+        b.batch_size,
+        b.lr,
+        b.normalize_tokens,
+        10000 + b.sweep_episodes - 1,
+        b.blocks,
+        b.block_episodes,
+        b.max_steps
+    );
+    let _ = writeln!(
+        md,
+        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | train min | eval min |"
+    );
+    let _ = writeln!(md, "|{}", "---|".repeat(13));
+    for r in rows {
+        let _ = writeln!(md, "| {} |", cells(r).join(" | "));
+    }
+    let _ = writeln!(
+        md,
+        "\nPer block (percent): {}\n\n![success](success.png)\n\n![taxonomy](taxonomy.png)",
+        rows.iter()
+            .map(|r| format!(
+                "{} {:?}",
+                r.arm,
+                r.success_rates.iter().map(|v| format!("{v:.1}")).collect::<Vec<_>>()
+            ))
+            .collect::<Vec<_>>()
+            .join("; ")
+    );
+    crate::files::write_bytes(&out.join("report.md"), md)?;
+    crate::files::write_bytes(
+        &out.join("report.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "plan": plan,
+            "arms": rows,
+        }))?,
+    )
+}
