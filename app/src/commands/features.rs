@@ -173,7 +173,7 @@ fn run_on_states(args: &FeaturesArgs) -> Result<()> {
     let limit = args.limit.unwrap_or(usize::MAX);
     sim.for_each_demo_state(demos_dir, &done, |seed, actions, observations| {
         if seeds.len() >= limit {
-            return Ok(());
+            return Ok(std::ops::ControlFlow::Break(()));
         }
         bar.set_message(format!("seed {seed}"));
         total += actions.len() as u64;
@@ -182,7 +182,7 @@ fn run_on_states(args: &FeaturesArgs) -> Result<()> {
         if shard.is_file() {
             skipped += 1;
             bar.inc(1);
-            return Ok(());
+            return Ok(std::ops::ControlFlow::Continue(()));
         }
         let mut cols = StepColumns::default();
         let mut tokens = Vec::with_capacity(actions.len());
@@ -195,7 +195,7 @@ fn run_on_states(args: &FeaturesArgs) -> Result<()> {
         crate::data::save_atomic(&tensors, &shard)?;
         written += 1;
         bar.inc(1);
-        Ok(())
+        Ok(std::ops::ControlFlow::Continue(()))
     })?;
     bar.finish_and_clear();
     if seeds.is_empty() {

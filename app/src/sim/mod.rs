@@ -199,7 +199,7 @@ impl Sim {
         &mut self,
         dir: &std::path::Path,
         skip: &[u64],
-        mut f: impl FnMut(u64, Vec<Action>, Vec<Observation>) -> Result<()>,
+        mut f: impl FnMut(u64, Vec<Action>, Vec<Observation>) -> Result<std::ops::ControlFlow<()>>,
     ) -> Result<()> {
         with_sim(|py| {
             let m = py.import("slotscope_sim.state").py(py)?;
@@ -221,7 +221,9 @@ impl Sim {
                     .iter()
                     .map(convert::observation)
                     .collect::<Result<Vec<_>>>()?;
-                f(seed, convert::actions(&actions)?, observations)?;
+                if f(seed, convert::actions(&actions)?, observations)?.is_break() {
+                    break; // the generator replays no further demo
+                }
             }
             Ok(())
         })

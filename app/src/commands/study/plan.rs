@@ -14,7 +14,8 @@ pub struct Plan {
     /// Shown in the report's title.
     pub name: String,
     pub budget: Budget,
-    /// Per env id: the `slotscope frames` folder the pixel arms encode.
+    /// Per env id: the `slotscope frames` folder the pixel arms encode (relative folders are
+    /// the checkout's, as every path in a plan).
     #[serde(default)]
     pub frames: BTreeMap<String, PathBuf>,
     /// Per env id: the `slotscope demos` folder the `state` arms replay.
@@ -88,8 +89,17 @@ impl Plan {
     pub fn load(path: &Path) -> Result<Plan> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read the study plan {}", path.display()))?;
-        let plan: Plan = toml::from_str(&text)
+        let mut plan: Plan = toml::from_str(&text)
             .with_context(|| format!("bad study plan {} (see docs/study/*.toml)", path.display()))?;
+        // Relative folders are the checkout's (`data/frames/…`), wherever the study is started.
+        let root = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = crate::assets::path(&p.to_string_lossy());
+            }
+        };
+        plan.frames.values_mut().for_each(root);
+        plan.demos.values_mut().for_each(root);
+        plan.weights.iter_mut().for_each(root);
         plan.check(path)?;
         Ok(plan)
     }
