@@ -256,6 +256,41 @@ fn a_wrong_file_names_missing_and_mismatched_keys_and_the_format() {
 }
 
 #[test]
+fn a_spot_checkpoint_loads_without_bool_buffer_noise_or_backtraces() {
+    // The official SPOT checkpoint holds bool buffers (attention masks) candle's .pth
+    // reader cannot read: it prints a line (and, under RUST_BACKTRACE, a backtrace) for each.
+    let dir = fixtures();
+    let o = bin()
+        .env("RUST_BACKTRACE", "1")
+        .args(["encode", "--encoder", "spot", "--weights"])
+        .arg(dir.join("checkpoint.pt.tar"))
+        .arg("--image")
+        .arg(dir.join("a.png"))
+        .arg("--out")
+        .arg(dir.join("quiet.safetensors"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("skipping") && !err.contains("BoolStorage"), "{err}");
+    assert!(!err.contains("   0: "), "a backtrace was printed: {err}");
+    // An error under RUST_BACKTRACE=1 is one line too.
+    let o = bin()
+        .env("RUST_BACKTRACE", "1")
+        .args(["encode", "--encoder", "spot", "--weights"])
+        .arg(dir.join("dino_official.pth"))
+        .arg("--image")
+        .arg(dir.join("a.png"))
+        .arg("--out")
+        .arg(dir.join("quiet2.safetensors"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}
+
+#[test]
 fn spot_refuses_stock_dino_weights() {
     let o = encode_one("spot", "timm.safetensors");
     assert_eq!(o.status.code(), Some(1));

@@ -189,7 +189,20 @@ pub fn parse_seeds(s: &str) -> Result<std::ops::RangeInclusive<u64>> {
     if a > b {
         bail!("--seeds {s:?}: the first seed is after the last");
     }
+    if b >= 1 << 32 {
+        bail!("--seeds {s:?}: ManiSkill's seeds are below 2^32 (4294967296)");
+    }
     Ok(a..=b)
+}
+
+impl SimArgs {
+    /// Checked before the simulator starts (it only knows 128 and 224).
+    pub fn check(&self) -> Result<()> {
+        if ![128, 224].contains(&self.resolution) {
+            bail!("--resolution {}: must be 224 (the paper's) or 128", self.resolution);
+        }
+        Ok(())
+    }
 }
 
 pub fn device(arg: DeviceArg) -> Result<Device> {

@@ -8,11 +8,15 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Writes to a temporary name first ([`crate::files::write_atomic`]): a shard that exists is
-/// complete, and a failed save keeps what was there.
+/// complete, and a failed save keeps what was there. Serialised here, not by
+/// `candle_core::safetensors::save`: that one renames its own temporary file over the path,
+/// which replaces a device (`--out /dev/null`) and leaves mode 0600.
 pub fn save_atomic(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    crate::files::write_atomic(path, |tmp| {
-        Ok(candle_core::safetensors::save(tensors, tmp)?)
-    })
+    let mut sorted: Vec<(&String, &Tensor)> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0));
+    let bytes = safetensors::serialize(sorted, None)
+        .with_context(|| format!("cannot serialise the tensors for {}", path.display()))?;
+    crate::files::write_bytes(path, bytes)
 }
 
 /// The shards of a `frames` folder, in seed order.

@@ -23,5 +23,12 @@ fn main() -> std::process::ExitCode {
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         unsafe { std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "1000") };
     }
+    // candle captures a backtrace into every error when RUST_BACKTRACE is set, and prints
+    // it with the error (pages of frames after a one-line cause). RUST_LIB_BACKTRACE governs
+    // those captures alone: off by default, so RUST_BACKTRACE=1 still shows real panics'.
+    // SAFETY: as above.
+    if std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
+        unsafe { std::env::set_var("RUST_LIB_BACKTRACE", "0") };
+    }
     slotscope::cli::main()
 }

@@ -4,7 +4,7 @@
 
 use crate::sim::EnvId;
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 use slotscope_core::encoders::{Encoder, EncoderKind};
@@ -13,6 +13,7 @@ use slotscope_core::policy::normalize::Normalization;
 use slotscope_core::policy::rollout::Controller;
 use slotscope_core::policy::{GoalMode, Policy, PolicyConfig};
 use slotscope_core::taxonomy::Thresholds;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// What `train` records about a run (`run.json` in the run folder): where its tokens came
@@ -206,7 +207,14 @@ pub fn save_checkpoint(
     norm: &Normalization,
 ) -> Result<()> {
     std::fs::create_dir_all(dir)?;
-    crate::files::write_atomic(&dir.join("model.safetensors"), |tmp| Ok(varmap.save(tmp)?))?;
+    let weights: HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    crate::data::save_atomic(&weights, &dir.join("model.safetensors"))?;
     crate::files::write_bytes(&dir.join("config.json"), serde_json::to_string_pretty(cfg)?)?;
     crate::files::write_bytes(
         &dir.join("normalization.json"),

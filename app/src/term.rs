@@ -68,3 +68,45 @@ pub fn episodes_table(rows: &[EpisodeRow], wall: Duration) -> String {
         ]);
     format!("{per}\n{total}")
 }
+
+/// Runs `f` with this process's stderr (fd 2) caught in a temporary file, then writes back
+/// the lines `keep` accepts: for a library that prints what users need not see. Without a
+/// temporary file it runs `f` unfiltered.
+pub fn filter_stderr<T>(f: impl FnOnce() -> T, keep: impl Fn(&str) -> bool) -> T {
+    use std::io::{Read, Seek, Write};
+    use std::os::fd::AsRawFd;
+    let Ok(mut tmp) = tempfile_in_tmp() else {
+        return f();
+    };
+    let _ = std::io::stderr().flush();
+    // SAFETY: plain fd syscalls; fd 2 is restored before returning.
+    let saved = unsafe { libc::dup(2) };
+    if saved < 0 || unsafe { libc::dup2(tmp.as_raw_fd(), 2) } < 0 {
+        return f();
+    }
+    let out = f();
+    let _ = std::io::stderr().flush();
+    unsafe {
+        libc::dup2(saved, 2);
+        libc::close(saved);
+    }
+    let mut text = String::new();
+    if tmp.rewind().is_ok() && tmp.read_to_string(&mut text).is_ok() {
+        let kept: String = text.lines().filter(|l| keep(l)).map(|l| format!("{l}\n")).collect();
+        let _ = std::io::stderr().write_all(kept.as_bytes());
+    }
+    out
+}
+
+/// An unnamed file in the temporary folder (removed when closed).
+fn tempfile_in_tmp() -> std::io::Result<std::fs::File> {
+    let path = std::env::temp_dir().join(format!(".slotscope-stderr-{}", std::process::id()));
+    let f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(&path)?;
+    std::fs::remove_file(&path)?;
+    Ok(f)
+}

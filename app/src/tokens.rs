@@ -139,11 +139,17 @@ pub fn load_compare(
         .collect()
 }
 
-/// Loads an encoder with a one-line error.
+/// Loads an encoder with a one-line error. candle's `.pth` reader prints "skipping:
+/// unsupported storage type BoolStorage" for every bool buffer (SPOT's attention masks,
+/// which no model reads): those lines are dropped, anything else it prints is kept.
 pub fn load_encoder(
     kind: slotscope_core::encoders::EncoderKind,
     weights: &Path,
     device: &Device,
 ) -> Result<Encoder> {
-    Encoder::load(kind, weights, device).map_err(|e| anyhow::anyhow!("{}", plain_error(e)))
+    crate::term::filter_stderr(
+        || Encoder::load(kind, weights, device),
+        |line| !(line.starts_with("skipping: ") && line.contains("BoolStorage")),
+    )
+    .map_err(|e| anyhow::anyhow!("{}", plain_error(e)))
 }

@@ -176,14 +176,26 @@ class DemoWriter:
         self.env.close()
 
 
-def load(out_dir: str) -> list:
-    """Every kept demo in `out_dir`, in seed order: [(seed, actions float32 [T, 8])]."""
+def part_files(path: str) -> list:
+    """The trajectory JSON files of a demos folder (`part-*.json`), or of one trajectory
+    file given as its `.h5` or `.json` (as `replay` takes)."""
     import glob
 
+    if os.path.isfile(path):
+        js = path[: -len(".h5")] + ".json" if path.endswith(".h5") else path
+        if not (js.endswith(".json") and os.path.isfile(js)):
+            raise ValueError(f"{path}: not a ManiSkill trajectory file (its .json beside it is missing)")
+        return [js]
+    return sorted(glob.glob(os.path.join(path, "part-*.json")))
+
+
+def load(out_dir: str) -> list:
+    """Every kept demo in `out_dir` (a folder or one trajectory file), in seed order:
+    [(seed, actions float32 [T, 8])]."""
     import h5py
 
     demos = []
-    for js in sorted(glob.glob(os.path.join(out_dir, "part-*.json"))):
+    for js in part_files(out_dir):
         with open(js) as f:
             meta = json.load(f)
         h5 = js[: -len(".json")] + ".h5"

@@ -6,7 +6,6 @@ these are the ones a closed-loop rollout sees. Frame t is the state the action a
 taken from.
 """
 
-import glob
 import json
 import os
 
@@ -36,7 +35,9 @@ def demo_observations(session, demo_dir: str, skip=()):
 
     session.set_render(False)
     base = session.base
-    for js in sorted(glob.glob(os.path.join(demo_dir, "part-*.json"))):
+    from .demos import part_files
+
+    for js in part_files(demo_dir):
         with open(js) as f:
             meta = json.load(f)
         with h5py.File(js[: -len(".json")] + ".h5", "r") as h5:

@@ -213,3 +213,28 @@ fn frames_feed_train_encoder_and_features() {
     }
     assert_eq!(live["tokens"].dims(), &[t, 14, 64]);
 }
+
+#[test]
+fn features_take_one_trajectory_file_as_well_as_a_folder() {
+    let dir = scratch("features-file");
+    let demos = dir.join("demos");
+    short_demo(&demos);
+    let part = std::fs::read_dir(&demos)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|x| x == "h5"))
+        .unwrap();
+    let out = dir.join("features");
+    let o = run(&[
+        "features",
+        "--demos",
+        part.to_str().unwrap(),
+        "--encoder",
+        "state",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(out.join("demo_00002.safetensors").is_file(), "{}", text(&o));
+}

@@ -33,6 +33,9 @@ pub struct DemosArgs {
 
 pub fn run(args: &DemosArgs) -> Result<ExitCode> {
     let seeds = parse_seeds(&args.seeds)?;
+    if args.count == 0 {
+        bail!("--count 0: keep at least 1 demo");
+    }
     if *seeds.end() >= FIRST_EVAL_SEED && !args.allow_eval_seeds {
         bail!(
             "--seeds {}: seeds from {FIRST_EVAL_SEED} on are the held-out evaluation seeds; train on 0..9999 \

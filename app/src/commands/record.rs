@@ -96,7 +96,33 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             args.out.with_extension("rrd").display()
         );
     }
-    // Fail on the output paths, the config and the checkpoint before paying for the simulator.
+    if let Some(t) = &args.traces {
+        let taken = [
+            args.out.clone(),
+            args.out.with_extension("h5"),
+            args.out.with_extension("json"),
+        ];
+        if taken.iter().any(|p| p == t) {
+            bail!(
+                "--traces {}: that is the recording or one of its trajectory files (.h5/.json beside --out); pass another file, e.g. {}",
+                t.display(),
+                args.out.with_extension("traces.jsonl").display()
+            );
+        }
+    }
+    // Fail on the numbers, the output paths, the config and the checkpoint before paying for
+    // the simulator.
+    args.sim.check()?;
+    if args.episodes == 0 || args.max_steps == 0 {
+        bail!("--episodes and --max-steps must be at least 1");
+    }
+    if args.seed.checked_add(u64::from(args.episodes)).is_none_or(|end| end > 1 << 32) {
+        bail!(
+            "--seed {} with {} episodes: ManiSkill's seeds are below 2^32 (4294967296)",
+            args.seed,
+            args.episodes
+        );
+    }
     let file = RrdFile::create(&args.out)?;
     let thresholds = crate::session::thresholds(args.taxonomy_config.as_deref())?;
     // No policy given: the bundled one, unless other encoder weights were asked for (its

@@ -28,6 +28,12 @@ pub struct TaxonomyArgs {
 }
 
 pub fn read_traces(path: &Path) -> Result<Vec<EpisodeTrace>> {
+    if path.is_dir() {
+        anyhow::bail!(
+            "{} is a folder: give the episode-trace file (JSON lines, `record --traces FILE`)",
+            path.display()
+        );
+    }
     let f = std::fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut out = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {

@@ -139,7 +139,12 @@ fn load_features(dir: &Path, goal: GoalMode) -> Result<Vec<Demo>> {
     paths
         .iter()
         .map(|p| {
-            let t = candle_core::safetensors::load(p, &Device::Cpu)?;
+            let t = candle_core::safetensors::load(p, &Device::Cpu).with_context(|| {
+                format!(
+                    "cannot read the feature shard {} (delete it and run `slotscope features` again to redo it)",
+                    p.display()
+                )
+            })?;
             let get = |k: &str| {
                 t.get(k)
                     .cloned()

@@ -42,7 +42,13 @@ pub struct RawWeights {
 /// Reads a `.pth`/`.pt`/`.pt.tar` (zip) or `.safetensors` file onto the CPU; a tensor with
 /// a NaN or an infinity is refused by name.
 pub fn read(path: &Path) -> Result<RawWeights> {
-    let raw = read_any(path)?;
+    let raw = read_any(path).map_err(|e| {
+        let msg = super::plain_error(e).to_string();
+        match msg.contains(&path.display().to_string()) {
+            true => candle_core::Error::Msg(msg),
+            false => candle_core::Error::Msg(format!("cannot read weights {}: {msg}", path.display())),
+        }
+    })?;
     crate::nn::check_finite(&raw.tensors, &path.display().to_string())?;
     Ok(raw)
 }

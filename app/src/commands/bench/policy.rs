@@ -16,12 +16,12 @@ use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct BenchPolicyArgs {
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..))]
     pub iters: u32,
     #[arg(long, default_value_t = 3)]
     pub warmup: u32,
     /// Batch of the training step.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub batch: usize,
     /// The policy preset (`small`: 14 visual tokens of 64 per frame, spot-small's shape;
     /// `paper`: 14 of 256, SPOT's).

@@ -148,7 +148,15 @@ fn check_counts(args: &EvalArgs) -> Result<()> {
         bail!(
             "--first-seed {} with {} episodes: the seeds must stay below 2^32 (4294967296); choose a smaller --first-seed or fewer episodes",
             args.first_seed,
-            sweep + args.episodes.saturating_mul(runs)
+            sweep.saturating_add(args.episodes.saturating_mul(runs))
+        );
+    }
+    // More workers than episodes, or than the machine can start, only costs.
+    let episodes = sweep.saturating_add(args.episodes.saturating_mul(runs));
+    if args.workers as u64 > episodes.max(1) || args.workers > 256 {
+        bail!(
+            "--workers {}: at most one per episode ({episodes}) and 256 (one simulator each; one per core is best)",
+            args.workers
         );
     }
     Ok(())
