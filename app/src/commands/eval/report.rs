@@ -228,7 +228,19 @@ pub fn merge_reports(parts: Vec<Report>) -> Result<Report> {
     let mut blocks: Vec<BlockReport> = Vec::new();
     for r in &parts {
         if r.settings != settings {
-            bail!("the shard reports were made with different settings (env, encoder, goal, limits): merge only shards of one `eval` command");
+            // Name the fields that differ (Settings serialises to a flat JSON object).
+            let (a, b) = (serde_json::to_value(&settings)?, serde_json::to_value(&r.settings)?);
+            let differ: Vec<String> = a
+                .as_object()
+                .into_iter()
+                .flatten()
+                .filter(|(k, v)| b.get(k.as_str()) != Some(v))
+                .map(|(k, v)| format!("{k} {v} vs {}", b.get(k.as_str()).unwrap_or(&serde_json::Value::Null)))
+                .collect();
+            bail!(
+                "the shard reports were made with different settings ({}): merge only shards of one `eval` command",
+                differ.join("; ")
+            );
         }
         for b in &r.blocks {
             match blocks.iter_mut().find(|m| m.block == b.block) {
