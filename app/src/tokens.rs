@@ -127,15 +127,21 @@ pub fn load_compare(
     kinds: &[crate::args::EncoderArg],
     weights: Option<&Path>,
 ) -> Result<Vec<Encoder>> {
-    if kinds.is_empty() {
-        return Ok(Vec::new());
-    }
-    let Some(w) = weights else {
-        bail!("--compare needs --weights (a SPOT checkpoint.pt.tar serves every encoder)");
-    };
     kinds
         .iter()
-        .map(|k| load_encoder((*k).into(), w, &Device::Cpu))
+        .map(|k| {
+            let kind: slotscope_core::encoders::EncoderKind = (*k).into();
+            // Only --weights, or the kind's own bundled weights: never another encoder's.
+            let w = match weights {
+                Some(w) => w.to_owned(),
+                None => crate::assets::default_weights(kind).with_context(|| {
+                    format!(
+                        "--compare {kind} needs --weights (a SPOT checkpoint.pt.tar serves spot and every dino-* encoder)"
+                    )
+                })?,
+            };
+            load_encoder(kind, &w, &Device::Cpu)
+        })
         .collect()
 }
 

@@ -70,6 +70,12 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     let dev = crate::args::device(args.device)?;
     let state = args.encoder == crate::args::EncoderArg::State;
     weights(args)?;
+    if args.shard.is_some() && args.frames.is_none() {
+        bail!("--shard splits a --frames folder; with --demos run one process (or make frames first)");
+    }
+    if let Some(s) = &args.shard {
+        crate::args::parse_shard(s)?;
+    }
     if args.limit == Some(0) {
         bail!("--limit 0: nothing to encode (give N ≥ 1, or leave it out for every demo)");
     }

@@ -196,12 +196,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         )?),
         None => None,
     };
-    let compare = crate::tokens::load_compare(
-        &args.compare,
-        args.weights
-            .as_deref()
-            .or(encoder_choice.as_ref().map(|c| c.1.as_path())),
-    )?
+    let compare = crate::tokens::load_compare(&args.compare, args.weights.as_deref())?
     .into_iter()
     .map(|e| at_precision(e, precision))
     .collect::<Result<Vec<_>>>()?;

@@ -12,7 +12,7 @@ use clap::Args;
 use clap::ValueEnum;
 use slotscope_core::taxonomy::Label;
 use slotscope_core::EpisodeInfo;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
@@ -56,11 +56,12 @@ pub struct ReplayArgs {
     pub taxonomy_config: Option<PathBuf>,
 }
 
-fn env_of(id: &str) -> Result<EnvId> {
+fn env_of(id: &str, file: &Path) -> Result<EnvId> {
     let stock = id.strip_prefix("Slotscope").unwrap_or(id);
     EnvId::from_str(stock, false).map_err(|_| {
         anyhow::anyhow!(
-            "the trajectory file is for {id}; slotscope replays PickCube-v1 and StackCube-v1"
+            "{}: the trajectory file is for {id}; slotscope replays PickCube-v1 and StackCube-v1",
+            file.display()
         )
     })
 }
@@ -108,7 +109,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             args.file.display()
         )
     })?;
-    let env = env_of(&env_id)?;
+    let env = env_of(&env_id, &args.file)?;
     let episodes = select(args, episodes)?;
     let thresholds = crate::session::thresholds(args.taxonomy_config.as_deref())?;
     let encoder = match (args.encoder, &args.weights) {

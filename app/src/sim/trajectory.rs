@@ -94,7 +94,8 @@ pub struct Recorded {
 
 impl Recorded {
     pub fn open(h5: &Path, id: u64) -> Result<Recorded> {
-        with_sim(|py| {
+        use anyhow::Context;
+        with_sim(|py| -> Result<Recorded> {
             let m = py.import("slotscope_sim.trajectory").py(py)?;
             let rec = m
                 .getattr("Recorded")?
@@ -106,6 +107,7 @@ impl Recorded {
                 actions,
             })
         })
+        .with_context(|| format!("cannot read episode {id} of the trajectory file {}", h5.display()))
     }
 
     /// Max |live − recorded| over the env state at step `t`; `None` when the file holds no states.

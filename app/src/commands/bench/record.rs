@@ -17,10 +17,10 @@ use std::time::Instant;
 #[derive(Args, Debug)]
 pub struct BenchRecordArgs {
     /// Control steps of the expert episode timed.
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u32).range(1..))]
     pub steps: u32,
     /// Runs of each variant (the median is reported).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
     pub repeats: u32,
     /// A SPOT checkpoint for the masks (default: seeded weights from tests/reference/encoders.py).
     #[arg(long)]

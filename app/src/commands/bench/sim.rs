@@ -14,7 +14,7 @@ pub struct BenchSimArgs {
     #[arg(long, value_enum, default_value = "PickCube-v1")]
     pub env: EnvId,
     /// Steps timed per resolution and per loop.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..))]
     pub steps: u32,
     /// Steps run first and not timed.
     #[arg(long, default_value_t = 5)]
