@@ -100,6 +100,33 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
         Some(a) => Some(a.mean(1)?.to_device(&Device::Cpu)?.to_vec2::<f32>()?),
         None => None,
     };
+    // The pooled tokenizations (grid-4x4, dense, global): each token's L2 norm painted over
+    // the patches it pools, the view that says where on the grid the tokens carry signal.
+    let token_norm = match encoder.kind().pools_small_vit() {
+        Some(side) => {
+            let norms = out
+                .tokens
+                .sqr()?
+                .sum(candle_core::D::Minus1)?
+                .sqrt()?
+                .to_device(&Device::Cpu)?
+                .to_vec2::<f32>()?;
+            Some(
+                norms
+                    .iter()
+                    .map(|cells| {
+                        (0..grid * grid)
+                            .map(|p| {
+                                let (r, c) = (p / grid, p % grid);
+                                cells[(r * side / grid) * side + c * side / grid]
+                            })
+                            .collect::<Vec<f32>>()
+                    })
+                    .collect::<Vec<_>>(),
+            )
+        }
+        None => None,
+    };
     let cameras = (0..obs.cameras.len())
         .map(|i| crate::recording::CameraEncoding {
             grid,
@@ -108,6 +135,7 @@ pub fn encode_observation(encoder: &Encoder, obs: &slotscope_core::Observation) 
             soft_masks: soft.as_ref().map(|m| m[i].clone()),
             patch_counts: counts.as_ref().map(|c| c[i].clone()),
             cls_attention: attention.as_ref().map(|a| a[i].clone()),
+            token_norm: token_norm.as_ref().map(|t| t[i].clone()),
         })
         .collect();
     Ok(Encoded { tokens, cameras })

@@ -21,6 +21,8 @@ fn step(t: u32) -> StepView {
             classes: vec![slotscope_core::ObjectClass::Table; 224 * 224],
             winners: Some(vec![2; 196]),
             patch_counts: Some(vec![0, 0, 196, 0, 0, 0, 0]),
+            // A token-norm map rising left to right (a pooled tokenization's view).
+            heat: Some((0..196).map(|p| (p % 14) as f32).collect()),
             binding: None,
             goal_px: Some([100.0, 90.0]),
             marker_px: Some([101.0, 90.0]),
@@ -111,4 +113,12 @@ fn toggles_change_what_is_drawn_and_selecting_loads_the_scrubber() {
         slotscope::gui::app::compose(&cam, &after).pixels,
         "the composed camera image changes"
     );
+    // The heat map: on, the right edge is redder than the left; off, it is gone.
+    assert!(after.contains(&Layer::Heat), "{after:?}");
+    let heat = slotscope::gui::app::compose(&cam, &[Layer::Rgb, Layer::Heat]);
+    let (left, right) = (heat.pixels[112 * 224 + 2], heat.pixels[112 * 224 + 221]);
+    assert!(right.r() > left.r() && right.g() < left.g(), "{left:?} {right:?}");
+    h.get_by_label("token norm / attention").click();
+    h.run_steps(2);
+    assert!(!h.state().state.layers(&cam).contains(&Layer::Heat));
 }

@@ -444,3 +444,46 @@ fn record_with_no_model_flags_runs_the_bundled_models() {
         cube.len()
     );
 }
+
+#[test]
+fn record_with_a_pooled_tokenization_logs_its_token_norm_map() {
+    let dir = scratch("record-grid");
+    let out = dir.join("grid.rrd");
+    let o = run(&[
+        "record",
+        "--policy",
+        "expert",
+        "--encoder",
+        "grid-4x4",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let stores = recordings(&out);
+    let e = entities(&stores[0]);
+    for cam in ["base", "side"] {
+        assert!(e.contains(&format!("world/cameras/{cam}/token_norm")), "{e:?}");
+        assert!(!e.contains(&format!("slots/{cam}/patch_counts")), "no slots: {e:?}");
+        assert!(!e.contains(&format!("world/cameras/{cam}/cls_attention")), "{e:?}");
+    }
+    // 16 cells painted over the 14×14 patches: at most 16 distinct values per frame, more than one.
+    let t = rows::<rerun::components::TensorData>(
+        &stores[0],
+        "world/cameras/base/token_norm",
+        rerun::archetypes::Tensor::descriptor_data().component,
+    );
+    let data = &t[0].1[0];
+    let values: Vec<f32> = match &data.0.buffer {
+        rerun::datatypes::TensorBuffer::F32(v) => v.to_vec(),
+        b => panic!("{b:?}"),
+    };
+    assert_eq!(values.len(), 196);
+    let mut distinct: Vec<u32> = values.iter().map(|v| v.to_bits()).collect();
+    distinct.sort();
+    distinct.dedup();
+    assert!((2..=16).contains(&distinct.len()), "{} distinct norms", distinct.len());
+}

@@ -314,6 +314,7 @@ impl GuiApp {
         let t = &mut self.state.toggles;
         ui.horizontal(|ui| {
             ui.checkbox(&mut t.slots, "slot masks");
+            ui.checkbox(&mut t.heat, "token norm / attention");
             ui.checkbox(&mut t.segmentation, "segmentation");
             ui.checkbox(&mut t.goal, "goal projection");
             ui.checkbox(&mut t.marker, "marker centroid");
@@ -440,6 +441,20 @@ pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
                 let g = slotscope_core::encoders::PATCH_GRID;
                 let k = winners[(y * g / h) * g + x * g / w] as usize;
                 blend(&mut px[y * w + x], SLOT_COLORS[k % SLOT_COLORS.len()], 0.45);
+            }
+        }
+    }
+    if let (true, Some(heat)) = (layers.contains(&Layer::Heat), &cam.heat) {
+        // Normalised to the frame's range, painted red with its value as the weight.
+        let (lo, hi) = heat
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        let span = (hi - lo).max(1e-12);
+        let g = slotscope_core::encoders::PATCH_GRID;
+        for y in 0..h {
+            for x in 0..w {
+                let v = (heat[(y * g / h) * g + x * g / w] - lo) / span;
+                blend(&mut px[y * w + x], [230, 40, 20], 0.6 * v);
             }
         }
     }

@@ -51,6 +51,8 @@ impl Default for RunSettings {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Toggles {
     pub slots: bool,
+    /// The per-patch heat map (token norm of the pooled tokenizations, DINO's CLS attention).
+    pub heat: bool,
     pub segmentation: bool,
     pub goal: bool,
     pub marker: bool,
@@ -60,6 +62,7 @@ impl Default for Toggles {
     fn default() -> Self {
         Toggles {
             slots: true,
+            heat: true,
             segmentation: false,
             goal: true,
             marker: true,
@@ -73,6 +76,7 @@ pub enum Layer {
     Rgb,
     Segmentation,
     Slots,
+    Heat,
     GoalProjection,
     MarkerCentroid,
 }
@@ -89,6 +93,8 @@ pub struct CameraView {
     /// Per patch (14 × 14), the winning slot; SPOT only.
     pub winners: Option<Vec<u32>>,
     pub patch_counts: Option<Vec<u32>>,
+    /// Per patch (14 × 14), a heat value: the pooled token's norm, or DINO's CLS attention.
+    pub heat: Option<Vec<f32>>,
     pub binding: Option<BindingTable>,
     pub goal_px: Option<[f32; 2]>,
     pub marker_px: Option<[f32; 2]>,
@@ -340,6 +346,9 @@ impl AppState {
         if t.slots && cam.winners.is_some() {
             out.push(Layer::Slots);
         }
+        if t.heat && cam.heat.is_some() {
+            out.push(Layer::Heat);
+        }
         if t.goal && cam.goal_px.is_some() {
             out.push(Layer::GoalProjection);
         }
@@ -371,6 +380,7 @@ mod tests {
                 0,
                 0,
             ]),
+            heat: None,
             binding: None,
             goal_px: Some([100.0, 80.0]),
             marker_px: None,

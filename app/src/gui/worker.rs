@@ -389,6 +389,8 @@ pub fn step_view(f: &FrameInfo, seg: &SegmentationMap) -> StepView {
                 rgb: cam.rgb.clone(),
                 classes: classes_of(&cam.segmentation),
                 patch_counts: enc.and_then(|e| e.patch_counts.clone()),
+                // Pooled tokenizations: the token norm; DINO: its CLS attention (per patch).
+                heat: enc.and_then(|e| e.token_norm.clone().or_else(|| e.cls_attention.clone())),
                 winners,
                 binding,
                 goal_px: cam

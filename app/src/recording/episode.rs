@@ -47,6 +47,8 @@ pub struct CameraEncoding {
     pub patch_counts: Option<Vec<u32>>,
     /// CLS→patch attention averaged over heads, DINO only.
     pub cls_attention: Option<Vec<f32>>,
+    /// Per patch, the L2 norm of the pooled token covering it (`global`, `grid-4x4`, `dense`).
+    pub token_norm: Option<Vec<f32>>,
 }
 
 /// How an episode ended.
@@ -345,6 +347,13 @@ impl EpisodeLog {
                 format!("{slots}/{name}/patch_counts"),
                 &rerun::BarChart::new(counts.as_slice()),
             )?;
+        }
+        if let Some(norm) = &enc.token_norm {
+            let t = rerun::Tensor::new(rerun::datatypes::TensorData::new(
+                vec![enc.grid as u64, enc.grid as u64],
+                rerun::datatypes::TensorBuffer::F32(norm.clone().into()),
+            ));
+            self.rec.log(format!("{root}/token_norm"), &t)?;
         }
         if let Some(att) = &enc.cls_attention {
             // Mean over heads on the patch grid, as a heat map.

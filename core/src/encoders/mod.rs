@@ -338,7 +338,8 @@ impl Encoder {
                     tokens: tokens.contiguous()?,
                     masks: None,
                     patch_counts: None,
-                    attention: out.cls_attention,
+                    // spot-small's CLS is untrained: its attention would mislead.
+                    attention: None,
                 })
             }
             None => {
