@@ -45,6 +45,33 @@ fn check(goal: GoalMode, name: &str) {
 }
 
 #[test]
+fn the_action_tokens_attention_is_the_gpts_own_softmax() {
+    for (goal, name) in [(GoalMode::TwoDExact, "2d-exact"), (GoalMode::None, "none")] {
+        let (policy, io) = reference_policy(goal, name);
+        let inputs = PolicyInputs {
+            visual: io["visual"].clone(),
+            proprio: io["proprio"].clone(),
+            goal: io.get("goal").cloned(),
+        };
+        let att = policy.attention(&inputs).unwrap();
+        let cfg = policy.config();
+        assert_eq!(att.dims(), &[3, cfg.n_layer, cfg.n_head, cfg.block_size()], "{name}");
+        let d = max_abs_diff(&att, &io["attention"]);
+        assert!(d <= 1e-6, "{name}: attention max |Δ| = {d:e} against PyTorch");
+        let sums = att.sum(3).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5), "{name}: rows sum to 1");
+        // Its shares per token kind add up to the whole window.
+        let one = att.get(0).unwrap();
+        let (last, mean) =
+            slotscope_core::policy::attention::Shares::last_and_mean(&one, cfg, 2).unwrap();
+        for s in [last, mean] {
+            assert!((s.total() - 1.0).abs() < 1e-5, "{name}: {s:?}");
+            assert_eq!(s.goal.is_some(), goal != GoalMode::None);
+        }
+    }
+}
+
+#[test]
 fn paper_policy_with_the_2d_goal_matches_pytorch() {
     check(GoalMode::TwoDExact, "2d-exact");
 }

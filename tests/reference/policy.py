@@ -36,7 +36,9 @@ class CausalSelfAttention(nn.Module):
         v = v.view(b, t, self.n_head, c // self.n_head).transpose(1, 2)
         att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(k.size(-1)))
         att = att.masked_fill(self.bias[:, :, :t, :t] == 0, float("-inf"))
-        att = self.attn_dropout(F.softmax(att, dim=-1))
+        att = F.softmax(att, dim=-1)
+        self.last_att = att[:, :, -1, :].detach()  # the last token's row: the debugger's view
+        att = self.attn_dropout(att)
         y = (att @ v).transpose(1, 2).contiguous().view(b, t, c)
         return self.resid_dropout(self.c_proj(y))
 
@@ -141,7 +143,9 @@ def main():
         with torch.no_grad():
             out = p(visual, proprio, g)
         save_file({k: v.contiguous() for k, v in p.state_dict().items()}, os.path.join(args.out, f"policy_{goal}.safetensors"))
-        io = {"visual": visual, "proprio": proprio, "chunk": out}
+        # [B, n_layer, n_head, T]: the current action token's attention in every block.
+        attention = torch.stack([blk.attn.last_att for blk in p.gpt.transformer.h], 1)
+        io = {"visual": visual, "proprio": proprio, "chunk": out, "attention": attention.contiguous()}
         if g is not None:
             io["goal"] = g
         save_file(io, os.path.join(args.out, f"policy_{goal}_io.safetensors"))

@@ -54,6 +54,27 @@ impl CausalSelfAttention {
         })
     }
 
+    /// The last position's attention over every position `[B, n_head, T]` (the softmax the
+    /// block applies; the last row needs no causal mask), from the block's normed input.
+    fn last_row(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, c) = x.dims3()?;
+        let hs = c / self.n_head;
+        let qkv = self.c_attn.forward(x)?;
+        let q = qkv
+            .narrow(2, 0, c)?
+            .narrow(1, t - 1, 1)?
+            .reshape((b, 1, self.n_head, hs))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let k = qkv
+            .narrow(2, c, c)?
+            .reshape((b, t, self.n_head, hs))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let logits = (matmul4(&q, &k, true)? * (hs as f64).powf(-0.5))?;
+        candle_nn::ops::softmax_last_dim(&logits)?.squeeze(2)
+    }
+
     /// `residual` + the attention output (with dropout in training).
     fn forward(&self, x: &Tensor, residual: &Tensor, train: bool, dropout: f32) -> Result<Tensor> {
         let (b, t, c) = x.dims3()?;
@@ -219,6 +240,19 @@ impl Gpt {
         }
         let t = x.dim(1)?;
         self.forward(x, false)?.narrow(1, t - 1, 1)
+    }
+
+    /// The last token's attention over the sequence in every block, `[B, n_layer, n_head, T]`:
+    /// what the debugger shows of a policy step. Computed beside the inference path (one more
+    /// query·key product per block); rows sum to 1.
+    pub fn last_token_attention(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.embed(x, false)?;
+        let mut rows = Vec::with_capacity(self.blocks.len());
+        for block in &self.blocks {
+            rows.push(block.attn.last_row(&block.ln_1.apply(&h, true)?)?);
+            h = block.forward(&h, false, 0.0)?;
+        }
+        Tensor::stack(&rows, 1)
     }
 
     /// Token embedding + learned position embedding (dropout in training).

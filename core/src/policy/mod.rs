@@ -1,5 +1,6 @@
 //! The causal GPT policy of the paper, configuration apart from modelling.
 
+pub mod attention;
 pub mod config;
 pub mod goal;
 pub mod gpt;

@@ -165,6 +165,12 @@ impl Policy {
             .reshape((b, self.cfg.chunk, self.cfg.action_dim))
     }
 
+    /// The current frame's action token's attention over the window, `[B, n_layer, n_head,
+    /// T·tokens_per_frame]` (see [`crate::policy::attention`] for its shares per token kind).
+    pub fn attention(&self, x: &PolicyInputs) -> Result<Tensor> {
+        self.gpt.last_token_attention(&self.tokens(x)?)
+    }
+
     /// The GPT's output at every frame's action token, `[B, T, gpt_output_dim]`.
     pub fn action_token_outputs(&self, x: &PolicyInputs, train: bool) -> Result<Tensor> {
         let out = self.gpt.forward(&self.tokens(x)?, train)?;
