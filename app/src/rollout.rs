@@ -6,6 +6,7 @@ use crate::recording::{EpisodeLog, Outcome};
 use crate::session::Agent;
 use crate::sim::Sim;
 use crate::tokens::{encode_observation, Encoded};
+use slotscope_core::policy::attention::Shares;
 use anyhow::{Context, Result};
 use slotscope_core::encoders::Encoder;
 use slotscope_core::policy::goal::GoalInputs;
@@ -167,6 +168,7 @@ pub fn run_episode(
         } else {
             None
         };
+        let mut attention: Option<(Shares, Shares)> = None;
         let action = match (&mut actor, stop) {
             (_, Some(_)) => None,
             (Actor::Plan(p), None) => Some(p[step as usize]),
@@ -188,7 +190,18 @@ pub fn run_episode(
                         },
                     )?;
                 }
-                Some(agent.controller.act(step)?.action)
+                let decision = agent.controller.act(step)?;
+                // Where this prediction looked (only when it is logged: one more pass).
+                if decision.new_chunk.is_some() && log.is_some() {
+                    let cams = encoded.as_ref().map_or(0, |e| e.cameras.len()).max(1);
+                    let att = agent.controller.attention(step)?;
+                    attention = Some(Shares::last_and_mean(
+                        &att,
+                        agent.controller.policy().config(),
+                        cams,
+                    )?);
+                }
+                Some(decision.action)
             }
         };
         if let Some(l) = log.as_deref_mut() {
@@ -197,6 +210,16 @@ pub fn run_episode(
                 for (cam, ce) in obs.cameras.iter().zip(&e.cameras) {
                     l.log_encoding(step, cam, ce)?;
                 }
+            }
+            if let Some((last, mean)) = &attention {
+                let names: Vec<String> = match &encoded {
+                    Some(e) if !e.cameras.is_empty() => {
+                        obs.cameras.iter().map(|c| c.name.clone()).collect()
+                    }
+                    _ => Vec::new(),
+                };
+                let encs = encoded.as_ref().map_or(&[][..], |e| &e.cameras[..]);
+                l.log_attention(step, last, mean, &names, encs)?;
             }
             if cfg.encode_every_step {
                 for enc in cfg.compare {

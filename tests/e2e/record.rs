@@ -443,6 +443,39 @@ fn record_with_no_model_flags_runs_the_bundled_models() {
         "the cube is bound on {bound} of {} frames",
         cube.len()
     );
+
+    // The policy's attention at each prediction (steps 0 and 10 of 12, re-planning every 10):
+    // its shares per token kind cover the whole window, in the last block and the mean.
+    let scalar = |e: &str| {
+        rows::<rerun::components::Scalar>(store, e, rerun::Scalars::descriptor_scalars().component)
+    };
+    for root in ["policy/attention", "policy/attention_mean"] {
+        let mut parts = vec![
+            format!("{root}/proprio"),
+            format!("{root}/goal"),
+            format!("{root}/action"),
+            format!("{root}/older_frames"),
+        ];
+        for cam in ["base", "side"] {
+            parts.extend((0..7).map(|k| format!("{root}/{cam}/slot_{k}")));
+        }
+        let series: Vec<_> = parts.iter().map(|e| scalar(e)).collect();
+        for (e, s) in parts.iter().zip(&series) {
+            assert_eq!(
+                s.iter().map(|r| r.0).collect::<Vec<_>>(),
+                [0, 10],
+                "{e}: one value per prediction"
+            );
+        }
+        for i in 0..2 {
+            let total: f64 = series.iter().map(|s| s[i].1[0].0 .0).sum();
+            assert!((total - 1.0).abs() < 1e-4, "{root} at prediction {i}: shares sum to {total}");
+        }
+        assert!(have.contains(&format!("{root}/bars")), "{have:?}");
+    }
+    for cam in ["base", "side"] {
+        assert!(have.contains(&format!("world/cameras/{cam}/attention")), "{have:?}");
+    }
 }
 
 #[test]

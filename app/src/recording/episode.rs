@@ -71,7 +71,7 @@ impl Outcome {
 
 /// One episode's recording stream.
 pub struct EpisodeLog {
-    rec: RecordingStream,
+    pub(super) rec: RecordingStream,
     tcp_trail: Vec<[f32; 3]>,
     segmentation: slotscope_core::SegmentationMap,
     /// The approximate calibration, to show where the `2d-approx` goal token points.

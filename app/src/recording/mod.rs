@@ -5,6 +5,7 @@
 //! them stream into one shared file sink; each finished episode is flushed to disk, so an
 //! interrupted run keeps every finished episode readable.
 
+mod attention;
 mod blueprint;
 mod episode;
 mod sink;

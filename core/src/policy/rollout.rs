@@ -100,6 +100,18 @@ impl Controller {
 
     /// The decoded chunk from the window ending at `step`.
     pub fn predict(&self, step: u32) -> Result<Vec<Action>> {
+        let raw = self.policy.forward(&self.inputs(step)?, false)?;
+        decode_chunk(&raw.squeeze(0)?, &self.norm)
+    }
+
+    /// The current action token's attention `[n_layer, n_head, T]` over the window ending at
+    /// `step` (see [`crate::policy::attention::Shares`]).
+    pub fn attention(&self, step: u32) -> Result<Tensor> {
+        self.policy.attention(&self.inputs(step)?)?.squeeze(0)
+    }
+
+    /// The normalised policy inputs of the window ending at `step` (batch 1).
+    fn inputs(&self, step: u32) -> Result<PolicyInputs> {
         let cfg = self.policy.config();
         let t = cfg.frames as i64;
         let mut window = Vec::with_capacity(cfg.frames);
@@ -138,15 +150,11 @@ impl Controller {
                 Some(Tensor::from_vec(flat, (1, cfg.frames, g), dev)?)
             }
         };
-        let raw = self.policy.forward(
-            &PolicyInputs {
-                visual,
-                proprio,
-                goal,
-            },
-            false,
-        )?;
-        decode_chunk(&raw.squeeze(0)?, &self.norm)
+        Ok(PolicyInputs {
+            visual,
+            proprio,
+            goal,
+        })
     }
 }
 
