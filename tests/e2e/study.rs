@@ -2,17 +2,11 @@
 
 use super::*;
 
-#[test]
-fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
-    use std::os::unix::process::ExitStatusExt;
-    let dir = scratch("study");
-    let demos = dir.join("demos");
-    short_demo(&demos);
-    let plan = dir.join("plan.toml");
-    std::fs::write(
-        &plan,
-        format!(
-            r#"name = "two arms"
+/// A 2-arm plan (state tokens, no goal vs 2d-approx): 1 demo, 1 epoch, a 1-episode sweep,
+/// 2 blocks of 1 episode, 12 steps.
+fn two_state_arms(demos: &std::path::Path) -> String {
+    format!(
+        r#"name = "two arms"
 [budget]
 demos = 1
 epochs = 1
@@ -37,10 +31,18 @@ name = "state-2d"
 encoder = "state"
 goal = "2d-approx"
 "#,
-            demos.display()
-        ),
+        demos.display()
     )
-    .unwrap();
+}
+
+#[test]
+fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = scratch("study");
+    let demos = dir.join("demos");
+    short_demo(&demos);
+    let plan = dir.join("plan.toml");
+    std::fs::write(&plan, two_state_arms(&demos)).unwrap();
     let out = dir.join("out");
     let args = ["study", plan.to_str().unwrap(), "--out", out.to_str().unwrap()];
     // SIGKILL once the first arm is evaluated: the rerun keeps all of its stages.
@@ -90,4 +92,135 @@ goal = "2d-approx"
     let o = run(&args);
     assert!(!o.status.success());
     assert!(text(&o).contains("unknown encoder \"slots\""), "{}", text(&o));
+}
+
+/// Single-node Slurm from Debian's slurm-wlm (scripts/setup.sh installs it): munged,
+/// slurmctld and slurmd on this machine with a generated slurm.conf; stopped on drop.
+struct Cluster {
+    conf: std::path::PathBuf,
+}
+
+impl Cluster {
+    fn start(dir: &std::path::Path) -> Result<Cluster, String> {
+        let have = |b: &str| {
+            std::process::Command::new("sh")
+                .args(["-c", &format!("command -v {b}")])
+                .output()
+                .is_ok_and(|o| o.status.success())
+        };
+        for b in ["munged", "slurmctld", "slurmd", "sbatch", "scontrol"] {
+            if !have(b) {
+                return Err(format!("{b} not found (apt-get install slurm-wlm; scripts/setup.sh does)"));
+            }
+        }
+        if unsafe { libc::geteuid() } != 0 {
+            return Err("the test cluster runs its daemons as root".into());
+        }
+        let host = String::from_utf8(std::process::Command::new("hostname").output().unwrap().stdout)
+            .unwrap()
+            .trim()
+            .to_owned();
+        for d in ["state", "spool", "log"] {
+            std::fs::create_dir_all(dir.join(d)).unwrap();
+        }
+        let conf = dir.join("slurm.conf");
+        let p = |d: &str| dir.join(d).display().to_string();
+        std::fs::write(
+            &conf,
+            format!(
+                "ClusterName=slotscope-test\nSlurmctldHost={host}\nSlurmUser=root\nSlurmdUser=root\n\
+                 SlurmctldPort=6917\nSlurmdPort=6918\nAuthType=auth/munge\nStateSaveLocation={}\n\
+                 SlurmdSpoolDir={}\nSlurmctldPidFile={}/slurmctld.pid\nSlurmdPidFile={}/slurmd.pid\n\
+                 SlurmctldLogFile={}/slurmctld.log\nSlurmdLogFile={}/slurmd.log\n\
+                 ProctrackType=proctrack/linuxproc\nTaskPlugin=task/none\nSelectType=select/cons_tres\n\
+                 SelectTypeParameters=CR_Core\nReturnToService=2\nMpiDefault=none\n\
+                 NodeName={host} CPUs=2 State=UNKNOWN\nPartitionName=test Nodes=ALL Default=YES MaxTime=INFINITE State=UP\n",
+                p("state"), p("spool"), p("log"), p("log"), p("log"), p("log")
+            ),
+        )
+        .unwrap();
+        let sh = |cmd: &str| {
+            std::process::Command::new("sh")
+                .args(["-c", cmd])
+                .env("SLURM_CONF", &conf)
+                .output()
+                .map_err(|e| e.to_string())
+        };
+        if !sh("pgrep -x munged >/dev/null")?.status.success() {
+            sh("mkdir -p /run/munge && chown munge:munge /run/munge 2>/dev/null; munged --force")?;
+        }
+        let cluster = Cluster { conf: conf.clone() };
+        sh("slurmctld -f \"$SLURM_CONF\" && slurmd -f \"$SLURM_CONF\"")?;
+        for _ in 0..40 {
+            let o = sh("sinfo -h -o %t")?;
+            if String::from_utf8_lossy(&o.stdout).trim() == "idle" {
+                return Ok(cluster);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(500));
+        }
+        let log = std::fs::read_to_string(dir.join("log/slurmctld.log")).unwrap_or_default();
+        Err(format!("the daemons did not come up; slurmctld.log ends: {}", &log[log.len().saturating_sub(600)..]))
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("scontrol")
+            .arg("shutdown")
+            .env("SLURM_CONF", &self.conf)
+            .output();
+    }
+}
+
+#[test]
+fn the_slurm_recipe_runs_a_study_as_a_job_array_and_a_report_job() {
+    let dir = scratch("study-slurm");
+    let cluster = match Cluster::start(&dir.join("slurm")) {
+        Ok(c) => c,
+        Err(why) => {
+            eprintln!("SKIPPED: no single-node Slurm here: {why}");
+            return;
+        }
+    };
+    let demos = dir.join("demos");
+    short_demo(&demos);
+    let plan = dir.join("plan.toml");
+    std::fs::write(&plan, two_state_arms(&demos)).unwrap();
+    let out = dir.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let o = std::process::Command::new("bash")
+        .arg(root.join("docs/study/slurm.sh"))
+        .args([plan.to_str().unwrap(), out.to_str().unwrap(), "2"])
+        .env("SLURM_CONF", &cluster.conf)
+        .env("SLOTSCOPE_BIN", env!("CARGO_BIN_EXE_slotscope"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("2 tasks"), "{}", text(&o));
+    let report = out.join("report.json");
+    let start = std::time::Instant::now();
+    while !report.is_file() {
+        assert!(
+            start.elapsed().as_secs() < 600,
+            "no report after 10 min; logs: {:?}",
+            std::fs::read_dir(&out).unwrap().flatten().map(|e| e.file_name()).collect::<Vec<_>>()
+        );
+        std::thread::sleep(std::time::Duration::from_secs(2));
+    }
+    // The report job ran after both array tasks: both arms are in it, finished.
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let arms = r["arms"].as_array().unwrap();
+    assert_eq!(arms.len(), 2);
+    assert!(arms.iter().all(|a| a["done"] == true), "{arms:?}");
+    for task in 0..2 {
+        let logs: Vec<String> = std::fs::read_dir(&out)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with("slurm-") && n.ends_with(&format!("_{task}.log")))
+            .collect();
+        assert_eq!(logs.len(), 1, "array task {task}'s log");
+    }
 }
