@@ -114,6 +114,31 @@ pub struct FrameInfo<'a> {
     pub obs: &'a slotscope_core::Observation,
     pub encoded: Option<&'a Encoded>,
     pub action: Option<&'a Action>,
+    /// The attention (last block) of the prediction whose chunk this step's action is from.
+    pub attention: Option<&'a Shares>,
+}
+
+/// The attention share of the cube's slots (per camera, the slot that binds the most cube
+/// patches); `None` without slots or with the cube out of view.
+fn cube_share(
+    s: &Shares,
+    obs: &slotscope_core::Observation,
+    encs: &[crate::recording::CameraEncoding],
+    seg: &slotscope_core::SegmentationMap,
+) -> Option<f32> {
+    use slotscope_core::binding::{pool_segmentation, BindingTable};
+    let mut total = None;
+    for ((cam, enc), weights) in obs.cameras.iter().zip(encs).zip(&s.visual) {
+        let winners = enc.winners.as_ref()?;
+        let labels = pool_segmentation(&cam.segmentation, cam.width(), cam.height(), enc.grid, seg);
+        let table = BindingTable::new(winners, &labels, enc.slots);
+        if let Some((k, iou)) = table.best_slot(slotscope_core::ObjectClass::Cube) {
+            if iou > 0.0 {
+                *total.get_or_insert(0.0) += weights[k];
+            }
+        }
+    }
+    total
 }
 
 /// A no-op `on_frame` for [`run_episode`].
@@ -146,7 +171,12 @@ pub fn run_episode(
     let mut obs = sim.reset(seed)?;
     after(0, sim)?;
     let mut step = 0u32;
+    let mut in_force: Option<Shares> = None;
+    let mut grasped_once = false;
+    let mut alarmed = false;
+    let alarm = if log.is_some() { Some(crate::session::attention_alarm()?) } else { None };
     let end = loop {
+        grasped_once |= obs.is_grasped;
         let needs = match &actor {
             Actor::Policy(a) => a.controller.needs_frame(step),
             Actor::Plan(_) => false,
@@ -220,6 +250,19 @@ pub fn run_episode(
                 };
                 let encs = encoded.as_ref().map_or(&[][..], |e| &e.cameras[..]);
                 l.log_attention(step, last, mean, &names, encs)?;
+                if let (Some(min), false, false) = (alarm, alarmed, grasped_once) {
+                    if let Some(share) = cube_share(last, &obs, encs, sim.segmentation()) {
+                        if share < min {
+                            alarmed = true;
+                            l.event(
+                                step,
+                                format!(
+                                    "the policy looked away from the cube at step {step}: its slots got {share:.3} of the attention, below {min} (assets/config/attention.toml)"
+                                ),
+                            )?;
+                        }
+                    }
+                }
             }
             if cfg.encode_every_step {
                 for enc in cfg.compare {
@@ -230,11 +273,15 @@ pub fn run_episode(
                 }
             }
         }
+        if let Some(a) = &attention {
+            in_force = Some(a.0.clone());
+        }
         on_frame(&FrameInfo {
             step,
             obs: &obs,
             encoded: encoded.as_ref(),
             action: action.as_ref(),
+            attention: in_force.as_ref(),
         })?;
         if let Some(end) = stop {
             break end;

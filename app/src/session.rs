@@ -242,6 +242,21 @@ pub fn load_checkpoint(
     Ok((Policy::new(&cfg, vb)?, cfg, norm))
 }
 
+/// `assets/config/attention.toml`'s `cube_share_min` (see the file for its reason).
+pub fn attention_alarm() -> Result<f32> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Alarm {
+        cube_share_min: f32,
+    }
+    let path = crate::assets::path("assets/config/attention.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read the attention config {}", path.display()))?;
+    let a: Alarm = toml::from_str(&text)
+        .with_context(|| format!("bad attention config {}", path.display()))?;
+    Ok(a.cube_share_min)
+}
+
 pub fn default_calibration() -> PathBuf {
     crate::assets::path("assets/config/calibration_approx.toml")
 }

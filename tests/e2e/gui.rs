@@ -23,6 +23,7 @@ fn step(t: u32) -> StepView {
             patch_counts: Some(vec![0, 0, 196, 0, 0, 0, 0]),
             // A token-norm map rising left to right (a pooled tokenization's view).
             heat: Some((0..196).map(|p| (p % 14) as f32).collect()),
+            attention: Some(vec![0.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0]),
             binding: None,
             goal_px: Some([100.0, 90.0]),
             marker_px: Some([101.0, 90.0]),
@@ -121,4 +122,13 @@ fn toggles_change_what_is_drawn_and_selecting_loads_the_scrubber() {
     h.get_by_label("token norm / attention").click();
     h.run_steps(2);
     assert!(!h.state().state.layers(&cam).contains(&Layer::Heat));
+    // The policy's attention: off by default; on, every patch of slot 2 (all of them here)
+    // turns blue.
+    assert!(!h.state().state.layers(&cam).contains(&Layer::Attention));
+    h.get_by_label("policy attention").click();
+    h.run_steps(2);
+    assert!(h.state().state.layers(&cam).contains(&Layer::Attention));
+    let plain = slotscope::gui::app::compose(&cam, &[Layer::Rgb]);
+    let att = slotscope::gui::app::compose(&cam, &[Layer::Rgb, Layer::Attention]);
+    assert!(att.pixels[0].b() > plain.pixels[0].b() + 50, "{:?} {:?}", att.pixels[0], plain.pixels[0]);
 }

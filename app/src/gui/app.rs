@@ -315,6 +315,7 @@ impl GuiApp {
         ui.horizontal(|ui| {
             ui.checkbox(&mut t.slots, "slot masks");
             ui.checkbox(&mut t.heat, "token norm / attention");
+            ui.checkbox(&mut t.attention, "policy attention");
             ui.checkbox(&mut t.segmentation, "segmentation");
             ui.checkbox(&mut t.goal, "goal projection");
             ui.checkbox(&mut t.marker, "marker centroid");
@@ -388,6 +389,24 @@ impl GuiApp {
                 .allow_scroll(false)
                 .show(ui, |p| p.bar_chart(BarChart::new("patches per slot", bars)));
         }
+        if let Some(att) = &cam.attention {
+            let bars: Vec<Bar> = att
+                .iter()
+                .enumerate()
+                .map(|(k, &a)| {
+                    let [r, g, b] = SLOT_COLORS[k % SLOT_COLORS.len()];
+                    Bar::new(k as f64, a as f64)
+                        .fill(Color32::from_rgb(r, g, b))
+                        .name(format!("slot {k}"))
+                })
+                .collect();
+            Plot::new(format!("attention-{}", cam.name))
+                .height(90.0)
+                .width(size.x)
+                .allow_drag(false)
+                .allow_scroll(false)
+                .show(ui, |p| p.bar_chart(BarChart::new("policy attention per token", bars)));
+        }
         if let Some(b) = &cam.binding {
             egui::Grid::new(format!("binding-{}", cam.name))
                 .striped(true)
@@ -455,6 +474,24 @@ pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
             for x in 0..w {
                 let v = (heat[(y * g / h) * g + x * g / w] - lo) / span;
                 blend(&mut px[y * w + x], [230, 40, 20], 0.6 * v);
+            }
+        }
+    }
+    if let (true, Some(att)) = (layers.contains(&Layer::Attention), &cam.attention) {
+        // Each patch takes its token's weight (its winning slot, or its pooled cell),
+        // normalised to the camera's largest, painted blue.
+        let g = slotscope_core::encoders::PATCH_GRID;
+        let top = att.iter().copied().fold(1e-12, f32::max);
+        let side = (att.len() as f64).sqrt().round() as usize;
+        for y in 0..h {
+            for x in 0..w {
+                let p = (y * g / h) * g + x * g / w;
+                let token = match &cam.winners {
+                    Some(wn) => wn[p] as usize,
+                    None if side * side == att.len() => (p / g) * side / g * side + (p % g) * side / g,
+                    None => continue,
+                };
+                blend(&mut px[y * w + x], [30, 90, 255], 0.7 * att[token] / top);
             }
         }
     }

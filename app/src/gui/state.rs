@@ -53,6 +53,8 @@ pub struct Toggles {
     pub slots: bool,
     /// The per-patch heat map (token norm of the pooled tokenizations, DINO's CLS attention).
     pub heat: bool,
+    /// The policy's attention on each patch's token (its slot or pooled cell).
+    pub attention: bool,
     pub segmentation: bool,
     pub goal: bool,
     pub marker: bool,
@@ -63,6 +65,7 @@ impl Default for Toggles {
         Toggles {
             slots: true,
             heat: true,
+            attention: false,
             segmentation: false,
             goal: true,
             marker: true,
@@ -77,6 +80,7 @@ pub enum Layer {
     Segmentation,
     Slots,
     Heat,
+    Attention,
     GoalProjection,
     MarkerCentroid,
 }
@@ -95,6 +99,9 @@ pub struct CameraView {
     pub patch_counts: Option<Vec<u32>>,
     /// Per patch (14 × 14), a heat value: the pooled token's norm, or DINO's CLS attention.
     pub heat: Option<Vec<f32>>,
+    /// The policy's attention on this camera's tokens of the current frame (last block, mean
+    /// over heads), from the prediction that chose this step's action.
+    pub attention: Option<Vec<f32>>,
     pub binding: Option<BindingTable>,
     pub goal_px: Option<[f32; 2]>,
     pub marker_px: Option<[f32; 2]>,
@@ -349,6 +356,9 @@ impl AppState {
         if t.heat && cam.heat.is_some() {
             out.push(Layer::Heat);
         }
+        if t.attention && cam.attention.is_some() {
+            out.push(Layer::Attention);
+        }
         if t.goal && cam.goal_px.is_some() {
             out.push(Layer::GoalProjection);
         }
@@ -381,6 +391,7 @@ mod tests {
                 0,
             ]),
             heat: None,
+            attention: None,
             binding: None,
             goal_px: Some([100.0, 80.0]),
             marker_px: None,

@@ -391,6 +391,7 @@ pub fn step_view(f: &FrameInfo, seg: &SegmentationMap) -> StepView {
                 patch_counts: enc.and_then(|e| e.patch_counts.clone()),
                 // Pooled tokenizations: the token norm; DINO: its CLS attention (per patch).
                 heat: enc.and_then(|e| e.token_norm.clone().or_else(|| e.cls_attention.clone())),
+                attention: f.attention.and_then(|a| a.visual.get(i).cloned()),
                 winners,
                 binding,
                 goal_px: cam
