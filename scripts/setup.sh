@@ -11,8 +11,9 @@ say() { printf '\033[1m[setup]\033[0m %s\n' "$*" >&2; }
 # stock 22.3.6 lacks descriptorIndexing.
 need_pkgs=()
 # fonts-dejavu-core: the font `study` draws its figures with; slurm-wlm: the single-node
-# cluster the study's Slurm recipe is tested on.
-for p in libvulkan1 python3.11-venv python3.11-dev pkg-config libopenblas-dev fonts-dejavu-core slurm-wlm; do
+# cluster the study's Slurm recipe is tested on; chromium: the headless browser the web
+# viewer (`view --web`) is tested in.
+for p in libvulkan1 python3.11-venv python3.11-dev pkg-config libopenblas-dev fonts-dejavu-core slurm-wlm chromium; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || need_pkgs+=("$p")
 done
 mesa_ok() {

@@ -14,6 +14,7 @@ use crate::commands::{
     record::RecordArgs,
     replay::ReplayArgs,
     study::StudyArgs,
+    view::ViewArgs,
     taxonomy::TaxonomyArgs,
     train::TrainArgs,
     train_encoder::{BindingArgs, TrainEncoderArgs},
@@ -60,6 +61,8 @@ pub enum Command {
     /// Run a grid of arms (encoder × goal × env × seed) under one budget: features → train →
     /// sweep → held-out blocks, resumable; report.md/json and figures.
     Study(StudyArgs),
+    /// Open a recording in Rerun's viewer, or serve it to a browser with --web.
+    View(ViewArgs),
     /// Encode image files with one encoder and write the outputs to safetensors.
     Encode(EncodeArgs),
     /// The desktop debugger: drive episodes, scrub them, inspect slots and the goal projection.
@@ -91,6 +94,7 @@ pub fn main() -> ExitCode {
         Command::Taxonomy(args) => commands::taxonomy::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Eval(args) => commands::eval::run(&args),
         Command::Study(args) => commands::study::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::View(args) => commands::view::run(&args),
         Command::Replay(args) => commands::replay::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Gui(args) => crate::gui::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Merge(args) => commands::eval::merge(&args).map(|()| ExitCode::SUCCESS),

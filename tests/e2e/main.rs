@@ -13,6 +13,7 @@ mod gui;
 mod record;
 mod replay;
 mod study;
+mod view;
 
 use rerun::components::{AnnotationContext, ImageBuffer, ImageFormat, Position2D, TextLogLevel};
 use slotscope::sim::{plan_expert, EnvId, Sim, SimConfig};

@@ -13,3 +13,4 @@ pub mod study;
 pub mod taxonomy;
 pub mod train;
 pub mod train_encoder;
+pub mod view;
