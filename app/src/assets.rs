@@ -25,7 +25,31 @@ pub fn path(rel: &str) -> PathBuf {
     root().join(rel)
 }
 
+/// How a path is shown to users: relative to the checkout when inside it.
+pub fn shown(p: &Path) -> String {
+    let abs = std::fs::canonicalize(p).unwrap_or_else(|_| p.to_owned());
+    abs.strip_prefix(root())
+        .map_or_else(|_| p.display().to_string(), |r| r.display().to_string())
+}
+
+/// A path typed by a user: as given when it exists from here, else inside the checkout
+/// (so the checkout-relative paths [`shown`] prints work from any folder).
+pub fn resolve(p: &str) -> PathBuf {
+    let given = PathBuf::from(p);
+    if given.is_relative() && !given.exists() {
+        root().join(given)
+    } else {
+        given
+    }
+}
+
 fn find() -> PathBuf {
+    let found = find_uncanonical();
+    // `…/app/../assets` reads as `…/assets` in every message.
+    std::fs::canonicalize(&found).unwrap_or(found)
+}
+
+fn find_uncanonical() -> PathBuf {
     let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     if let Some(dir) = std::env::var_os("SLOTSCOPE_ROOT") {
         return PathBuf::from(dir);

@@ -131,4 +131,18 @@ fn toggles_change_what_is_drawn_and_selecting_loads_the_scrubber() {
     let plain = slotscope::gui::app::compose(&cam, &[Layer::Rgb]);
     let att = slotscope::gui::app::compose(&cam, &[Layer::Rgb, Layer::Attention]);
     assert!(att.pixels[0].b() > plain.pixels[0].b() + 50, "{:?} {:?}", att.pixels[0], plain.pixels[0]);
+    // Opacity 0 hides an overlay; the default leaves the RGB visible beneath it.
+    let mut o = slotscope::gui::state::Opacity::default();
+    assert!(o.slots < 0.5 && o.segmentation < 0.5, "{o:?}");
+    o.attention = 0.0;
+    let hidden = slotscope::gui::app::compose_with(&cam, &[Layer::Rgb, Layer::Attention], &o);
+    assert_eq!(hidden.pixels, plain.pixels);
+    // The views grow with the window, by whole screen pixels per 16-pixel patch.
+    let cams = std::slice::from_ref(&cam);
+    let small = slotscope::gui::app::view_scale(egui::vec2(500.0, 500.0), cams, 8.0);
+    let large = slotscope::gui::app::view_scale(egui::vec2(1600.0, 1400.0), cams, 8.0);
+    assert!(large > small * 2.0, "{small} → {large}");
+    for s in [small, large] {
+        assert_eq!((s * 16.0).fract(), 0.0, "a patch covers {} screen pixels", s * 16.0);
+    }
 }

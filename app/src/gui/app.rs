@@ -1,7 +1,7 @@
 //! Drawing the app: the run panel, both camera views with their overlays, patch counts and
 //! binding per camera, the scrubber with its plots and event markers, the episode list.
 
-use super::state::{AppState, CameraView, Command, Layer, PolicyChoice, StepView};
+use super::state::{AppState, CameraView, Command, Layer, Opacity, PolicyChoice, StepView};
 use super::worker::Worker;
 use crate::sim::EnvId;
 use egui::{Color32, ColorImage, RichText, TextureHandle, TextureOptions};
@@ -18,6 +18,8 @@ pub struct GuiApp {
     worker: Option<Worker>,
     /// Camera textures, keyed by what they show (episode, step, camera, layers).
     textures: HashMap<String, (String, TextureHandle)>,
+    /// Screen pixels per image pixel of the camera views ([`view_scale`]).
+    view_scale: f32,
 }
 
 impl GuiApp {
@@ -25,6 +27,7 @@ impl GuiApp {
     pub fn new(worker: Option<Worker>) -> GuiApp {
         GuiApp {
             state: AppState::new(),
+            view_scale: 1.5,
             worker,
             textures: HashMap::new(),
         }
@@ -320,11 +323,23 @@ impl GuiApp {
             ui.checkbox(&mut t.goal, "goal projection");
             ui.checkbox(&mut t.marker, "marker centroid");
         });
+        ui.collapsing("overlay opacity", |ui| {
+            let o = &mut self.state.toggles.opacity;
+            for (v, name) in [
+                (&mut o.slots, "slots"),
+                (&mut o.heat, "heat"),
+                (&mut o.attention, "attention"),
+                (&mut o.segmentation, "segmentation"),
+            ] {
+                ui.add(egui::Slider::new(v, 0.0..=1.0).text(format!("{name} opacity")));
+            }
+        });
         let Some(step) = self.state.current().cloned() else {
             ui.label("Press Run, or pick an episode.");
             return;
         };
         let key = format!("{:?}-{}", self.state.selected, step.step);
+        self.view_scale = view_scale(ui.available_size(), &step.cameras, ui.spacing().item_spacing.x);
         ui.horizontal_top(|ui| {
             for cam in &step.cameras {
                 ui.vertical(|ui| self.camera(ui, &key, &step, cam));
@@ -335,22 +350,24 @@ impl GuiApp {
     fn camera(&mut self, ui: &mut egui::Ui, key: &str, step: &StepView, cam: &CameraView) {
         let layers = self.state.layers(cam);
         ui.label(format!("{} · step {}", cam.name, step.step));
-        let id = format!("{key}-{}-{layers:?}", cam.name);
+        let opacity = self.state.toggles.opacity;
+        let id = format!("{key}-{}-{layers:?}-{opacity:?}", cam.name);
         let tex = match self.textures.get(&cam.name) {
             Some((k, t)) if *k == id => t.clone(),
             _ => {
                 let t = ui.ctx().load_texture(
                     &cam.name,
-                    compose(cam, &layers),
+                    compose_with(cam, &layers, &opacity),
                     TextureOptions::NEAREST,
                 );
                 self.textures.insert(cam.name.clone(), (id, t.clone()));
                 t
             }
         };
-        let size = egui::vec2(cam.width as f32, cam.height as f32) * 1.5;
+        let scale = self.view_scale;
+        let size = egui::vec2(cam.width as f32, cam.height as f32) * scale;
         let r = ui.add(egui::Image::new((tex.id(), size)).sense(egui::Sense::hover()));
-        let to_screen = |p: [f32; 2]| r.rect.min + egui::vec2(p[0], p[1]) * 1.5;
+        let to_screen = |p: [f32; 2]| r.rect.min + egui::vec2(p[0], p[1]) * scale;
         if layers.contains(&Layer::GoalProjection) {
             if let Some(g) = cam.goal_px {
                 ui.painter()
@@ -364,7 +381,7 @@ impl GuiApp {
             }
         }
         if let Some(pos) = r.hover_pos() {
-            let p = (pos - r.rect.min) / 1.5;
+            let p = (pos - r.rect.min) / scale;
             if let Some((row, col, slot, class)) = cam.patch_at(p.x, p.y) {
                 r.on_hover_text(format!(
                     "patch ({row}, {col}): {}, object {}",
@@ -384,6 +401,7 @@ impl GuiApp {
                 .collect();
             Plot::new(format!("counts-{}", cam.name))
                 .height(90.0)
+                .x_axis_formatter(slot_axis)
                 .width(size.x)
                 .allow_drag(false)
                 .allow_scroll(false)
@@ -402,6 +420,7 @@ impl GuiApp {
                 .collect();
             Plot::new(format!("attention-{}", cam.name))
                 .height(90.0)
+                .x_axis_formatter(slot_axis)
                 .width(size.x)
                 .allow_drag(false)
                 .allow_scroll(false)
@@ -434,8 +453,35 @@ impl GuiApp {
     }
 }
 
-/// The camera image with its raster overlays blended in.
+/// The bar charts' x axis: slot indices at whole numbers, nothing between.
+fn slot_axis(mark: egui_plot::GridMark, _range: &std::ops::RangeInclusive<f64>) -> String {
+    let v = mark.value;
+    if v >= 0.0 && (v - v.round()).abs() < 1e-6 {
+        format!("slot {}", v.round() as usize)
+    } else {
+        String::new()
+    }
+}
+
+/// The cameras' on-screen scale: as large as the panel allows (side by side, about 60 % of
+/// its height for the images, the rest for the bars and tables), in steps of 1/16 so that each
+/// 16-pixel patch covers a whole number of screen pixels (the overlays stay on the patch grid).
+pub fn view_scale(avail: egui::Vec2, cams: &[CameraView], gap: f32) -> f32 {
+    let n = cams.len().max(1) as f32;
+    let (w, h) = cams
+        .first()
+        .map_or((224.0, 224.0), |c| (c.width as f32, c.height as f32));
+    let fit = ((avail.x - gap * n) / n / w).min(avail.y * 0.6 / h);
+    ((fit * 16.0).floor() / 16.0).clamp(0.5, 6.0)
+}
+
+/// The camera image with its raster overlays blended in at the default opacities.
 pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
+    compose_with(cam, layers, &Opacity::default())
+}
+
+/// [`compose`] at the sliders' opacities.
+pub fn compose_with(cam: &CameraView, layers: &[Layer], o: &Opacity) -> ColorImage {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut px: Vec<Color32> = cam
         .rgb
@@ -450,7 +496,7 @@ pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
         for (p, class) in px.iter_mut().zip(&cam.classes) {
             let [r, g, b, a] = class.color();
             if a > 0 {
-                blend(p, [r, g, b], 0.5);
+                blend(p, [r, g, b], o.segmentation);
             }
         }
     }
@@ -459,7 +505,7 @@ pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
             for x in 0..w {
                 let g = slotscope_core::encoders::PATCH_GRID;
                 let k = winners[(y * g / h) * g + x * g / w] as usize;
-                blend(&mut px[y * w + x], SLOT_COLORS[k % SLOT_COLORS.len()], 0.45);
+                blend(&mut px[y * w + x], SLOT_COLORS[k % SLOT_COLORS.len()], o.slots);
             }
         }
     }
@@ -473,7 +519,7 @@ pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
         for y in 0..h {
             for x in 0..w {
                 let v = (heat[(y * g / h) * g + x * g / w] - lo) / span;
-                blend(&mut px[y * w + x], [230, 40, 20], 0.6 * v);
+                blend(&mut px[y * w + x], [230, 40, 20], o.heat * v);
             }
         }
     }
@@ -491,7 +537,7 @@ pub fn compose(cam: &CameraView, layers: &[Layer]) -> ColorImage {
                     None if side * side == att.len() => (p / g) * side / g * side + (p % g) * side / g,
                     None => continue,
                 };
-                blend(&mut px[y * w + x], [30, 90, 255], 0.7 * att[token] / top);
+                blend(&mut px[y * w + x], [30, 90, 255], o.attention * att[token] / top);
             }
         }
     }

@@ -121,21 +121,21 @@ pub fn run(args: &GuiArgs) -> Result<()> {
             s.weights = args
                 .weights
                 .as_ref()
-                .map(|p| p.display().to_string())
+                .map(|p| crate::assets::shown(p))
                 .unwrap_or_default();
             // Nothing given: the bundled models (the policy where it was trained).
             if s.encoder.is_none() && args.weights.is_none() {
                 s.encoder = Some(slotscope_core::encoders::EncoderKind::SpotSmall);
-                s.weights = crate::assets::encoder_weights().display().to_string();
+                s.weights = crate::assets::shown(&crate::assets::encoder_weights());
             }
             match &args.policy {
-                Some(p) => s.policy = PolicyChoice::Checkpoint(p.display().to_string()),
+                Some(p) => s.policy = PolicyChoice::Checkpoint(crate::assets::shown(p)),
                 None if args.env == crate::sim::EnvId::PickCube
                     && crate::assets::policy_checkpoint().is_dir() =>
                 {
-                    s.policy = PolicyChoice::Checkpoint(
-                        crate::assets::policy_checkpoint().display().to_string(),
-                    );
+                    s.policy = PolicyChoice::Checkpoint(crate::assets::shown(
+                        &crate::assets::policy_checkpoint(),
+                    ));
                 }
                 None => {}
             }

@@ -48,16 +48,39 @@ impl Default for RunSettings {
 }
 
 /// What the camera views overlay on the RGB.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Toggles {
     pub slots: bool,
     /// The per-patch heat map (token norm of the pooled tokenizations, DINO's CLS attention).
     pub heat: bool,
     /// The policy's attention on each patch's token (its slot or pooled cell).
     pub attention: bool,
+    /// Opacity of each raster overlay (its slider).
+    pub opacity: Opacity,
     pub segmentation: bool,
     pub goal: bool,
     pub marker: bool,
+}
+
+/// How opaque each raster overlay is drawn over the RGB (0 hides it, 1 hides the RGB).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Opacity {
+    pub segmentation: f32,
+    pub slots: f32,
+    pub heat: f32,
+    pub attention: f32,
+}
+
+impl Default for Opacity {
+    /// Light enough to read the RGB beneath.
+    fn default() -> Self {
+        Opacity {
+            segmentation: 0.4,
+            slots: 0.3,
+            heat: 0.5,
+            attention: 0.6,
+        }
+    }
 }
 
 impl Default for Toggles {
@@ -66,6 +89,7 @@ impl Default for Toggles {
             slots: true,
             heat: true,
             attention: false,
+            opacity: Opacity::default(),
             segmentation: false,
             goal: true,
             marker: true,

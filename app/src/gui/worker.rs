@@ -133,11 +133,12 @@ impl State {
         control: &Control,
         send: &dyn Fn(WorkerEvent),
     ) -> Result<Option<PathBuf>> {
-        let weights = (!s.weights.is_empty()).then(|| Path::new(&s.weights));
+        let weights_path = crate::assets::resolve(&s.weights);
+        let weights = (!s.weights.is_empty()).then_some(weights_path.as_path());
         let opened = match &s.policy {
             PolicyChoice::Expert => None,
             PolicyChoice::Checkpoint(dir) => Some(crate::session::open_policy(
-                Path::new(dir),
+                &crate::assets::resolve(dir),
                 s.goal,
                 s.env,
                 s.replan_every,
@@ -151,7 +152,7 @@ impl State {
         };
         let enc_choice = match (policy_encoder, s.encoder) {
             (Some(e), _) => Some(e),
-            (None, Some(k)) if !s.weights.is_empty() => Some((k, PathBuf::from(&s.weights))),
+            (None, Some(k)) if !s.weights.is_empty() => Some((k, weights_path.clone())),
             (None, Some(_)) => {
                 anyhow::bail!("an encoder needs its weights file: fill in \"weights\"")
             }
