@@ -64,6 +64,8 @@ pub struct Observation {
     /// The task's objects (PickCube `[cube]`, StackCube `[cubeA, cubeB]`): privileged poses
     /// for the `state` tokenizer and the 3D scene.
     pub objects: Vec<Pose>,
+    /// The robot's link poses, base to fingers (the 3D scene's skeleton).
+    pub links: Vec<Pose>,
     /// The 7 arm joint positions (rad).
     pub qpos: [f32; 7],
     /// The two finger joint positions (m, 0 closed … 0.04 open).

@@ -129,6 +129,10 @@ class Session:
             "qpos": np.ascontiguousarray(qpos),
             "tcp_pose": self.base.agent.tcp.pose.raw_pose[0].cpu().numpy().astype(np.float32),
             "objects": np.ascontiguousarray(self.base.object_poses()),
+            # The Panda's link poses (raw, [n, 7]), for the 3D scene's skeleton.
+            "links": np.ascontiguousarray(
+                np.stack([l.pose.raw_pose[0].cpu().numpy() for l in self.base.agent.robot.get_links()]).astype(np.float32)
+            ),
             "goal": self.base.goal_position().astype(np.float32),
             "is_grasped": self.base.is_grasped(info),
             "success": bool(info["success"][0]),

@@ -50,6 +50,22 @@ fn record_logs_the_layout_and_the_projected_goal_lands_on_the_marker() {
     for e in LAYOUT {
         assert!(have.contains(*e), "missing entity {e}; have {have:?}");
     }
+    // The 3D scene: the cube box rests on the table at step 0 (its centre 2 cm up); the
+    // skeleton is the arm chain plus the two fingers.
+    let boxes = rows::<rerun::components::Translation3D>(
+        store,
+        "world/objects",
+        rerun::Boxes3D::descriptor_centers().component,
+    );
+    let z = boxes[0].1[0].0 .0[2];
+    assert!((z - 0.02).abs() < 2e-3, "cube centre z = {z}");
+    let strips = rows::<rerun::components::LineStrip3D>(
+        store,
+        "world/robot/skeleton",
+        rerun::LineStrips3D::descriptor_strips().component,
+    );
+    assert_eq!(strips[0].1.len(), 3, "arm chain + two fingers");
+    assert_eq!(strips[0].1[0].0.len(), 11, "link0 … hand_tcp");
 
     let outcome = rows::<rerun::components::Text>(
         store,

@@ -239,6 +239,7 @@ impl EpisodeLog {
                 .with_radii([0.025])
                 .with_colors([class_color(ObjectClass::Goal)]),
         )?;
+        self.log_scene(obs)?;
         self.tcp_trail.push(obs.tcp.p);
         rec.log(
             "world/tcp",

@@ -8,6 +8,7 @@
 mod attention;
 mod blueprint;
 mod episode;
+mod scene;
 mod sink;
 
 pub use episode::{CameraEncoding, EpisodeLog, Outcome, FILE_BATCHING};

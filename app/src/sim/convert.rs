@@ -78,9 +78,14 @@ pub fn observation(obs: &Bound<'_, PyAny>) -> Result<Observation> {
     }
     let q: [f32; 9] = fixed(&item(d, "qpos")?, "qpos")?;
     let objects = poses(&item(d, "objects")?, "objects")?;
+    let links = match d.get_item("links")? {
+        Some(v) => poses(&v, "links")?,
+        None => Vec::new(),
+    };
     Ok(Observation {
         cameras,
         objects,
+        links,
         qpos: std::array::from_fn(|i| q[i]),
         fingers: [q[7], q[8]],
         tcp: Pose::from_raw(fixed(&item(d, "tcp_pose")?, "tcp_pose")?),
