@@ -105,6 +105,9 @@ pub struct Loop<'a> {
     pub encode_every_step: bool,
     pub max_steps: u32,
     pub interrupted: &'a AtomicBool,
+    /// At each re-plan, ask the motion planner what it would do from this state
+    /// (`record --counterfactual`); the episode itself is unchanged.
+    pub counterfactual: bool,
 }
 
 /// What one step shows: its observation, the encoding when one was computed, and the action
@@ -141,6 +144,32 @@ fn cube_share(
     total
 }
 
+/// "diverged from the expert at step 23: …": how far, and what the gripper and the TCP did.
+fn divergence_note(
+    step: u32,
+    d: f64,
+    limit: f64,
+    chunk: &[Action],
+    expert: &[Action],
+    obs: &slotscope_core::Observation,
+) -> String {
+    let grip = |a: Option<&Action>| match a.map(|a| a[7] > 0.0) {
+        Some(true) => "opens",
+        Some(false) => "closes",
+        None => "—",
+    };
+    let above = obs
+        .objects
+        .first()
+        .map(|c| format!("; TCP {:.1} cm above the cube", 100.0 * (obs.tcp.p[2] - c.p[2])))
+        .unwrap_or_default();
+    format!(
+        "diverged from the expert at step {step}: the policy's chunk is {d:.2} rad from the planner's (limit {limit}, assets/config/counterfactual.toml); gripper: policy {}, expert {}{above}",
+        grip(chunk.first()),
+        grip(expert.first())
+    )
+}
+
 /// A no-op `on_frame` for [`run_episode`].
 pub fn no_frames(_: &FrameInfo) -> Result<()> {
     Ok(())
@@ -175,6 +204,11 @@ pub fn run_episode(
     let mut grasped_once = false;
     let mut alarmed = false;
     let alarm = if log.is_some() { Some(crate::session::attention_alarm()?) } else { None };
+    let diverge_at = match cfg.counterfactual {
+        true => Some(crate::session::divergence_limit()?),
+        false => None,
+    };
+    let mut diverged = false;
     let end = loop {
         grasped_once |= obs.is_grasped;
         let needs = match &actor {
@@ -199,6 +233,7 @@ pub fn run_episode(
             None
         };
         let mut attention: Option<(Shares, Shares)> = None;
+        let mut counterfactual: Option<(Vec<Action>, crate::sim::Counterfactual)> = None;
         let action = match (&mut actor, stop) {
             (_, Some(_)) => None,
             (Actor::Plan(p), None) => Some(p[step as usize]),
@@ -221,6 +256,10 @@ pub fn run_episode(
                     )?;
                 }
                 let decision = agent.controller.act(step)?;
+                if let (true, Some(chunk)) = (cfg.counterfactual && log.is_some(), &decision.new_chunk) {
+                    let cf = sim.counterfactual(seed, chunk, chunk.len())?;
+                    counterfactual = Some((chunk.clone(), cf));
+                }
                 // Where this prediction looked (only when it is logged: one more pass).
                 if decision.new_chunk.is_some() && log.is_some() {
                     let cams = encoded.as_ref().map_or(0, |e| e.cameras.len()).max(1);
@@ -239,6 +278,18 @@ pub fn run_episode(
             if let Some(e) = &encoded {
                 for (cam, ce) in obs.cameras.iter().zip(&e.cameras) {
                     l.log_encoding(step, cam, ce)?;
+                }
+            }
+            if let Some((chunk, cf)) = &counterfactual {
+                let d = l.log_counterfactual(step, &obs, chunk, &cf.expert, &cf.expert_tcp, &cf.policy_tcp)?;
+                if !cf.planned {
+                    l.event(step, format!("the expert's planner found no plan from the state at step {step}"))?;
+                }
+                if let (Some(d), Some(limit), false) = (d, diverge_at, diverged) {
+                    if d > limit {
+                        diverged = true;
+                        l.event(step, divergence_note(step, d, limit, chunk, &cf.expert, &obs))?;
+                    }
                 }
             }
             if let Some((last, mean)) = &attention {

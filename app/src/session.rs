@@ -257,6 +257,21 @@ pub fn attention_alarm() -> Result<f32> {
     Ok(a.cube_share_min)
 }
 
+/// `assets/config/counterfactual.toml`'s `divergence_rad` (see the file for its reason).
+pub fn divergence_limit() -> Result<f64> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Limit {
+        divergence_rad: f64,
+    }
+    let path = crate::assets::path("assets/config/counterfactual.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read the counterfactual config {}", path.display()))?;
+    let l: Limit = toml::from_str(&text)
+        .with_context(|| format!("bad counterfactual config {}", path.display()))?;
+    Ok(l.divergence_rad)
+}
+
 pub fn default_calibration() -> PathBuf {
     crate::assets::path("assets/config/calibration_approx.toml")
 }

@@ -10,6 +10,6 @@ _runtime.configure()
 
 from .envs import ENV_IDS, CAMERAS, SIDE_CAMERA, registered_id  # noqa: E402
 from .session import Session  # noqa: E402
-from .expert import plan_expert  # noqa: E402
+from .expert import counterfactual, plan_expert  # noqa: E402
 
-__all__ = ["ENV_IDS", "CAMERAS", "SIDE_CAMERA", "registered_id", "Session", "plan_expert"]
+__all__ = ["ENV_IDS", "CAMERAS", "SIDE_CAMERA", "registered_id", "Session", "plan_expert", "counterfactual"]

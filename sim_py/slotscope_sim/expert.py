@@ -17,18 +17,33 @@ _PLANNER_ENVS: dict = {}
 _LOCK = threading.Lock()
 
 
+class _Enough(Exception):
+    """The counterfactual has the actions it asked for: the rest of the plan is not run."""
+
+
 class _ActionRecorder(gym.Wrapper):
     def __init__(self, env):
         super().__init__(env)
         self.actions = []
+        self.tcp = []
+        # A counterfactual's: the live env's state to start from, and how many actions it wants.
+        self.start_state = None
+        self.limit = None
 
     def reset(self, **kwargs):
-        self.actions = []
-        return self.env.reset(**kwargs)
+        self.actions, self.tcp = [], []
+        out = self.env.reset(**kwargs)
+        if self.start_state is not None:
+            self.env.unwrapped.set_state_dict(self.start_state)
+        return out
 
     def step(self, action):
+        if self.limit is not None and len(self.actions) >= self.limit:
+            raise _Enough()
         self.actions.append(np.asarray(action, dtype=np.float32).reshape(-1).copy())
-        return self.env.step(action)
+        out = self.env.step(action)
+        self.tcp.append(self.env.unwrapped.agent.tcp.pose.p[0].cpu().numpy().astype(np.float32))
+        return out
 
 
 def _planner_env(env_id: str) -> _ActionRecorder:
@@ -56,3 +71,38 @@ def plan_expert(env_id: str, seed: int):
         ok = res != -1 and bool(res[-1]["success"][0])
         actions = np.stack(env.actions).astype(np.float32) if env.actions else np.zeros((0, 8), np.float32)
     return np.ascontiguousarray(actions), ok
+
+
+def counterfactual(env_id: str, seed: int, session, policy_actions, horizon: int):
+    """The expert's answer from the live episode's current state, computed in the planner's
+    own env (the live one is only read, so the episode continues exactly as without it).
+
+    Returns (expert actions float32 [h, 8], the expert's TCP positions [h, 3], the TCP
+    positions the policy's `policy_actions` reach from the same state [k, 3], whether the
+    planner found a plan from there)."""
+    from mani_skill.examples.motionplanning.panda.solutions import solvePickCube, solveStackCube
+
+    solve = {"PickCube-v1": solvePickCube, "StackCube-v1": solveStackCube}[env_id]
+    state = session.base.get_state_dict()
+    with _LOCK:
+        env = _planner_env(env_id)
+        env.start_state, env.limit = state, int(horizon)
+        planned = True
+        try:
+            res = solve(env, seed=int(seed), debug=False, vis=False)
+            planned = res != -1
+        except _Enough:
+            pass
+        except Exception:  # the planner's own failure from an odd state: no plan
+            planned = False
+        finally:
+            env.limit = None
+        expert = np.stack(env.actions).astype(np.float32) if env.actions else np.zeros((0, 8), np.float32)
+        expert_tcp = np.stack(env.tcp).astype(np.float32) if env.tcp else np.zeros((0, 3), np.float32)
+        # Where the policy's chunk takes the TCP from the same state.
+        env.reset(seed=int(seed))
+        env.start_state = None
+        for a in np.asarray(policy_actions, dtype=np.float32).reshape(-1, 8):
+            env.step(a)
+        policy_tcp = np.stack(env.tcp).astype(np.float32) if env.tcp else np.zeros((0, 3), np.float32)
+    return (np.ascontiguousarray(expert), np.ascontiguousarray(expert_tcp), np.ascontiguousarray(policy_tcp), bool(planned))

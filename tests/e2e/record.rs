@@ -536,3 +536,47 @@ fn record_with_a_pooled_tokenization_logs_its_token_norm_map() {
     distinct.dedup();
     assert!((2..=16).contains(&distinct.len()), "{} distinct norms", distinct.len());
 }
+
+#[test]
+fn the_experts_counterfactual_is_logged_and_leaves_the_episode_unchanged() {
+    let dir = scratch("record-counterfactual");
+    let record = |name: &str, extra: &[&str]| {
+        let out = dir.join(name);
+        let mut args = vec!["record", "--episodes", "1", "--max-steps", "22", "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        recordings(&out).remove(0)
+    };
+    let with = record("with.rrd", &["--counterfactual"]);
+    let without = record("without.rrd", &[]);
+    let scalar = |s: &rerun::ChunkStore, e: &str| {
+        rows::<rerun::components::Scalar>(s, e, rerun::Scalars::descriptor_scalars().component)
+            .into_iter()
+            .map(|(t, v)| (t, v[0].0 .0))
+            .collect::<Vec<_>>()
+    };
+    // Bit-identical continuation: every action and joint reading the same.
+    for e in ["policy/action/j1", "policy/action/j4", "policy/action/gripper", "robot/qpos/j2", "episode/tcp_to_goal"] {
+        assert_eq!(scalar(&with, e), scalar(&without, e), "{e} changed with --counterfactual");
+    }
+    let have = entities(&with);
+    for e in [
+        "counterfactual/expert/j1",
+        "counterfactual/policy/j1",
+        "counterfactual/divergence",
+        "world/counterfactual/expert_tcp",
+        "world/counterfactual/policy_tcp",
+        "world/cameras/base/counterfactual/expert",
+    ] {
+        assert!(have.contains(e), "missing {e}: {have:?}");
+    }
+    assert!(!entities(&without).contains("counterfactual/divergence"));
+    // One divergence per prediction (steps 0, 10, 20), finite; the expert's actions cover
+    // the chunk's 10 steps after each.
+    let d = scalar(&with, "counterfactual/divergence");
+    assert_eq!(d.iter().map(|r| r.0).collect::<Vec<_>>(), [0, 10, 20]);
+    assert!(d.iter().all(|r| r.1.is_finite() && r.1 >= 0.0), "{d:?}");
+    let expert = scalar(&with, "counterfactual/expert/j1");
+    assert!(expert.len() >= 20, "{} expert steps", expert.len());
+}

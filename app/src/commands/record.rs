@@ -69,6 +69,11 @@ pub struct RecordArgs {
     /// Also write each episode's trace (JSON lines, the `taxonomy` command's input).
     #[arg(long)]
     pub traces: Option<PathBuf>,
+    /// At each re-plan, ask the motion planner (in its own env, set to the episode's state)
+    /// what it would do, and log its actions and TCP path beside the policy's chunk and
+    /// their divergence (`counterfactual/…`); the episode runs exactly as without it.
+    #[arg(long)]
+    pub counterfactual: bool,
     /// More encoders on the same frames, each under `compare/{encoder}/…` (e.g.
     /// `--compare spot,dino-cls`); their weights come from --weights.
     #[arg(long, value_enum, value_delimiter = ',')]
@@ -374,6 +379,7 @@ fn record_episode(
         encode_every_step: true,
         max_steps: args.max_steps,
         interrupted,
+        counterfactual: args.counterfactual,
     };
     let done = run_episode(
         sim,

@@ -162,6 +162,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             encode_every_step: true,
             max_steps: u32::MAX,
             interrupted: &never,
+            counterfactual: false,
         };
         // (first step whose state differs, the largest difference, whether states were recorded)
         let (mut first, mut worst, mut has_states) = (None, 0f64, true);

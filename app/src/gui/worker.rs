@@ -225,6 +225,7 @@ impl State {
                 encode_every_step: true,
                 max_steps: s.max_steps,
                 interrupted: &control.stop,
+                counterfactual: false,
             };
             let mut on_frame = |f: &FrameInfo| -> Result<()> {
                 send(WorkerEvent::Step {
@@ -325,6 +326,7 @@ impl State {
             encode_every_step: true,
             max_steps: u32::MAX,
             interrupted: &never,
+            counterfactual: false,
         };
         let mut steps = Vec::new();
         // The loop encodes only with a log; replays here log nothing, so encode in the hook.

@@ -27,7 +27,7 @@ pub const FILE_BATCHING: rerun::log::ChunkBatcherConfig = rerun::log::ChunkBatch
     ..rerun::log::ChunkBatcherConfig::DEFAULT
 };
 use slotscope_core::slots::SLOT_COLORS;
-const JOINTS: [&str; 8] = ["j1", "j2", "j3", "j4", "j5", "j6", "j7", "gripper"];
+pub(super) const JOINTS: [&str; 8] = ["j1", "j2", "j3", "j4", "j5", "j6", "j7", "gripper"];
 
 /// Camera entity names: ManiSkill's `base_camera` → `base`, `side_camera` → `side`.
 pub fn camera_entity(name: &str) -> &str {

@@ -7,10 +7,12 @@
 
 mod attention;
 mod blueprint;
+mod counterfactual;
 mod episode;
 mod scene;
 mod sink;
 
+pub use counterfactual::divergence;
 pub use episode::{CameraEncoding, EpisodeLog, Outcome, FILE_BATCHING};
 pub use sink::{spawn_viewer, Deferred, RrdFile, Target};
 

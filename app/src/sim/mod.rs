@@ -240,6 +240,52 @@ impl Sim {
 
 /// The `expert` policy source: ManiSkill's motion-planning solution for `seed`, as the
 /// action sequence to step. `None` when the planner itself fails for this seed.
+/// The expert's answer from a live episode's current state (`slotscope_sim.counterfactual`).
+#[derive(Clone, Debug)]
+pub struct Counterfactual {
+    /// The planner's next actions from this state (at most the horizon asked for).
+    pub expert: Vec<Action>,
+    /// The TCP after each of them.
+    pub expert_tcp: Vec<[f32; 3]>,
+    /// The TCP after each of the policy's chunk actions, from the same state.
+    pub policy_tcp: Vec<[f32; 3]>,
+    /// False when the planner found no plan from this state.
+    pub planned: bool,
+}
+
+impl Sim {
+    /// Asks the motion planner, in its own env set to this episode's current state, for its
+    /// next `horizon` actions, and plays `chunk` there too; this env is only read.
+    pub fn counterfactual(&self, seed: u64, chunk: &[Action], horizon: usize) -> Result<Counterfactual> {
+        with_sim(|py| {
+            let module = py.import("slotscope_sim").py(py)?;
+            let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
+            let arr = numpy::PyArray1::from_vec(py, flat);
+            let res = module
+                .call_method1(
+                    "counterfactual",
+                    (self.config.env.as_str(), seed, self.session(py), arr, horizon),
+                )
+                .py(py)?;
+            let (expert, expert_tcp, policy_tcp, planned): (
+                Bound<'_, PyAny>,
+                numpy::PyReadonlyArray2<'_, f32>,
+                numpy::PyReadonlyArray2<'_, f32>,
+                bool,
+            ) = res.extract()?;
+            let rows = |a: &numpy::PyReadonlyArray2<'_, f32>| -> Vec<[f32; 3]> {
+                a.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect()
+            };
+            Ok(Counterfactual {
+                expert: convert::actions(&expert)?,
+                expert_tcp: rows(&expert_tcp),
+                policy_tcp: rows(&policy_tcp),
+                planned,
+            })
+        })
+    }
+}
+
 pub fn plan_expert(env: EnvId, seed: u64) -> Result<Option<Vec<Action>>> {
     python::init()?;
     with_sim(|py| {

@@ -43,6 +43,7 @@ fn episode(
         encode_every_step: true,
         max_steps: actions.len() as u32,
         interrupted: &never,
+        counterfactual: false,
     };
     let t0 = Instant::now();
     let file = RrdFile::create(path)?;

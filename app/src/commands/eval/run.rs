@@ -348,6 +348,7 @@ impl Executor {
             encode_every_step: false,
             max_steps,
             interrupted: &interrupted,
+            counterfactual: false,
         };
         let started = std::time::Instant::now();
         let done = run_episode(
