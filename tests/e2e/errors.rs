@@ -169,28 +169,30 @@ fn no_vulkan_device_names_the_mesa_package() {
 #[test]
 fn python_exceptions_carry_their_traceback() {
     let dir = scratch("traceback");
+    // A bad resolution is refused before the simulator starts, in one line.
     let o = run(&[
-        "record",
-        "--policy",
-        "expert",
-        "--no-encoder",
-        "--resolution",
-        "100",
-        "--episodes",
-        "1",
-        "--out",
-        dir.join("x.rrd").to_str().unwrap(),
+        "record", "--policy", "expert", "--no-encoder", "--resolution", "100", "--episodes", "1",
+        "--out", dir.join("x.rrd").to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("ValueError: resolution must be 128 or 224"),
-        "{err}"
-    );
-    assert!(
-        err.contains("Traceback (most recent call last)") && err.contains("session.py"),
-        "{err}"
-    );
+    assert!(err.contains("--resolution 100: must be 224") && !err.contains("Traceback"), "{err}");
+    // An exception inside Python (h5py on a corrupt trajectory file) surfaces with its
+    // traceback and the file's name.
+    let rec = dir.join("one.rrd");
+    let o = run(&[
+        "record", "--policy", "expert", "--no-encoder", "--episodes", "1", "--max-steps", "3",
+        "--out", rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let h5 = rec.with_extension("h5");
+    std::fs::write(&h5, b"not an HDF5 file at all").unwrap();
+    let o = run(&["replay", h5.to_str().unwrap(), "--out", dir.join("again.rrd").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("Python raised OSError"), "{err}");
+    assert!(err.contains("Traceback (most recent call last)") && err.contains("trajectory.py"), "{err}");
+    assert!(err.contains(h5.to_str().unwrap()), "the file is named: {err}");
 }
 
 #[test]
