@@ -272,7 +272,10 @@ fn a_spot_checkpoint_loads_without_bool_buffer_noise_or_backtraces() {
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!err.contains("skipping") && !err.contains("BoolStorage"), "{err}");
+    assert!(
+        !err.contains("skipping") && !err.contains("BoolStorage"),
+        "{err}"
+    );
     assert!(!err.contains("   0: "), "a backtrace was printed: {err}");
     // An error under RUST_BACKTRACE=1 is one line too.
     let o = bin()

@@ -55,11 +55,27 @@ fn the_action_tokens_attention_is_the_gpts_own_softmax() {
         };
         let att = policy.attention(&inputs).unwrap();
         let cfg = policy.config();
-        assert_eq!(att.dims(), &[3, cfg.n_layer, cfg.n_head, cfg.block_size()], "{name}");
+        assert_eq!(
+            att.dims(),
+            &[3, cfg.n_layer, cfg.n_head, cfg.block_size()],
+            "{name}"
+        );
         let d = max_abs_diff(&att, &io["attention"]);
-        assert!(d <= 1e-6, "{name}: attention max |Δ| = {d:e} against PyTorch");
-        let sums = att.sum(3).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5), "{name}: rows sum to 1");
+        assert!(
+            d <= 1e-6,
+            "{name}: attention max |Δ| = {d:e} against PyTorch"
+        );
+        let sums = att
+            .sum(3)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            sums.iter().all(|s| (s - 1.0).abs() < 1e-5),
+            "{name}: rows sum to 1"
+        );
         // Its shares per token kind add up to the whole window.
         let one = att.get(0).unwrap();
         let (last, mean) =

@@ -199,7 +199,10 @@ impl SimArgs {
     /// Checked before the simulator starts (it only knows 128 and 224).
     pub fn check(&self) -> Result<()> {
         if ![128, 224].contains(&self.resolution) {
-            bail!("--resolution {}: must be 224 (the paper's) or 128", self.resolution);
+            bail!(
+                "--resolution {}: must be 224 (the paper's) or 128",
+                self.resolution
+            );
         }
         Ok(())
     }

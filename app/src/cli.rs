@@ -14,10 +14,10 @@ use crate::commands::{
     record::RecordArgs,
     replay::ReplayArgs,
     study::StudyArgs,
-    view::ViewArgs,
     taxonomy::TaxonomyArgs,
     train::TrainArgs,
     train_encoder::{BindingArgs, TrainEncoderArgs},
+    view::ViewArgs,
 };
 use crate::gui::GuiArgs;
 use clap::{Parser, Subcommand};

@@ -95,7 +95,11 @@ fn remove_stale_partials(target: &Path) {
     let (Some(dir), Some(name)) = (target.parent(), target.file_name()) else {
         return;
     };
-    let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+    let dir = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
     let prefix = format!(".{}.partial-", name.to_string_lossy());
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;

@@ -6,9 +6,9 @@ use crate::recording::{EpisodeLog, Outcome};
 use crate::session::Agent;
 use crate::sim::Sim;
 use crate::tokens::{encode_observation, Encoded};
-use slotscope_core::policy::attention::Shares;
 use anyhow::{Context, Result};
 use slotscope_core::encoders::Encoder;
+use slotscope_core::policy::attention::Shares;
 use slotscope_core::policy::goal::GoalInputs;
 use slotscope_core::policy::rollout::Frame;
 use slotscope_core::taxonomy::{classify, Classification, EpisodeTrace, Label, Thresholds};
@@ -161,7 +161,12 @@ fn divergence_note(
     let above = obs
         .objects
         .first()
-        .map(|c| format!("; TCP {:.1} cm above the cube", 100.0 * (obs.tcp.p[2] - c.p[2])))
+        .map(|c| {
+            format!(
+                "; TCP {:.1} cm above the cube",
+                100.0 * (obs.tcp.p[2] - c.p[2])
+            )
+        })
         .unwrap_or_default();
     format!(
         "diverged from the expert at step {step}: the policy's chunk is {d:.2} rad from the planner's (limit {limit}, assets/config/counterfactual.toml); gripper: policy {}, expert {}{above}",
@@ -203,7 +208,11 @@ pub fn run_episode(
     let mut in_force: Option<Shares> = None;
     let mut grasped_once = false;
     let mut alarmed = false;
-    let alarm = if log.is_some() { Some(crate::session::attention_alarm()?) } else { None };
+    let alarm = if log.is_some() {
+        Some(crate::session::attention_alarm()?)
+    } else {
+        None
+    };
     let diverge_at = match cfg.counterfactual {
         true => Some(crate::session::divergence_limit()?),
         false => None,
@@ -256,7 +265,9 @@ pub fn run_episode(
                     )?;
                 }
                 let decision = agent.controller.act(step)?;
-                if let (true, Some(chunk)) = (cfg.counterfactual && log.is_some(), &decision.new_chunk) {
+                if let (true, Some(chunk)) =
+                    (cfg.counterfactual && log.is_some(), &decision.new_chunk)
+                {
                     let cf = sim.counterfactual(seed, chunk, chunk.len())?;
                     counterfactual = Some((chunk.clone(), cf));
                 }
@@ -281,14 +292,27 @@ pub fn run_episode(
                 }
             }
             if let Some((chunk, cf)) = &counterfactual {
-                let d = l.log_counterfactual(step, &obs, chunk, &cf.expert, &cf.expert_tcp, &cf.policy_tcp)?;
+                let d = l.log_counterfactual(
+                    step,
+                    &obs,
+                    chunk,
+                    &cf.expert,
+                    &cf.expert_tcp,
+                    &cf.policy_tcp,
+                )?;
                 if !cf.planned {
-                    l.event(step, format!("the expert's planner found no plan from the state at step {step}"))?;
+                    l.event(
+                        step,
+                        format!("the expert's planner found no plan from the state at step {step}"),
+                    )?;
                 }
                 if let (Some(d), Some(limit), false) = (d, diverge_at, diverged) {
                     if d > limit {
                         diverged = true;
-                        l.event(step, divergence_note(step, d, limit, chunk, &cf.expert, &obs))?;
+                        l.event(
+                            step,
+                            divergence_note(step, d, limit, chunk, &cf.expert, &obs),
+                        )?;
                     }
                 }
             }

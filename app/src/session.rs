@@ -242,6 +242,14 @@ pub fn load_checkpoint(
     Ok((Policy::new(&cfg, vb)?, cfg, norm))
 }
 
+/// One of the checkout's small config files (`assets/config/NAME.toml`), read strictly.
+fn config<T: serde::de::DeserializeOwned>(name: &str) -> Result<T> {
+    let path = crate::assets::path(&format!("assets/config/{name}.toml"));
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read the {name} config {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("bad {name} config {}", path.display()))
+}
+
 /// `assets/config/attention.toml`'s `cube_share_min` (see the file for its reason).
 pub fn attention_alarm() -> Result<f32> {
     #[derive(Deserialize)]
@@ -249,12 +257,7 @@ pub fn attention_alarm() -> Result<f32> {
     struct Alarm {
         cube_share_min: f32,
     }
-    let path = crate::assets::path("assets/config/attention.toml");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read the attention config {}", path.display()))?;
-    let a: Alarm = toml::from_str(&text)
-        .with_context(|| format!("bad attention config {}", path.display()))?;
-    Ok(a.cube_share_min)
+    Ok(config::<Alarm>("attention")?.cube_share_min)
 }
 
 /// `assets/config/counterfactual.toml`'s `divergence_rad` (see the file for its reason).
@@ -264,12 +267,7 @@ pub fn divergence_limit() -> Result<f64> {
     struct Limit {
         divergence_rad: f64,
     }
-    let path = crate::assets::path("assets/config/counterfactual.toml");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read the counterfactual config {}", path.display()))?;
-    let l: Limit = toml::from_str(&text)
-        .with_context(|| format!("bad counterfactual config {}", path.display()))?;
-    Ok(l.divergence_rad)
+    Ok(config::<Limit>("counterfactual")?.divergence_rad)
 }
 
 pub fn default_calibration() -> PathBuf {

@@ -92,7 +92,11 @@ pub fn filter_stderr<T>(f: impl FnOnce() -> T, keep: impl Fn(&str) -> bool) -> T
     }
     let mut text = String::new();
     if tmp.rewind().is_ok() && tmp.read_to_string(&mut text).is_ok() {
-        let kept: String = text.lines().filter(|l| keep(l)).map(|l| format!("{l}\n")).collect();
+        let kept: String = text
+            .lines()
+            .filter(|l| keep(l))
+            .map(|l| format!("{l}\n"))
+            .collect();
         let _ = std::io::stderr().write_all(kept.as_bytes());
     }
     out

@@ -171,28 +171,58 @@ fn python_exceptions_carry_their_traceback() {
     let dir = scratch("traceback");
     // A bad resolution is refused before the simulator starts, in one line.
     let o = run(&[
-        "record", "--policy", "expert", "--no-encoder", "--resolution", "100", "--episodes", "1",
-        "--out", dir.join("x.rrd").to_str().unwrap(),
+        "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
+        "--resolution",
+        "100",
+        "--episodes",
+        "1",
+        "--out",
+        dir.join("x.rrd").to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--resolution 100: must be 224") && !err.contains("Traceback"), "{err}");
+    assert!(
+        err.contains("--resolution 100: must be 224") && !err.contains("Traceback"),
+        "{err}"
+    );
     // An exception inside Python (h5py on a corrupt trajectory file) surfaces with its
     // traceback and the file's name.
     let rec = dir.join("one.rrd");
     let o = run(&[
-        "record", "--policy", "expert", "--no-encoder", "--episodes", "1", "--max-steps", "3",
-        "--out", rec.to_str().unwrap(),
+        "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "3",
+        "--out",
+        rec.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", text(&o));
     let h5 = rec.with_extension("h5");
     std::fs::write(&h5, b"not an HDF5 file at all").unwrap();
-    let o = run(&["replay", h5.to_str().unwrap(), "--out", dir.join("again.rrd").to_str().unwrap()]);
+    let o = run(&[
+        "replay",
+        h5.to_str().unwrap(),
+        "--out",
+        dir.join("again.rrd").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("Python raised OSError"), "{err}");
-    assert!(err.contains("Traceback (most recent call last)") && err.contains("trajectory.py"), "{err}");
-    assert!(err.contains(h5.to_str().unwrap()), "the file is named: {err}");
+    assert!(
+        err.contains("Traceback (most recent call last)") && err.contains("trajectory.py"),
+        "{err}"
+    );
+    assert!(
+        err.contains(h5.to_str().unwrap()),
+        "the file is named: {err}"
+    );
 }
 
 #[test]
@@ -334,18 +364,30 @@ fn weights_with_a_nan_are_refused_by_name() {
     for f in ["config.json", "normalization.json"] {
         std::fs::copy(src.join(f), ckpt.join(f)).unwrap();
     }
-    for e in std::fs::read_dir(trained_run().join("run")).unwrap().flatten() {
+    for e in std::fs::read_dir(trained_run().join("run"))
+        .unwrap()
+        .flatten()
+    {
         if e.path().is_file() {
             std::fs::copy(e.path(), dir.join("run").join(e.file_name())).unwrap();
         }
     }
-    let mut w = candle_core::safetensors::load(src.join("model.safetensors"), &Device::Cpu).unwrap();
-    let name = w.keys().filter(|k| k.ends_with(".weight")).min().unwrap().clone();
+    let mut w =
+        candle_core::safetensors::load(src.join("model.safetensors"), &Device::Cpu).unwrap();
+    let name = w
+        .keys()
+        .filter(|k| k.ends_with(".weight"))
+        .min()
+        .unwrap()
+        .clone();
     let name = name.as_str();
     let t = &w[name];
     let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     v[3] = f32::NAN;
-    w.insert(name.into(), Tensor::from_vec(v, t.dims(), &Device::Cpu).unwrap());
+    w.insert(
+        name.into(),
+        Tensor::from_vec(v, t.dims(), &Device::Cpu).unwrap(),
+    );
     candle_core::safetensors::save(&w, ckpt.join("model.safetensors")).unwrap();
     let out = dir.join("eval");
     let o = run(&[
@@ -364,7 +406,10 @@ fn weights_with_a_nan_are_refused_by_name() {
         "{}",
         text(&o)
     );
-    assert!(!err.contains("Traceback"), "refused before the simulator started: {err}");
+    assert!(
+        !err.contains("Traceback"),
+        "refused before the simulator started: {err}"
+    );
 
     // The encoders' loader refuses the same way (a SPOT-named file with an infinity).
     let weights = encoder_weights().join("dino_official.pth");
@@ -376,7 +421,10 @@ fn weights_with_a_nan_are_refused_by_name() {
     let t = &enc[key];
     let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     v[0] = f32::INFINITY;
-    enc.insert(key.into(), Tensor::from_vec(v, t.dims(), &Device::Cpu).unwrap());
+    enc.insert(
+        key.into(),
+        Tensor::from_vec(v, t.dims(), &Device::Cpu).unwrap(),
+    );
     let bad = dir.join("dino-inf.safetensors");
     candle_core::safetensors::save(&enc, &bad).unwrap();
     let image = dir.join("gray.png");
@@ -395,5 +443,9 @@ fn weights_with_a_nan_are_refused_by_name() {
         dir.join("enc.safetensors").to_str().unwrap(),
     ]);
     assert!(!o.status.success());
-    assert!(text(&o).contains(key) && text(&o).contains("non-finite"), "{}", text(&o));
+    assert!(
+        text(&o).contains(key) && text(&o).contains("non-finite"),
+        "{}",
+        text(&o)
+    );
 }

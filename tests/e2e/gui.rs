@@ -118,7 +118,10 @@ fn toggles_change_what_is_drawn_and_selecting_loads_the_scrubber() {
     assert!(after.contains(&Layer::Heat), "{after:?}");
     let heat = slotscope::gui::app::compose(&cam, &[Layer::Rgb, Layer::Heat]);
     let (left, right) = (heat.pixels[112 * 224 + 2], heat.pixels[112 * 224 + 221]);
-    assert!(right.r() > left.r() && right.g() < left.g(), "{left:?} {right:?}");
+    assert!(
+        right.r() > left.r() && right.g() < left.g(),
+        "{left:?} {right:?}"
+    );
     h.get_by_label("token norm / attention").click();
     h.run_steps(2);
     assert!(!h.state().state.layers(&cam).contains(&Layer::Heat));
@@ -130,7 +133,12 @@ fn toggles_change_what_is_drawn_and_selecting_loads_the_scrubber() {
     assert!(h.state().state.layers(&cam).contains(&Layer::Attention));
     let plain = slotscope::gui::app::compose(&cam, &[Layer::Rgb]);
     let att = slotscope::gui::app::compose(&cam, &[Layer::Rgb, Layer::Attention]);
-    assert!(att.pixels[0].b() > plain.pixels[0].b() + 50, "{:?} {:?}", att.pixels[0], plain.pixels[0]);
+    assert!(
+        att.pixels[0].b() > plain.pixels[0].b() + 50,
+        "{:?} {:?}",
+        att.pixels[0],
+        plain.pixels[0]
+    );
     // Opacity 0 hides an overlay; the default leaves the RGB visible beneath it.
     let mut o = slotscope::gui::state::Opacity::default();
     assert!(o.slots < 0.5 && o.segmentation < 0.5, "{o:?}");
@@ -143,6 +151,11 @@ fn toggles_change_what_is_drawn_and_selecting_loads_the_scrubber() {
     let large = slotscope::gui::app::view_scale(egui::vec2(1600.0, 1400.0), cams, 8.0);
     assert!(large > small * 2.0, "{small} → {large}");
     for s in [small, large] {
-        assert_eq!((s * 16.0).fract(), 0.0, "a patch covers {} screen pixels", s * 16.0);
+        assert_eq!(
+            (s * 16.0).fract(),
+            0.0,
+            "a patch covers {} screen pixels",
+            s * 16.0
+        );
     }
 }

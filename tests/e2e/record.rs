@@ -485,12 +485,18 @@ fn record_with_no_model_flags_runs_the_bundled_models() {
         }
         for i in 0..2 {
             let total: f64 = series.iter().map(|s| s[i].1[0].0 .0).sum();
-            assert!((total - 1.0).abs() < 1e-4, "{root} at prediction {i}: shares sum to {total}");
+            assert!(
+                (total - 1.0).abs() < 1e-4,
+                "{root} at prediction {i}: shares sum to {total}"
+            );
         }
         assert!(have.contains(&format!("{root}/bars")), "{have:?}");
     }
     for cam in ["base", "side"] {
-        assert!(have.contains(&format!("world/cameras/{cam}/attention")), "{have:?}");
+        assert!(
+            have.contains(&format!("world/cameras/{cam}/attention")),
+            "{have:?}"
+        );
     }
 }
 
@@ -515,9 +521,18 @@ fn record_with_a_pooled_tokenization_logs_its_token_norm_map() {
     let stores = recordings(&out);
     let e = entities(&stores[0]);
     for cam in ["base", "side"] {
-        assert!(e.contains(&format!("world/cameras/{cam}/token_norm")), "{e:?}");
-        assert!(!e.contains(&format!("slots/{cam}/patch_counts")), "no slots: {e:?}");
-        assert!(!e.contains(&format!("world/cameras/{cam}/cls_attention")), "{e:?}");
+        assert!(
+            e.contains(&format!("world/cameras/{cam}/token_norm")),
+            "{e:?}"
+        );
+        assert!(
+            !e.contains(&format!("slots/{cam}/patch_counts")),
+            "no slots: {e:?}"
+        );
+        assert!(
+            !e.contains(&format!("world/cameras/{cam}/cls_attention")),
+            "{e:?}"
+        );
     }
     // 16 cells painted over the 14×14 patches: at most 16 distinct values per frame, more than one.
     let t = rows::<rerun::components::TensorData>(
@@ -534,7 +549,11 @@ fn record_with_a_pooled_tokenization_logs_its_token_norm_map() {
     let mut distinct: Vec<u32> = values.iter().map(|v| v.to_bits()).collect();
     distinct.sort();
     distinct.dedup();
-    assert!((2..=16).contains(&distinct.len()), "{} distinct norms", distinct.len());
+    assert!(
+        (2..=16).contains(&distinct.len()),
+        "{} distinct norms",
+        distinct.len()
+    );
 }
 
 #[test]
@@ -542,7 +561,15 @@ fn the_experts_counterfactual_is_logged_and_leaves_the_episode_unchanged() {
     let dir = scratch("record-counterfactual");
     let record = |name: &str, extra: &[&str]| {
         let out = dir.join(name);
-        let mut args = vec!["record", "--episodes", "1", "--max-steps", "22", "--out", out.to_str().unwrap()];
+        let mut args = vec![
+            "record",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "22",
+            "--out",
+            out.to_str().unwrap(),
+        ];
         args.extend_from_slice(extra);
         let o = run(&args);
         assert!(o.status.success(), "{}", text(&o));
@@ -557,8 +584,18 @@ fn the_experts_counterfactual_is_logged_and_leaves_the_episode_unchanged() {
             .collect::<Vec<_>>()
     };
     // Bit-identical continuation: every action and joint reading the same.
-    for e in ["policy/action/j1", "policy/action/j4", "policy/action/gripper", "robot/qpos/j2", "episode/tcp_to_goal"] {
-        assert_eq!(scalar(&with, e), scalar(&without, e), "{e} changed with --counterfactual");
+    for e in [
+        "policy/action/j1",
+        "policy/action/j4",
+        "policy/action/gripper",
+        "robot/qpos/j2",
+        "episode/tcp_to_goal",
+    ] {
+        assert_eq!(
+            scalar(&with, e),
+            scalar(&without, e),
+            "{e} changed with --counterfactual"
+        );
     }
     let have = entities(&with);
     for e in [

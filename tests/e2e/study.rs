@@ -44,7 +44,12 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     let plan = dir.join("plan.toml");
     std::fs::write(&plan, two_state_arms(&demos)).unwrap();
     let out = dir.join("out");
-    let args = ["study", plan.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let args = [
+        "study",
+        plan.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
     // SIGKILL once the first arm is evaluated: the rerun keeps all of its stages.
     let o = bin()
         .env("SLOTSCOPE_FAULT", "study:arm-done@1")
@@ -58,11 +63,17 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     assert!(o.status.success(), "{}", text(&o));
     let t = text(&o);
     for stage in ["features", "train", "eval"] {
-        assert!(t.contains(&format!("state-none: {stage} done earlier")), "{t}");
+        assert!(
+            t.contains(&format!("state-none: {stage} done earlier")),
+            "{t}"
+        );
     }
     // The arms share the features of one (env, encoder); the second arm trains and evaluates.
     assert!(t.contains("state-2d: features done earlier"), "{t}");
-    assert!(t.contains("state-2d: train (log:") && t.contains("state-2d: eval (log:"), "{t}");
+    assert!(
+        t.contains("state-2d: train (log:") && t.contains("state-2d: eval (log:"),
+        "{t}"
+    );
 
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
@@ -73,7 +84,12 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         assert_eq!(a["success_rates"].as_array().unwrap().len(), 2, "{a}");
         assert_eq!(a["episodes"], 2, "two blocks of one episode: {a}");
         assert_eq!(a["tokens_per_frame"], 3);
-        let failures: u64 = a["failures"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+        let failures: u64 = a["failures"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_u64().unwrap())
+            .sum();
         assert_eq!(failures + a["successes"].as_u64().unwrap(), 2, "{a}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
@@ -88,10 +104,20 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     }
 
     // A bad plan is refused in one line before any job.
-    std::fs::write(&plan, std::fs::read_to_string(&plan).unwrap().replace("\"state\"\ngoal = \"none\"", "\"slots\"\ngoal = \"none\"")).unwrap();
+    std::fs::write(
+        &plan,
+        std::fs::read_to_string(&plan)
+            .unwrap()
+            .replace("\"state\"\ngoal = \"none\"", "\"slots\"\ngoal = \"none\""),
+    )
+    .unwrap();
     let o = run(&args);
     assert!(!o.status.success());
-    assert!(text(&o).contains("unknown encoder \"slots\""), "{}", text(&o));
+    assert!(
+        text(&o).contains("unknown encoder \"slots\""),
+        "{}",
+        text(&o)
+    );
 }
 
 /// Single-node Slurm from Debian's slurm-wlm (scripts/setup.sh installs it): munged,
@@ -110,16 +136,23 @@ impl Cluster {
         };
         for b in ["munged", "slurmctld", "slurmd", "sbatch", "scontrol"] {
             if !have(b) {
-                return Err(format!("{b} not found (apt-get install slurm-wlm; scripts/setup.sh does)"));
+                return Err(format!(
+                    "{b} not found (apt-get install slurm-wlm; scripts/setup.sh does)"
+                ));
             }
         }
         if unsafe { libc::geteuid() } != 0 {
             return Err("the test cluster runs its daemons as root".into());
         }
-        let host = String::from_utf8(std::process::Command::new("hostname").output().unwrap().stdout)
-            .unwrap()
-            .trim()
-            .to_owned();
+        let host = String::from_utf8(
+            std::process::Command::new("hostname")
+                .output()
+                .unwrap()
+                .stdout,
+        )
+        .unwrap()
+        .trim()
+        .to_owned();
         for d in ["state", "spool", "log"] {
             std::fs::create_dir_all(dir.join(d)).unwrap();
         }
@@ -159,7 +192,10 @@ impl Cluster {
             std::thread::sleep(std::time::Duration::from_millis(500));
         }
         let log = std::fs::read_to_string(dir.join("log/slurmctld.log")).unwrap_or_default();
-        Err(format!("the daemons did not come up; slurmctld.log ends: {}", &log[log.len().saturating_sub(600)..]))
+        Err(format!(
+            "the daemons did not come up; slurmctld.log ends: {}",
+            &log[log.len().saturating_sub(600)..]
+        ))
     }
 }
 
@@ -204,7 +240,11 @@ fn the_slurm_recipe_runs_a_study_as_a_job_array_and_a_report_job() {
         assert!(
             start.elapsed().as_secs() < 600,
             "no report after 10 min; logs: {:?}",
-            std::fs::read_dir(&out).unwrap().flatten().map(|e| e.file_name()).collect::<Vec<_>>()
+            std::fs::read_dir(&out)
+                .unwrap()
+                .flatten()
+                .map(|e| e.file_name())
+                .collect::<Vec<_>>()
         );
         std::thread::sleep(std::time::Duration::from_secs(2));
     }

@@ -7,7 +7,8 @@ use std::io::{Read, Write};
 /// GET `/` on localhost:`port`; the status line and body, once it answers.
 fn get(port: u16) -> Option<String> {
     let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.write_all(b"GET / HTTP/1.0\r\nHost: localhost\r\n\r\n").ok()?;
+    s.write_all(b"GET / HTTP/1.0\r\nHost: localhost\r\n\r\n")
+        .ok()?;
     let mut out = String::new();
     s.read_to_string(&mut out).ok()?;
     Some(out)
@@ -26,17 +27,35 @@ fn the_web_viewer_serves_a_recording_that_headless_chromium_renders() {
     let dir = scratch("view-web");
     let rrd = dir.join("one.rrd");
     let o = run(&[
-        "record", "--policy", "expert", "--no-encoder", "--episodes", "1", "--max-steps", "20",
-        "--out", rrd.to_str().unwrap(),
+        "record",
+        "--policy",
+        "expert",
+        "--no-encoder",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "20",
+        "--out",
+        rrd.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", text(&o));
     let o = run(&["view", dir.join("missing.rrd").to_str().unwrap()]);
-    assert!(!o.status.success() && text(&o).contains("no such recording"), "{}", text(&o));
+    assert!(
+        !o.status.success() && text(&o).contains("no such recording"),
+        "{}",
+        text(&o)
+    );
 
     let port = 9500 + (std::process::id() % 400) as u16 * 2;
     let server = Killed(
         bin()
-            .args(["view", rrd.to_str().unwrap(), "--web", "--port", &port.to_string()])
+            .args([
+                "view",
+                rrd.to_str().unwrap(),
+                "--web",
+                "--port",
+                &port.to_string(),
+            ])
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::null())
             .spawn()
@@ -47,10 +66,17 @@ fn the_web_viewer_serves_a_recording_that_headless_chromium_renders() {
         if let Some(p) = get(port) {
             break p;
         }
-        assert!(start.elapsed().as_secs() < 60, "the web viewer did not answer on port {port}");
+        assert!(
+            start.elapsed().as_secs() < 60,
+            "the web viewer did not answer on port {port}"
+        );
         std::thread::sleep(std::time::Duration::from_millis(250));
     };
-    assert!(page.starts_with("HTTP/1.1 200") || page.starts_with("HTTP/1.0 200"), "{}", &page[..200.min(page.len())]);
+    assert!(
+        page.starts_with("HTTP/1.1 200") || page.starts_with("HTTP/1.0 200"),
+        "{}",
+        &page[..200.min(page.len())]
+    );
     assert!(page.contains("Rerun"), "not Rerun's web viewer");
 
     let chromium = std::path::Path::new("/usr/bin/chromium");
@@ -69,9 +95,16 @@ fn the_web_viewer_serves_a_recording_that_headless_chromium_renders() {
     for budget in [30_000, 60_000, 90_000] {
         let o = std::process::Command::new(chromium)
             .args([
-                "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                "--disable-quic", "--no-first-run", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--window-size=1400,900",
+                "--headless=new",
+                "--no-sandbox",
+                "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--window-size=1400,900",
             ])
             .arg(format!("--virtual-time-budget={budget}"))
             .arg(format!("--user-data-dir={}", dir.join("profile").display()))
@@ -83,12 +116,20 @@ fn the_web_viewer_serves_a_recording_that_headless_chromium_renders() {
         // Rerun's loading screen is one dark colour; the loaded viewer (panels, the
         // recording's blueprint and episode list) is mostly light.
         let img = image::open(&shot).unwrap().to_rgb8();
-        let light = img.pixels().filter(|p| p.0.iter().map(|&c| c as u32).sum::<u32>() > 600).count();
+        let light = img
+            .pixels()
+            .filter(|p| p.0.iter().map(|&c| c as u32).sum::<u32>() > 600)
+            .count();
         share = light as f64 / (img.width() * img.height()) as f64;
         if share > 0.3 {
             break;
         }
     }
     drop(server);
-    assert!(share > 0.3, "the viewer did not render the recording ({:.0} % light pixels): {}", share * 100.0, shot.display());
+    assert!(
+        share > 0.3,
+        "the viewer did not render the recording ({:.0} % light pixels): {}",
+        share * 100.0,
+        shot.display()
+    );
 }

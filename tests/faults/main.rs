@@ -53,7 +53,15 @@ fn state_run() -> &'static Path {
     DIR.get_or_init(|| {
         let dir = scratch("faults-state-run");
         let (demos, feats) = (dir.join("demos"), dir.join("features"));
-        ok(&["demos", "--count", "2", "--seeds", "2..40", "--out", s(&demos)]);
+        ok(&[
+            "demos",
+            "--count",
+            "2",
+            "--seeds",
+            "2..40",
+            "--out",
+            s(&demos),
+        ]);
         ok(&[
             "features",
             "--demos",
@@ -99,7 +107,15 @@ fn demo_seeds(dir: &Path) -> Vec<u64> {
 fn demos_killed_between_a_demo_and_its_mark_keep_it_once() {
     let dir = scratch("faults-demos");
     let out = dir.join("demos");
-    let args = ["demos", "--count", "2", "--seeds", "2..40", "--out", s(&out)];
+    let args = [
+        "demos",
+        "--count",
+        "2",
+        "--seeds",
+        "2..40",
+        "--out",
+        s(&out),
+    ];
     // The second seed's trajectory is in the part file, attempted.json does not list it yet.
     killed_at("demos:before-marker@2", &args);
     let o = ok(&args);
@@ -162,8 +178,11 @@ fn frames_killed_before_a_shard_is_renamed_render_it_again() {
     let o = ok(&args);
     assert!(text(&o).contains("│ 1     ┆ 1       ┆ 0"), "{}", text(&o));
     assert!(partials(&out).is_empty(), "{:?}", partials(&out));
-    let t = candle_core::safetensors::load(out.join("demo_00002.safetensors"), &candle_core::Device::Cpu)
-        .unwrap();
+    let t = candle_core::safetensors::load(
+        out.join("demo_00002.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
     assert_eq!(t["rgb"].dim(0).unwrap(), 50, "every step of the demo");
 }
 
@@ -253,8 +272,7 @@ fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
         "each failed episode recorded once"
     );
     let traj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
     let mut kept: Vec<u64> = traj["episodes"]
         .as_array()
         .unwrap()

@@ -71,7 +71,9 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
     let state = args.encoder == crate::args::EncoderArg::State;
     weights(args)?;
     if args.shard.is_some() && args.frames.is_none() {
-        bail!("--shard splits a --frames folder; with --demos run one process (or make frames first)");
+        bail!(
+            "--shard splits a --frames folder; with --demos run one process (or make frames first)"
+        );
     }
     if let Some(s) = &args.shard {
         crate::args::parse_shard(s)?;

@@ -121,7 +121,11 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
     if args.episodes == 0 || args.max_steps == 0 {
         bail!("--episodes and --max-steps must be at least 1");
     }
-    if args.seed.checked_add(u64::from(args.episodes)).is_none_or(|end| end > 1 << 32) {
+    if args
+        .seed
+        .checked_add(u64::from(args.episodes))
+        .is_none_or(|end| end > 1 << 32)
+    {
         bail!(
             "--seed {} with {} episodes: ManiSkill's seeds are below 2^32 (4294967296)",
             args.seed,
@@ -202,9 +206,9 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         None => None,
     };
     let compare = crate::tokens::load_compare(&args.compare, args.weights.as_deref())?
-    .into_iter()
-    .map(|e| at_precision(e, precision))
-    .collect::<Result<Vec<_>>>()?;
+        .into_iter()
+        .map(|e| at_precision(e, precision))
+        .collect::<Result<Vec<_>>>()?;
     let calibration = crate::session::calibration(args.control.calibration.as_deref())?;
     let mut agent = match (&ckpt, &encoder) {
         (Some(c), Some(enc)) => Some(Agent::load(

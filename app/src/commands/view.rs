@@ -25,7 +25,10 @@ pub struct ViewArgs {
 
 pub fn run(args: &ViewArgs) -> Result<ExitCode> {
     if !args.file.is_file() {
-        bail!("{}: no such recording (make one with `slotscope record --out FILE.rrd`)", args.file.display());
+        bail!(
+            "{}: no such recording (make one with `slotscope record --out FILE.rrd`)",
+            args.file.display()
+        );
     }
     let exe = crate::sim::python::venv_dir().join("bin/rerun");
     if !exe.is_file() {
@@ -37,7 +40,10 @@ pub fn run(args: &ViewArgs) -> Result<ExitCode> {
     let mut cmd = Command::new(&exe);
     cmd.arg(&args.file);
     if args.web {
-        let grpc = args.port.checked_add(1).context("--port 65535 leaves no port for gRPC")?;
+        let grpc = args
+            .port
+            .checked_add(1)
+            .context("--port 65535 leaves no port for gRPC")?;
         let host = if args.public { "0.0.0.0" } else { "127.0.0.1" };
         cmd.args(["--serve-web", "--bind", host])
             .args(["--web-viewer-port", &args.port.to_string()])
@@ -53,7 +59,9 @@ pub fn run(args: &ViewArgs) -> Result<ExitCode> {
         .with_context(|| format!("cannot start {}", exe.display()))?;
     Ok(match status.code() {
         Some(0) => ExitCode::SUCCESS,
-        _ if !status.success() && status.code().is_none() => ExitCode::from(crate::args::EXIT_INTERRUPTED),
+        _ if !status.success() && status.code().is_none() => {
+            ExitCode::from(crate::args::EXIT_INTERRUPTED)
+        }
         Some(c) => ExitCode::from(c as u8),
         None => ExitCode::FAILURE,
     })

@@ -339,7 +339,11 @@ impl GuiApp {
             return;
         };
         let key = format!("{:?}-{}", self.state.selected, step.step);
-        self.view_scale = view_scale(ui.available_size(), &step.cameras, ui.spacing().item_spacing.x);
+        self.view_scale = view_scale(
+            ui.available_size(),
+            &step.cameras,
+            ui.spacing().item_spacing.x,
+        );
         ui.horizontal_top(|ui| {
             for cam in &step.cameras {
                 ui.vertical(|ui| self.camera(ui, &key, &step, cam));
@@ -424,7 +428,9 @@ impl GuiApp {
                 .width(size.x)
                 .allow_drag(false)
                 .allow_scroll(false)
-                .show(ui, |p| p.bar_chart(BarChart::new("policy attention per token", bars)));
+                .show(ui, |p| {
+                    p.bar_chart(BarChart::new("policy attention per token", bars))
+                });
         }
         if let Some(b) = &cam.binding {
             egui::Grid::new(format!("binding-{}", cam.name))
@@ -505,7 +511,11 @@ pub fn compose_with(cam: &CameraView, layers: &[Layer], o: &Opacity) -> ColorIma
             for x in 0..w {
                 let g = slotscope_core::encoders::PATCH_GRID;
                 let k = winners[(y * g / h) * g + x * g / w] as usize;
-                blend(&mut px[y * w + x], SLOT_COLORS[k % SLOT_COLORS.len()], o.slots);
+                blend(
+                    &mut px[y * w + x],
+                    SLOT_COLORS[k % SLOT_COLORS.len()],
+                    o.slots,
+                );
             }
         }
     }
@@ -534,10 +544,16 @@ pub fn compose_with(cam: &CameraView, layers: &[Layer], o: &Opacity) -> ColorIma
                 let p = (y * g / h) * g + x * g / w;
                 let token = match &cam.winners {
                     Some(wn) => wn[p] as usize,
-                    None if side * side == att.len() => (p / g) * side / g * side + (p % g) * side / g,
+                    None if side * side == att.len() => {
+                        (p / g) * side / g * side + (p % g) * side / g
+                    }
                     None => continue,
                 };
-                blend(&mut px[y * w + x], [30, 90, 255], o.attention * att[token] / top);
+                blend(
+                    &mut px[y * w + x],
+                    [30, 90, 255],
+                    o.attention * att[token] / top,
+                );
             }
         }
     }

@@ -38,7 +38,8 @@ impl EpisodeLog {
                 ("older_frames", Some(s.older_frames)),
             ] {
                 if let Some(w) = w {
-                    self.rec.log(format!("{root}/{name}"), &Scalars::single(w as f64))?;
+                    self.rec
+                        .log(format!("{root}/{name}"), &Scalars::single(w as f64))?;
                     bars.push(w as f64);
                 }
             }
@@ -63,8 +64,10 @@ impl EpisodeLog {
                     vec![g as u64, g as u64],
                     rerun::datatypes::TensorBuffer::F32(heat.into()),
                 ));
-                self.rec
-                    .log(format!("world/cameras/{}/attention", camera_entity(name)), &t)?;
+                self.rec.log(
+                    format!("world/cameras/{}/attention", camera_entity(name)),
+                    &t,
+                )?;
             }
         }
         Ok(())

@@ -43,7 +43,10 @@ impl EpisodeLog {
             for (h, a) in actions.iter().enumerate() {
                 rec.set_time_sequence("step", step as i64 + h as i64);
                 for (j, name) in JOINTS.iter().enumerate() {
-                    rec.log(format!("counterfactual/{who}/{name}"), &Scalars::single(a[j] as f64))?;
+                    rec.log(
+                        format!("counterfactual/{who}/{name}"),
+                        &Scalars::single(a[j] as f64),
+                    )?;
                 }
             }
         }
@@ -52,14 +55,21 @@ impl EpisodeLog {
         if let Some(d) = d {
             rec.log("counterfactual/divergence", &Scalars::single(d))?;
         }
-        for (who, path, color) in [("expert", expert_tcp, EXPERT), ("policy", policy_tcp, POLICY)] {
+        for (who, path, color) in [
+            ("expert", expert_tcp, EXPERT),
+            ("policy", policy_tcp, POLICY),
+        ] {
             if path.is_empty() {
                 continue;
             }
-            let strip: Vec<[f32; 3]> = std::iter::once(obs.tcp.p).chain(path.iter().copied()).collect();
+            let strip: Vec<[f32; 3]> = std::iter::once(obs.tcp.p)
+                .chain(path.iter().copied())
+                .collect();
             rec.log(
                 format!("world/counterfactual/{who}_tcp"),
-                &LineStrips3D::new([strip.clone()]).with_radii([0.003]).with_colors([color]),
+                &LineStrips3D::new([strip.clone()])
+                    .with_radii([0.003])
+                    .with_colors([color]),
             )?;
             for cam in &obs.cameras {
                 let px: Vec<[f32; 2]> = strip
@@ -69,8 +79,13 @@ impl EpisodeLog {
                     .collect();
                 if px.len() >= 2 {
                     rec.log(
-                        format!("world/cameras/{}/counterfactual/{who}", camera_entity(&cam.name)),
-                        &LineStrips2D::new([px]).with_colors([color]).with_radii([1.5]),
+                        format!(
+                            "world/cameras/{}/counterfactual/{who}",
+                            camera_entity(&cam.name)
+                        ),
+                        &LineStrips2D::new([px])
+                            .with_colors([color])
+                            .with_radii([1.5]),
                     )?;
                 }
             }

@@ -48,7 +48,9 @@ impl EpisodeLog {
             )?;
             rec.log(
                 "world/robot/links",
-                &Points3D::new(p).with_radii([0.012]).with_colors([Rgba32::from_rgb(120, 120, 130)]),
+                &Points3D::new(p)
+                    .with_radii([0.012])
+                    .with_colors([Rgba32::from_rgb(120, 120, 130)]),
             )?;
         }
         Ok(())

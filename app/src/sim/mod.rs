@@ -256,7 +256,12 @@ pub struct Counterfactual {
 impl Sim {
     /// Asks the motion planner, in its own env set to this episode's current state, for its
     /// next `horizon` actions, and plays `chunk` there too; this env is only read.
-    pub fn counterfactual(&self, seed: u64, chunk: &[Action], horizon: usize) -> Result<Counterfactual> {
+    pub fn counterfactual(
+        &self,
+        seed: u64,
+        chunk: &[Action],
+        horizon: usize,
+    ) -> Result<Counterfactual> {
         with_sim(|py| {
             let module = py.import("slotscope_sim").py(py)?;
             let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
@@ -264,7 +269,13 @@ impl Sim {
             let res = module
                 .call_method1(
                     "counterfactual",
-                    (self.config.env.as_str(), seed, self.session(py), arr, horizon),
+                    (
+                        self.config.env.as_str(),
+                        seed,
+                        self.session(py),
+                        arr,
+                        horizon,
+                    ),
                 )
                 .py(py)?;
             let (expert, expert_tcp, policy_tcp, planned): (
@@ -274,7 +285,11 @@ impl Sim {
                 bool,
             ) = res.extract()?;
             let rows = |a: &numpy::PyReadonlyArray2<'_, f32>| -> Vec<[f32; 3]> {
-                a.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect()
+                a.as_array()
+                    .rows()
+                    .into_iter()
+                    .map(|r| [r[0], r[1], r[2]])
+                    .collect()
             };
             Ok(Counterfactual {
                 expert: convert::actions(&expert)?,

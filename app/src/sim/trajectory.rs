@@ -107,7 +107,12 @@ impl Recorded {
                 actions,
             })
         })
-        .with_context(|| format!("cannot read episode {id} of the trajectory file {}", h5.display()))
+        .with_context(|| {
+            format!(
+                "cannot read episode {id} of the trajectory file {}",
+                h5.display()
+            )
+        })
     }
 
     /// Max |live − recorded| over the env state at step `t`; `None` when the file holds no states.

@@ -46,7 +46,9 @@ pub fn read(path: &Path) -> Result<RawWeights> {
         let msg = super::plain_error(e).to_string();
         match msg.contains(&path.display().to_string()) {
             true => candle_core::Error::Msg(msg),
-            false => candle_core::Error::Msg(format!("cannot read weights {}: {msg}", path.display())),
+            false => {
+                candle_core::Error::Msg(format!("cannot read weights {}: {msg}", path.display()))
+            }
         }
     })?;
     crate::nn::check_finite(&raw.tensors, &path.display().to_string())?;

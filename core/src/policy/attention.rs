@@ -25,16 +25,25 @@ impl Shares {
     pub fn of(row: &[f32], cfg: &PolicyConfig, cameras: usize) -> Result<Shares> {
         let n = cfg.tokens_per_frame();
         if row.len() != cfg.block_size() {
-            bail!("an attention row of {} weights for a window of {}", row.len(), cfg.block_size());
+            bail!(
+                "an attention row of {} weights for a window of {}",
+                row.len(),
+                cfg.block_size()
+            );
         }
         if cameras == 0 || cfg.visual_tokens % cameras != 0 {
-            bail!("{} visual tokens do not split over {cameras} cameras", cfg.visual_tokens);
+            bail!(
+                "{} visual tokens do not split over {cameras} cameras",
+                cfg.visual_tokens
+            );
         }
         let cur = &row[(cfg.frames - 1) * n..];
         let per = cfg.visual_tokens / cameras;
         let goal = cfg.goal != GoalMode::None;
         Ok(Shares {
-            visual: (0..cameras).map(|c| cur[c * per..(c + 1) * per].to_vec()).collect(),
+            visual: (0..cameras)
+                .map(|c| cur[c * per..(c + 1) * per].to_vec())
+                .collect(),
             proprio: cur[cfg.visual_tokens],
             goal: goal.then(|| cur[cfg.visual_tokens + 1]),
             action: cur[n - 1],
@@ -44,7 +53,11 @@ impl Shares {
 
     /// `[n_layer, n_head, T]` of one sample → (the last layer's shares, the mean over layers),
     /// each averaged over the heads.
-    pub fn last_and_mean(att: &Tensor, cfg: &PolicyConfig, cameras: usize) -> Result<(Shares, Shares)> {
+    pub fn last_and_mean(
+        att: &Tensor,
+        cfg: &PolicyConfig,
+        cameras: usize,
+    ) -> Result<(Shares, Shares)> {
         let per_layer = att.mean(1)?.to_vec2::<f32>()?; // [L, T]
         let Some(last) = per_layer.last() else {
             bail!("an attention tensor without layers");
@@ -53,7 +66,10 @@ impl Shares {
         let mean: Vec<f32> = (0..t)
             .map(|i| per_layer.iter().map(|r| r[i]).sum::<f32>() / per_layer.len() as f32)
             .collect();
-        Ok((Shares::of(last, cfg, cameras)?, Shares::of(&mean, cfg, cameras)?))
+        Ok((
+            Shares::of(last, cfg, cameras)?,
+            Shares::of(&mean, cfg, cameras)?,
+        ))
     }
 
     pub fn total(&self) -> f32 {
@@ -81,6 +97,9 @@ mod tests {
         assert_eq!((s.proprio, s.goal, s.action), (31.0, Some(32.0), 33.0));
         assert_eq!(s.total(), (0..34).sum::<i32>() as f32);
         cfg.goal = GoalMode::None;
-        assert!(Shares::of(&row, &cfg, 2).is_err(), "33 tokens per window now");
+        assert!(
+            Shares::of(&row, &cfg, 2).is_err(),
+            "33 tokens per window now"
+        );
     }
 }

@@ -229,13 +229,21 @@ pub fn merge_reports(parts: Vec<Report>) -> Result<Report> {
     for r in &parts {
         if r.settings != settings {
             // Name the fields that differ (Settings serialises to a flat JSON object).
-            let (a, b) = (serde_json::to_value(&settings)?, serde_json::to_value(&r.settings)?);
+            let (a, b) = (
+                serde_json::to_value(&settings)?,
+                serde_json::to_value(&r.settings)?,
+            );
             let differ: Vec<String> = a
                 .as_object()
                 .into_iter()
                 .flatten()
                 .filter(|(k, v)| b.get(k.as_str()) != Some(v))
-                .map(|(k, v)| format!("{k} {v} vs {}", b.get(k.as_str()).unwrap_or(&serde_json::Value::Null)))
+                .map(|(k, v)| {
+                    format!(
+                        "{k} {v} vs {}",
+                        b.get(k.as_str()).unwrap_or(&serde_json::Value::Null)
+                    )
+                })
                 .collect();
             bail!(
                 "the shard reports were made with different settings ({}): merge only shards of one `eval` command",

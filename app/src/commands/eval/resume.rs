@@ -95,7 +95,10 @@ pub fn episode_tag(block: &str, checkpoint: &Path) -> String {
     h.update(block.as_bytes());
     h.update([0]);
     h.update(checkpoint.to_string_lossy().as_bytes());
-    h.finalize()[..6].iter().map(|b| format!("{b:02x}")).collect()
+    h.finalize()[..6]
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// Writes the settings a later run must match.

@@ -140,7 +140,8 @@ pub fn run(
         .map(|w| Report::read(&w.dir))
         .collect::<Result<_>>()?;
     for w in &workers {
-        exec.file().append_rrd(&w.dir.join("failures.rrd"), |_| true)?;
+        exec.file()
+            .append_rrd(&w.dir.join("failures.rrd"), |_| true)?;
         exec.worker_trajectories.push(w.dir.join("episodes.h5"));
     }
     let merged = merge_reports(parts)?;

@@ -55,7 +55,10 @@ fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
     root.fill(&WHITE)?;
     let n = rows.len() as i32;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("{}: success per arm", plan.name), ("sans-serif", 24))
+        .caption(
+            format!("{}: success per arm", plan.name),
+            ("sans-serif", 24),
+        )
         .margin(16)
         .x_label_area_size(60)
         .y_label_area_size(56)
@@ -71,28 +74,48 @@ fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
         .draw()?;
     let ours = RGBColor(31, 119, 180);
     chart
-        .draw_series(rows.iter().enumerate().filter(|(_, r)| r.done).map(|(i, r)| {
-            let i = i as i32;
-            let mut bar = Rectangle::new(
-                [(SegmentValue::Exact(i), 0.0), (SegmentValue::Exact(i + 1), r.mean)],
-                ours.mix(0.8).filled(),
-            );
-            bar.set_margin(0, 0, 18, 18);
-            bar
-        }))?
+        .draw_series(
+            rows.iter()
+                .enumerate()
+                .filter(|(_, r)| r.done)
+                .map(|(i, r)| {
+                    let i = i as i32;
+                    let mut bar = Rectangle::new(
+                        [
+                            (SegmentValue::Exact(i), 0.0),
+                            (SegmentValue::Exact(i + 1), r.mean),
+                        ],
+                        ours.mix(0.8).filled(),
+                    );
+                    bar.set_margin(0, 0, 18, 18);
+                    bar
+                }),
+        )?
         .label("slotscope (this machine)")
         .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], ours.filled()));
-    chart.draw_series(rows.iter().enumerate().filter(|(_, r)| r.done).map(|(i, r)| {
-        let (lo, hi) = ((r.mean - r.std).max(0.0), (r.mean + r.std).min(100.0));
-        PathElement::new(
-            vec![(SegmentValue::CenterOf(i as i32), lo), (SegmentValue::CenterOf(i as i32), hi)],
-            BLACK.stroke_width(2),
-        )
-    }))?;
+    chart.draw_series(
+        rows.iter()
+            .enumerate()
+            .filter(|(_, r)| r.done)
+            .map(|(i, r)| {
+                let (lo, hi) = ((r.mean - r.std).max(0.0), (r.mean + r.std).min(100.0));
+                PathElement::new(
+                    vec![
+                        (SegmentValue::CenterOf(i as i32), lo),
+                        (SegmentValue::CenterOf(i as i32), hi),
+                    ],
+                    BLACK.stroke_width(2),
+                )
+            }),
+    )?;
     chart
         .draw_series(rows.iter().enumerate().filter_map(|(i, r)| {
             r.paper_mean.map(|m| {
-                Cross::new((SegmentValue::CenterOf(i as i32), m), 8, RED.stroke_width(3))
+                Cross::new(
+                    (SegmentValue::CenterOf(i as i32), m),
+                    8,
+                    RED.stroke_width(3),
+                )
             })
         }))?
         .label("the paper (its analogue)")
@@ -112,7 +135,10 @@ fn taxonomy(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
     root.fill(&WHITE)?;
     let n = rows.len() as i32;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("{}: episodes by outcome", plan.name), ("sans-serif", 24))
+        .caption(
+            format!("{}: episodes by outcome", plan.name),
+            ("sans-serif", 24),
+        )
         .margin(16)
         .x_label_area_size(60)
         .y_label_area_size(56)
@@ -138,26 +164,29 @@ fn taxonomy(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
     for (k, name) in names.iter().enumerate() {
         let color = colors[k];
         chart
-            .draw_series(rows.iter().enumerate().filter(|(_, r)| r.episodes > 0).map(
-                |(i, r)| {
-                    let count = |j: usize| match j {
-                        0 => r.successes,
-                        j => r.failures[CLASSES[j - 1]],
-                    };
-                    let share = |j: usize| 100.0 * count(j) as f64 / r.episodes as f64;
-                    let below: f64 = (0..k).map(share).sum();
-                    let i = i as i32;
-                    let mut bar = Rectangle::new(
-                        [
-                            (SegmentValue::Exact(i), below),
-                            (SegmentValue::Exact(i + 1), below + share(k)),
-                        ],
-                        color.filled(),
-                    );
-                    bar.set_margin(0, 0, 18, 18);
-                    bar
-                },
-            ))?
+            .draw_series(
+                rows.iter()
+                    .enumerate()
+                    .filter(|(_, r)| r.episodes > 0)
+                    .map(|(i, r)| {
+                        let count = |j: usize| match j {
+                            0 => r.successes,
+                            j => r.failures[CLASSES[j - 1]],
+                        };
+                        let share = |j: usize| 100.0 * count(j) as f64 / r.episodes as f64;
+                        let below: f64 = (0..k).map(share).sum();
+                        let i = i as i32;
+                        let mut bar = Rectangle::new(
+                            [
+                                (SegmentValue::Exact(i), below),
+                                (SegmentValue::Exact(i + 1), below + share(k)),
+                            ],
+                            color.filled(),
+                        );
+                        bar.set_margin(0, 0, 18, 18);
+                        bar
+                    }),
+            )?
             .label(*name)
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
     }

@@ -119,7 +119,12 @@ fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> 
     } else {
         let mut a: Vec<String> = vec!["features".into(), "--env".into(), arm.env.clone()];
         a.extend(["--encoder".into(), arm.encoder.clone()]);
-        a.extend(["--limit".into(), b.demos.to_string(), "--out".into(), s(&d.features)]);
+        a.extend([
+            "--limit".into(),
+            b.demos.to_string(),
+            "--out".into(),
+            s(&d.features),
+        ]);
         if kind == EncoderKind::State {
             a.extend(["--demos".into(), s(&plan.demos[&arm.env])]);
         } else {
@@ -136,7 +141,10 @@ fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> 
     bar.inc(1);
 
     bar.set_message(format!("{}: train", arm.name));
-    let last = d.run.join(format!("ckpt_{:04}", b.epochs)).join("trainer.json");
+    let last = d
+        .run
+        .join(format!("ckpt_{:04}", b.epochs))
+        .join("trainer.json");
     if last.is_file() {
         skipped(arm, "train");
     } else {
@@ -147,7 +155,10 @@ fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> 
             ("--config", b.preset.clone()),
             ("--epochs", b.epochs.to_string()),
             ("--save-every", b.save_every.to_string()),
-            ("--batch-size", arm.batch_size.unwrap_or(b.batch_size).to_string()),
+            (
+                "--batch-size",
+                arm.batch_size.unwrap_or(b.batch_size).to_string(),
+            ),
             ("--lr", b.lr.to_string()),
             ("--seed", arm.seed.to_string()),
             ("--normalize-tokens", b.normalize_tokens.clone()),

@@ -89,8 +89,9 @@ impl Plan {
     pub fn load(path: &Path) -> Result<Plan> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read the study plan {}", path.display()))?;
-        let mut plan: Plan = toml::from_str(&text)
-            .with_context(|| format!("bad study plan {} (see docs/study/*.toml)", path.display()))?;
+        let mut plan: Plan = toml::from_str(&text).with_context(|| {
+            format!("bad study plan {} (see docs/study/*.toml)", path.display())
+        })?;
         // Relative folders are the checkout's (`data/frames/…`), wherever the study is started.
         let root = |p: &mut PathBuf| {
             if p.is_relative() {
@@ -123,11 +124,18 @@ impl Plan {
         let mut names = std::collections::BTreeSet::new();
         for a in &self.arms {
             if !names.insert(&a.name) || a.name.is_empty() || a.name.contains('/') {
-                bail!("{p}: arm name {:?} is empty, has a '/' or is used twice", a.name);
+                bail!(
+                    "{p}: arm name {:?} is empty, has a '/' or is used twice",
+                    a.name
+                );
             }
             let kind = a.kind().with_context(|| format!("{p}: arm {}", a.name))?;
             if !["none", "2d-approx", "2d-exact", "3d-oracle"].contains(&a.goal.as_str()) {
-                bail!("{p}: arm {}: goal {:?} (none, 2d-approx, 2d-exact, 3d-oracle)", a.name, a.goal);
+                bail!(
+                    "{p}: arm {}: goal {:?} (none, 2d-approx, 2d-exact, 3d-oracle)",
+                    a.name,
+                    a.goal
+                );
             }
             let (table, what) = match kind {
                 EncoderKind::State => (&self.demos, "demos"),
@@ -150,7 +158,11 @@ impl Arm {
     pub fn kind(&self) -> Result<EncoderKind> {
         EncoderKind::parse(&self.encoder).with_context(|| {
             let ids: Vec<&str> = EncoderKind::ALL.iter().map(|k| k.id()).collect();
-            format!("unknown encoder {:?} (one of {})", self.encoder, ids.join(", "))
+            format!(
+                "unknown encoder {:?} (one of {})",
+                self.encoder,
+                ids.join(", ")
+            )
         })
     }
 
@@ -171,7 +183,9 @@ impl Arm {
             ("PickCube-v1", EncoderKind::Dense | EncoderKind::DinoDense, "2d-approx") => {
                 Some((1.0, None))
             }
-            ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "none") => Some((31.0, None)),
+            ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "none") => {
+                Some((31.0, None))
+            }
             ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "2d-exact") => {
                 Some((58.7, None))
             }

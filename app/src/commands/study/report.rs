@@ -94,7 +94,12 @@ fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
     let st = &r["stability"];
     row.success_rates = st["success_rates"]
         .as_array()
-        .map(|a| a.iter().filter_map(|v| v.as_f64()).map(|v| 100.0 * v).collect())
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_f64())
+                .map(|v| 100.0 * v)
+                .collect()
+        })
         .unwrap_or_default();
     row.mean = 100.0 * st["mean"].as_f64().unwrap_or(f64::NAN);
     row.std = 100.0 * st["std"].as_f64().unwrap_or(f64::NAN);
@@ -135,8 +140,19 @@ fn minutes(row: &Row, stage: &str) -> String {
 
 pub fn table(rows: &[Row]) -> comfy_table::Table {
     let mut t = crate::term::table([
-        "arm", "encoder", "goal", "env", "tokens/frame", "success %", "paper %", "No-Grasp",
-        "Drop", "Near-Miss", "Idle", "train min", "eval min",
+        "arm",
+        "encoder",
+        "goal",
+        "env",
+        "tokens/frame",
+        "success %",
+        "paper %",
+        "No-Grasp",
+        "Drop",
+        "Near-Miss",
+        "Idle",
+        "train min",
+        "eval min",
     ]);
     for r in rows {
         t.add_row(cells(r));
@@ -151,7 +167,11 @@ fn cells(r: &Row) -> Vec<String> {
         r.goal.clone(),
         r.env.clone(),
         r.tokens_per_frame.to_string(),
-        if r.done { pct(r.mean, Some(r.std)) } else { "pending".into() },
+        if r.done {
+            pct(r.mean, Some(r.std))
+        } else {
+            "pending".into()
+        },
         r.paper_mean.map_or("—".into(), |m| pct(m, r.paper_std)),
         r.failures["No-Grasp"].to_string(),
         r.failures["Drop"].to_string(),
@@ -200,7 +220,10 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
             .map(|r| format!(
                 "{} {:?}",
                 r.arm,
-                r.success_rates.iter().map(|v| format!("{v:.1}")).collect::<Vec<_>>()
+                r.success_rates
+                    .iter()
+                    .map(|v| format!("{v:.1}"))
+                    .collect::<Vec<_>>()
             ))
             .collect::<Vec<_>>()
             .join("; ")
