@@ -105,8 +105,8 @@ pub struct Loop<'a> {
     pub encode_every_step: bool,
     pub max_steps: u32,
     pub interrupted: &'a AtomicBool,
-    /// At each re-plan, ask the motion planner what it would do from this state
-    /// (`record --counterfactual`); the episode itself is unchanged.
+    /// At each re-plan (a fixed plan: every H steps), ask the motion planner what it would
+    /// do from this state (`--counterfactual`); the episode itself is unchanged.
     pub counterfactual: bool,
 }
 
@@ -119,6 +119,21 @@ pub struct FrameInfo<'a> {
     pub action: Option<&'a Action>,
     /// The attention (last block) of the prediction whose chunk this step's action is from.
     pub attention: Option<&'a Shares>,
+    /// That prediction's TCP paths (and the expert's, with `--counterfactual`).
+    pub paths: Option<&'a Paths>,
+}
+
+/// The TCP paths of the chunk in force: where its joint targets send the TCP and, with
+/// `--counterfactual`, where the expert's next actions from the same state take it.
+#[derive(Clone, Debug, Default)]
+pub struct Paths {
+    /// The step it was predicted at, and the TCP there (where both paths start).
+    pub step: u32,
+    pub from: [f32; 3],
+    pub chunk: Vec<[f32; 3]>,
+    pub expert: Vec<[f32; 3]>,
+    /// The chunks' joint-space distance ([`crate::recording::divergence`]).
+    pub divergence: Option<f64>,
 }
 
 /// The attention share of the cube's slots (per camera, the slot that binds the most cube
@@ -206,6 +221,7 @@ pub fn run_episode(
     after(0, sim)?;
     let mut step = 0u32;
     let mut in_force: Option<Shares> = None;
+    let mut paths: Option<Paths> = None;
     let mut grasped_once = false;
     let mut alarmed = false;
     let alarm = if log.is_some() {
@@ -218,6 +234,9 @@ pub fn run_episode(
         false => None,
     };
     let mut diverged = false;
+    // The chunk a replayed plan is compared in: the paper's H.
+    let plan_chunk =
+        slotscope_core::policy::PolicyConfig::paper(slotscope_core::policy::GoalMode::None).chunk;
     let end = loop {
         grasped_once |= obs.is_grasped;
         let needs = match &actor {
@@ -243,9 +262,20 @@ pub fn run_episode(
         };
         let mut attention: Option<(Shares, Shares)> = None;
         let mut counterfactual: Option<(Vec<Action>, crate::sim::Counterfactual)> = None;
+        let mut chunk_path: Option<Vec<[f32; 3]>> = None;
         let action = match (&mut actor, stop) {
             (_, Some(_)) => None,
-            (Actor::Plan(p), None) => Some(p[step as usize]),
+            (Actor::Plan(p), None) => {
+                // A replayed episode is held against the expert chunk by chunk.
+                if cfg.counterfactual && log.is_some() && step as usize % plan_chunk == 0 {
+                    let s = step as usize;
+                    let chunk = p[s..(s + plan_chunk).min(p.len())].to_vec();
+                    let cf = sim.counterfactual(seed, &chunk, chunk.len())?;
+                    chunk_path = Some(sim.chunk_tcp(&chunk)?);
+                    counterfactual = Some((chunk, cf));
+                }
+                Some(p[step as usize])
+            }
             (Actor::Policy(agent), None) => {
                 if needs {
                     let tokens = encoded
@@ -271,6 +301,9 @@ pub fn run_episode(
                     let cf = sim.counterfactual(seed, chunk, chunk.len())?;
                     counterfactual = Some((chunk.clone(), cf));
                 }
+                if let (true, Some(chunk)) = (log.is_some(), &decision.new_chunk) {
+                    chunk_path = Some(sim.chunk_tcp(chunk)?);
+                }
                 // Where this prediction looked (only when it is logged: one more pass).
                 if decision.new_chunk.is_some() && log.is_some() {
                     let cams = encoded.as_ref().map_or(0, |e| e.cameras.len()).max(1);
@@ -290,6 +323,9 @@ pub fn run_episode(
                 for (cam, ce) in obs.cameras.iter().zip(&e.cameras) {
                     l.log_encoding(step, cam, ce)?;
                 }
+            }
+            if let Some(path) = &chunk_path {
+                l.log_chunk_path(step, &obs, path)?;
             }
             if let Some((chunk, cf)) = &counterfactual {
                 let d = l.log_counterfactual(
@@ -351,12 +387,27 @@ pub fn run_episode(
         if let Some(a) = &attention {
             in_force = Some(a.0.clone());
         }
+        if let Some(chunk) = chunk_path {
+            paths = Some(Paths {
+                step,
+                from: obs.tcp.p,
+                chunk,
+                expert: counterfactual
+                    .as_ref()
+                    .map(|(_, cf)| cf.expert_tcp.clone())
+                    .unwrap_or_default(),
+                divergence: counterfactual
+                    .as_ref()
+                    .and_then(|(c, cf)| crate::recording::divergence(c, &cf.expert)),
+            });
+        }
         on_frame(&FrameInfo {
             step,
             obs: &obs,
             encoded: encoded.as_ref(),
             action: action.as_ref(),
             attention: in_force.as_ref(),
+            paths: paths.as_ref(),
         })?;
         if let Some(end) = stop {
             break end;

@@ -18,5 +18,5 @@ pub mod state_tokens;
 pub mod taxonomy;
 
 pub use geometry::{Camera, Projection, Rigid};
-pub use observation::{Action, CameraFrame, EpisodeInfo, Observation, Pose};
+pub use observation::{Action, CameraFrame, EpisodeInfo, Observation, Pose, RobotMesh};
 pub use segmentation::{mask_stats, MaskStats, ObjectClass, Segment, SegmentationMap};

@@ -95,6 +95,18 @@ impl Observation {
     }
 }
 
+/// One robot link's mesh for the 3D scene, from the agent's URDF: the link's index in
+/// [`Observation::links`], the mesh file, and where the mesh sits in the link's frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RobotMesh {
+    pub link: usize,
+    pub name: String,
+    pub path: std::path::PathBuf,
+    pub offset: [f32; 3],
+    /// `[x, y, z, w]`.
+    pub rotation: [f32; 4],
+}
+
 /// What an episode's observations are about: the env, its cameras and its objects.
 #[derive(Clone, Debug)]
 pub struct EpisodeInfo {
@@ -108,4 +120,10 @@ pub struct EpisodeInfo {
     pub with_slots: bool,
     /// Encoders logged side by side under `compare/{id}/…` (`--compare`).
     pub compare: Vec<String>,
+    /// A policy acts: its attention and chunk paths are logged.
+    pub with_policy: bool,
+    /// The expert's counterfactual is logged (`--counterfactual`).
+    pub counterfactual: bool,
+    /// The robot's link meshes (logged once, moved by the link poses every step).
+    pub robot_meshes: Vec<RobotMesh>,
 }

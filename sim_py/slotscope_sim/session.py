@@ -97,6 +97,59 @@ class Session:
         self.successes.append(bool(info["success"][0]))
         return self._pack(obs, info)
 
+    def chunk_tcp(self, actions) -> np.ndarray:
+        """The TCP position at each action's joint targets ([k, 3], world frame): the Panda's
+        forward kinematics from the current state, fingers where they are; nothing is
+        stepped, so the episode is unchanged."""
+        robot = self.base.agent.robot
+        if getattr(self, "_kinematics", None) is None:
+            names = [l.name for l in robot.get_links()]
+            self._kinematics = (robot.create_pinocchio_model(), names.index(self.base.agent.tcp.name))
+        model, tcp = self._kinematics
+        root = robot.pose.sp
+        q = robot.get_qpos()[0].cpu().numpy().astype(np.float64)
+        out = []
+        for a in np.asarray(actions, dtype=np.float32).reshape(-1, 8):
+            q[:7] = a[:7]
+            model.compute_forward_kinematics(q)
+            out.append((root * model.get_link_pose(tcp)).p)
+        return np.ascontiguousarray(np.array(out, dtype=np.float32).reshape(-1, 3))
+
+    def robot_meshes(self) -> list:
+        """For the 3D scene: per robot link with a mesh, (link index in the observation's
+        `links`, link name, mesh file, offset xyz, offset quaternion xyzw) from the agent's
+        URDF — the small collision STLs where the link has one (~130 KB for the arm), else
+        its visual mesh (the fingers)."""
+        import os
+        import xml.etree.ElementTree as ET
+
+        from transforms3d.euler import euler2quat
+
+        agent = self.base.agent
+        root = ET.parse(agent.urdf_path).getroot()
+        here = os.path.dirname(agent.urdf_path)
+        names = [l.name for l in agent.robot.get_links()]
+        out = []
+        for link in root.iter("link"):
+            name = link.get("name")
+            if name not in names:
+                continue
+            for kind in ("collision", "visual"):
+                found = [
+                    (e, m) for e in link.findall(kind) if (m := e.find("geometry/mesh")) is not None
+                ]
+                if found:
+                    elem, mesh = found[0]
+                    origin = elem.find("origin")
+                    xyz = [float(v) for v in (origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split()]
+                    rpy = [float(v) for v in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()]
+                    w, x, y, z = euler2quat(*rpy, "sxyz")
+                    path = os.path.join(here, mesh.get("filename"))
+                    if os.path.isfile(path):
+                        out.append((names.index(name), name, path, xyz, [x, y, z, w]))
+                    break
+        return out
+
     def state(self) -> np.ndarray:
         """The full simulator state (flat float32), for bit-exact comparisons."""
         return np.ascontiguousarray(self.base.get_state()[0].cpu().numpy(), dtype=np.float32)

@@ -27,10 +27,13 @@ fn step(t: u32) -> StepView {
             binding: None,
             goal_px: Some([100.0, 90.0]),
             marker_px: Some([101.0, 90.0]),
+            chunk_px: Vec::new(),
+            expert_px: Vec::new(),
         }],
         tcp_to_goal: 0.2 - t as f64 * 0.01,
         is_grasped: t > 3,
         action: Some([t as f32 * 0.01; 8]),
+        divergence: None,
     }
 }
 

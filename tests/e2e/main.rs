@@ -35,6 +35,8 @@ const LAYOUT: &[&str] = &[
     "world/objects",
     "world/robot/skeleton",
     "world/robot/links",
+    "world/robot/panda_link3/mesh",
+    "world/robot/panda_hand",
     "robot/qpos/j1",
     "robot/qpos/j7",
     "robot/qpos/gripper",

@@ -66,6 +66,35 @@ fn record_logs_the_layout_and_the_projected_goal_lands_on_the_marker() {
     );
     assert_eq!(strips[0].1.len(), 3, "arm chain + two fingers");
     assert_eq!(strips[0].1[0].0.len(), 11, "link0 … hand_tcp");
+    // The robot's meshes: logged once (11 links with a mesh), moved every step by their
+    // link's pose — the hand's transform is where the skeleton's hand point is.
+    let meshes = have
+        .iter()
+        .filter(|e| e.starts_with("world/robot/panda_") && e.ends_with("/mesh"))
+        .count();
+    assert_eq!(meshes, 11, "{have:?}");
+    let blobs = rows::<rerun::components::Blob>(
+        store,
+        "world/robot/panda_link3/mesh",
+        rerun::Asset3D::descriptor_blob().component,
+    );
+    assert_eq!(blobs.len(), 1, "the mesh is static: logged once");
+    assert!(blobs[0].0 < 0, "static");
+    let hand = rows::<rerun::components::Translation3D>(
+        store,
+        "world/robot/panda_hand",
+        rerun::Transform3D::descriptor_translation().component,
+    );
+    let skeleton_hand = strips[0].1[0].0[9];
+    let moved = hand
+        .iter()
+        .find(|(t, _)| *t == 0)
+        .expect("the hand at step 0")
+        .1[0];
+    assert!(
+        (0..3).all(|i| (moved.0 .0[i] - skeleton_hand.0[i]).abs() < 1e-6),
+        "{moved:?} vs {skeleton_hand:?}"
+    );
 
     let outcome = rows::<rerun::components::Text>(
         store,
@@ -609,6 +638,17 @@ fn the_experts_counterfactual_is_logged_and_leaves_the_episode_unchanged() {
         assert!(have.contains(e), "missing {e}: {have:?}");
     }
     assert!(!entities(&without).contains("counterfactual/divergence"));
+    // The predicted chunk's path is there without it: one per prediction.
+    let chunk_steps: Vec<i64> = rows::<rerun::components::LineStrip3D>(
+        &without,
+        "world/chunk_tcp",
+        rerun::LineStrips3D::descriptor_strips().component,
+    )
+    .into_iter()
+    .map(|r| r.0)
+    .collect();
+    assert_eq!(chunk_steps, [0, 10, 20]);
+    assert!(entities(&without).contains("world/cameras/side/chunk"));
     // One divergence per prediction (steps 0, 10, 20), finite; the expert's actions cover
     // the chunk's 10 steps after each.
     let d = scalar(&with, "counterfactual/divergence");

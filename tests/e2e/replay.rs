@@ -126,3 +126,73 @@ fn replay_reproduces_recorded_and_maniskill_episodes_exactly() {
         "{err}"
     );
 }
+
+#[test]
+fn a_replayed_demo_agrees_with_its_expert_and_the_replay_is_unchanged() {
+    let dir = scratch("replay-counterfactual");
+    let demo = trained_run().join("demos/part-00002.h5");
+    let out = dir.join("cf.rrd");
+    let o = run(&[
+        "replay",
+        demo.to_str().unwrap(),
+        "--counterfactual",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("states identical to the recording at all 51 steps"),
+        "the counterfactual changed the replay: {table}"
+    );
+    let rec = recordings(&out).remove(0);
+    let have = entities(&rec);
+    for e in [
+        "counterfactual/divergence",
+        "counterfactual/expert/j1",
+        "world/counterfactual/expert_tcp",
+        "world/chunk_tcp",
+        "world/cameras/base/chunk",
+    ] {
+        assert!(have.contains(e), "missing {e}: {have:?}");
+    }
+    // Every H = 10 steps; from the demo's own start the planner plans the demo itself.
+    let d: Vec<(i64, f64)> = rows::<rerun::components::Scalar>(
+        &rec,
+        "counterfactual/divergence",
+        rerun::Scalars::descriptor_scalars().component,
+    )
+    .into_iter()
+    .map(|(t, v)| (t, v[0].0 .0))
+    .collect();
+    assert_eq!(
+        d.iter().map(|r| r.0).collect::<Vec<_>>(),
+        [0, 10, 20, 30, 40],
+        "{d:?}"
+    );
+    assert!(
+        d[0].1 < 1e-4,
+        "the expert disagrees with its own demo: {d:?}"
+    );
+    // The chunk's forward-kinematics path ends where the replayed TCP is 10 steps later
+    // (joint-position control tracks its targets closely off contact): within 2 cm.
+    let chunk = rows::<rerun::components::LineStrip3D>(
+        &rec,
+        "world/chunk_tcp",
+        rerun::LineStrips3D::descriptor_strips().component,
+    );
+    let tcp = rows::<rerun::components::Position3D>(
+        &rec,
+        "world/tcp",
+        rerun::Points3D::descriptor_positions().component,
+    );
+    let (_, strips) = &chunk[0];
+    let end = *strips[0].0.last().unwrap();
+    let at10 = tcp.iter().find(|(t, _)| *t == 10).expect("TCP at step 10");
+    let reached = at10.1.last().unwrap().0;
+    let gap = (0..3)
+        .map(|i| (end.0[i] - reached.0[i]).powi(2))
+        .sum::<f32>()
+        .sqrt();
+    assert!(gap < 0.02, "chunk path ends {gap} m from the reached TCP");
+}

@@ -90,9 +90,9 @@ fn the_web_viewer_serves_a_recording_that_headless_chromium_renders() {
         port + 1
     );
     // The viewer compiles its WebAssembly on first load (tens of seconds on two busy cores):
-    // up to three looks, the profile (and its code cache) kept between them.
+    // up to four looks, the profile (and its code cache) kept between them.
     let mut share = 0.0;
-    for budget in [30_000, 60_000, 90_000] {
+    for budget in [30_000, 60_000, 90_000, 180_000] {
         let o = std::process::Command::new(chromium)
             .args([
                 "--headless=new",
@@ -132,4 +132,95 @@ fn the_web_viewer_serves_a_recording_that_headless_chromium_renders() {
         share * 100.0,
         shot.display()
     );
+}
+
+#[test]
+fn record_serve_streams_the_episodes_live_into_the_web_viewer() {
+    let dir = scratch("record-serve");
+    let port = 9100 + (std::process::id() % 190) as u16 * 2;
+    let rrd = dir.join("live.rrd");
+    let mut child = Killed(
+        bin()
+            .args([
+                "record",
+                "--policy",
+                "expert",
+                "--no-encoder",
+                "--episodes",
+                "2",
+                "--max-steps",
+                "8",
+                "--serve",
+                "--port",
+                &port.to_string(),
+                "--out",
+                rrd.to_str().unwrap(),
+            ])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // Both episodes streamed: the command says it is still serving.
+    let mut stdout = std::io::BufReader::new(child.0.stdout.take().unwrap());
+    let mut seen = String::new();
+    loop {
+        let mut line = String::new();
+        let n = std::io::BufRead::read_line(&mut stdout, &mut line).unwrap();
+        assert!(n > 0, "record --serve ended early: {seen}");
+        seen.push_str(&line);
+        if line.starts_with("still serving at http://127.0.0.1:") {
+            break;
+        }
+    }
+    let page = get(port).expect("the page");
+    assert!(page.contains("Rerun"), "not Rerun's web viewer");
+    // What a viewer connecting now receives: the server's copy of both recordings, fetched
+    // by the venv's rerun CLI from the gRPC endpoint the page uses.
+    let got = dir.join("got");
+    std::fs::create_dir_all(&got).unwrap();
+    let url = format!("rerun+http://127.0.0.1:{}/proxy", port + 1);
+    // `download` ends by itself after a one-recording stream; with more it keeps listening,
+    // so it is stopped (Ctrl-C, which makes it finish its file) once it had time to fetch.
+    let o = std::process::Command::new("timeout")
+        .args(["-s", "INT", "30"])
+        .arg(rerun_cli())
+        .args(["download", url.as_str(), "-o", got.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        matches!(o.status.code(), Some(0 | 124 | 130)),
+        "rerun download: {}",
+        text(&o)
+    );
+    let file = std::fs::read_dir(&got)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|x| x == "rrd"))
+        .expect("a downloaded .rrd");
+    let live = recordings(&file);
+    assert_eq!(live.len(), 2, "the live stream lacks an episode");
+    let file_copy = recordings(&rrd);
+    assert_eq!(
+        file_copy.len(),
+        2,
+        "and the file is written as without --serve"
+    );
+    for (l, f) in live.iter().zip(&file_copy) {
+        assert_eq!(
+            entities(l),
+            entities(f),
+            "the live stream holds what the file holds"
+        );
+    }
+    // Ctrl-C stops the server and the command, successfully.
+    let pid = child.0.id().to_string();
+    std::process::Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap();
+    let status = child.0.wait().unwrap();
+    assert!(status.success(), "{status}");
+    assert!(get(port).is_none(), "the server outlived the command");
 }

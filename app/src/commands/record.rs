@@ -74,6 +74,17 @@ pub struct RecordArgs {
     /// their divergence (`counterfactual/…`); the episode runs exactly as without it.
     #[arg(long)]
     pub counterfactual: bool,
+    /// Also stream the episodes live into Rerun's web viewer, served from this machine on
+    /// --port (the page; gRPC on the next port) for a browser here or over `ssh -L`; it
+    /// keeps serving after the last episode until Ctrl-C. The .rrd file is written as well.
+    #[arg(long)]
+    pub serve: bool,
+    /// The web viewer's HTTP port (`--serve`).
+    #[arg(long, default_value_t = 9090, requires = "serve")]
+    pub port: u16,
+    /// Listen on every interface instead of this machine only (`--serve`).
+    #[arg(long, requires = "serve")]
+    pub public: bool,
     /// More encoders on the same frames, each under `compare/{encoder}/…` (e.g.
     /// `--compare spot,dino-cls`); their weights come from --weights.
     #[arg(long, value_enum, value_delimiter = ',')]
@@ -227,6 +238,15 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         None => None,
     };
     let interrupted = crate::term::on_interrupt()?;
+    let mut live = match args.serve {
+        true => {
+            let web = crate::recording::WebViewer::new(args.port, args.public)?;
+            let served = web.spawn_live(&crate::sim::python::rerun_exe())?;
+            eprintln!("serving live at {}", web.url());
+            Some((web, served))
+        }
+        false => None,
+    };
 
     let bar = crate::term::bar(args.episodes as u64, "episodes");
     bar.set_message("starting the simulator");
@@ -266,6 +286,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
             trajectories: &trajectories,
             calibration: &calibration,
             compare: &compare,
+            live: live.as_ref().map(|(_, s)| s),
         };
         let (row, trace) = record_episode(&mut sim, &ctx, agent.as_mut(), seed, i as u64)?;
         if let Some(w) = traces.as_mut() {
@@ -300,6 +321,10 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         );
         return Ok(ExitCode::from(EXIT_INTERRUPTED));
     }
+    if let Some((web, served)) = live.as_mut() {
+        println!("still serving at {} (Ctrl-C stops)", web.url());
+        served.wait(&interrupted)?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -315,6 +340,8 @@ struct EpisodeContext<'a> {
     trajectories: &'a TrajectoryWriter,
     calibration: &'a slotscope_core::policy::goal::ApproxCalibration,
     compare: &'a [slotscope_core::encoders::Encoder],
+    /// `--serve`: the web viewer every episode also streams into.
+    live: Option<&'a crate::recording::ServedViewer>,
 }
 
 fn record_episode(
@@ -357,8 +384,12 @@ fn record_episode(
             .iter()
             .map(|e| e.kind().id().to_owned())
             .collect(),
+        with_policy: matches!(actor, Some(Actor::Policy(_))),
+        counterfactual: args.counterfactual && matches!(actor, Some(Actor::Policy(_))),
+        robot_meshes: sim.robot_meshes().to_vec(),
     };
-    let mut log = EpisodeLog::begin(file.handle(), &info, index, run_id)?
+    let (sinks, batching) = crate::recording::file_and_live(file, ctx.live);
+    let mut log = EpisodeLog::begin_with(sinks, &info, index, run_id, batching)?
         .with_calibration(ctx.calibration.clone())
         .with_soft_masks(args.soft_masks);
     let Some(actor) = actor else {

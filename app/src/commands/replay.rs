@@ -38,6 +38,11 @@ pub struct ReplayArgs {
     /// More encoders on the same frames, under `compare/{encoder}/…`.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub compare: Vec<EncoderArg>,
+    /// Every H (10) steps, ask the motion planner (in its own env, set to the episode's
+    /// state) for its next actions and log them beside the episode's own, with their
+    /// divergence (`counterfactual/…`); the replay itself is unchanged.
+    #[arg(long)]
+    pub counterfactual: bool,
     /// With SPOT: also each slot's soft mask as its own overlay (`world/cameras/{cam}/slots/k`).
     #[arg(long)]
     pub soft_masks: bool,
@@ -125,7 +130,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
     let calibration = crate::session::calibration(None)?;
     let target = if args.spawn {
         Target::Viewer(crate::recording::spawn_viewer(
-            &crate::sim::python::venv_dir().join("bin/rerun"),
+            &crate::sim::python::rerun_exe(),
         )?)
     } else {
         Target::File(RrdFile::create(&args.out)?)
@@ -151,18 +156,26 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             cameras: sim.camera_names().to_vec(),
             with_slots: encoder.as_ref().is_some_and(|e| e.kind().has_slots()),
             compare: compare.iter().map(|e| e.kind().id().to_owned()).collect(),
+            with_policy: false,
+            counterfactual: args.counterfactual,
+            robot_meshes: sim.robot_meshes().to_vec(),
         };
-        let mut log =
-            EpisodeLog::begin_with(target.sink()?, &info, i as u64, &run_id, target.batching())?
-                .with_calibration(calibration.clone())
-                .with_soft_masks(args.soft_masks);
+        let mut log = EpisodeLog::begin_with(
+            vec![target.sink()?],
+            &info,
+            i as u64,
+            &run_id,
+            target.batching(),
+        )?
+        .with_calibration(calibration.clone())
+        .with_soft_masks(args.soft_masks);
         let lp = Loop {
             encoder: encoder.as_ref(),
             compare: &compare,
             encode_every_step: true,
             max_steps: u32::MAX,
             interrupted: &never,
-            counterfactual: false,
+            counterfactual: args.counterfactual,
         };
         // (first step whose state differs, the largest difference, whether states were recorded)
         let (mut first, mut worst, mut has_states) = (None, 0f64, true);

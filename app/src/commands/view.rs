@@ -3,7 +3,7 @@
 //! machine (its assets ship with the SDK: no network), for a browser elsewhere — e.g. over
 //! `ssh -L PORT:localhost:PORT` from a machine with a display.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::Args;
 use std::path::PathBuf;
 use std::process::{Command, ExitCode};
@@ -30,7 +30,7 @@ pub fn run(args: &ViewArgs) -> Result<ExitCode> {
             args.file.display()
         );
     }
-    let exe = crate::sim::python::venv_dir().join("bin/rerun");
+    let exe = crate::sim::python::rerun_exe();
     if !exe.is_file() {
         bail!(
             "no Rerun viewer at {}: run `bash scripts/setup.sh` (it installs rerun-sdk==0.36.3)",
@@ -40,29 +40,17 @@ pub fn run(args: &ViewArgs) -> Result<ExitCode> {
     let mut cmd = Command::new(&exe);
     cmd.arg(&args.file);
     if args.web {
-        let grpc = args
-            .port
-            .checked_add(1)
-            .context("--port 65535 leaves no port for gRPC")?;
-        let host = if args.public { "0.0.0.0" } else { "127.0.0.1" };
-        cmd.args(["--serve-web", "--bind", host])
-            .args(["--web-viewer-port", &args.port.to_string()])
-            .args(["--port", &grpc.to_string()]);
+        let web = crate::recording::WebViewer::new(args.port, args.public)?;
+        cmd.args(web.args());
         println!(
-            "view: serving {} at http://{host}:{}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{grpc}%2Fproxy (Ctrl-C stops)",
+            "view: serving {} at {} (Ctrl-C stops)",
             args.file.display(),
-            args.port
+            web.url()
         );
     }
-    let status = cmd
-        .status()
-        .with_context(|| format!("cannot start {}", exe.display()))?;
-    Ok(match status.code() {
-        Some(0) => ExitCode::SUCCESS,
-        _ if !status.success() && status.code().is_none() => {
-            ExitCode::from(crate::args::EXIT_INTERRUPTED)
-        }
-        Some(c) => ExitCode::from(c as u8),
-        None => ExitCode::FAILURE,
-    })
+    // The viewer replaces this process: its exit status is the command's, and stopping
+    // the command (Ctrl-C, a kill) stops the viewer.
+    use std::os::unix::process::CommandExt;
+    let err = cmd.exec();
+    Err(anyhow::Error::new(err).context(format!("cannot start {}", exe.display())))
 }

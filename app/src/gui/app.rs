@@ -112,6 +112,8 @@ impl GuiApp {
                 ui.label("re-plan every");
                 ui.add(egui::DragValue::new(&mut s.replan_every).range(1..=10));
             });
+            ui.checkbox(&mut s.counterfactual, "expert counterfactual")
+                .on_hover_text("At each prediction, ask the motion planner what it would do from this state (slower; the episode is unchanged)");
             use slotscope_core::policy::GoalMode;
             egui::ComboBox::from_label("goal")
                 .selected_text(
@@ -200,7 +202,7 @@ impl GuiApp {
             Some(rrd) => {
                 ui.label(rrd.display().to_string());
                 if ui.button("Open in Rerun").clicked() {
-                    let exe = crate::sim::python::venv_dir().join("bin/rerun");
+                    let exe = crate::sim::python::rerun_exe();
                     if let Err(e) = std::process::Command::new(&exe).arg(&rrd).spawn() {
                         self.state.error = Some(format!(
                             "cannot start {} ({e}): run `bash scripts/setup.sh`, which installs rerun-sdk",
@@ -297,6 +299,11 @@ impl GuiApp {
             .into_iter()
             .map(|(t, v)| [t as f64, (v * 100.0).min(1.0)])
             .collect();
+        let divergence: Vec<[f64; 2]> = e
+            .steps
+            .iter()
+            .filter_map(|s| s.divergence.map(|d| [s.step as f64, d]))
+            .collect();
         let scrub = self.state.scrub as f64;
         let events = e.events.clone();
         Plot::new("signals")
@@ -306,6 +313,15 @@ impl GuiApp {
                 p.line(Line::new("TCP-goal distance (m)", tcp));
                 p.line(Line::new("grasped (0.3)", grasp));
                 p.line(Line::new("action variance ×100", var));
+                if !divergence.is_empty() {
+                    p.line(
+                        Line::new(
+                            "divergence from the expert (rad)",
+                            PlotPoints::from(divergence),
+                        )
+                        .color(EXPERT_COLOR),
+                    );
+                }
                 p.vline(VLine::new("step", scrub).color(Color32::WHITE));
                 for (t, text) in &events {
                     p.vline(VLine::new(text.clone(), *t as f64).color(Color32::YELLOW));
@@ -322,6 +338,8 @@ impl GuiApp {
             ui.checkbox(&mut t.segmentation, "segmentation");
             ui.checkbox(&mut t.goal, "goal projection");
             ui.checkbox(&mut t.marker, "marker centroid");
+            ui.checkbox(&mut t.paths, "TCP paths")
+                .on_hover_text("blue: where the chunk's joint targets send the TCP; green: the expert's path from the same state");
         });
         ui.collapsing("overlay opacity", |ui| {
             let o = &mut self.state.toggles.opacity;
@@ -376,6 +394,14 @@ impl GuiApp {
             if let Some(g) = cam.goal_px {
                 ui.painter()
                     .circle_stroke(to_screen(g), 6.0, (2.0, Color32::GREEN));
+            }
+        }
+        if layers.contains(&Layer::Paths) {
+            for (px, color) in [(&cam.chunk_px, CHUNK_COLOR), (&cam.expert_px, EXPERT_COLOR)] {
+                if px.len() >= 2 {
+                    let pts: Vec<egui::Pos2> = px.iter().map(|&p| to_screen(p)).collect();
+                    ui.painter().add(egui::Shape::line(pts, (2.0, color)));
+                }
             }
         }
         if layers.contains(&Layer::MarkerCentroid) {
@@ -458,6 +484,10 @@ impl GuiApp {
         }
     }
 }
+
+/// The chunk's TCP path and the expert's (as in the recordings).
+const CHUNK_COLOR: Color32 = Color32::from_rgb(60, 170, 255);
+const EXPERT_COLOR: Color32 = Color32::from_rgb(40, 200, 80);
 
 /// The bar charts' x axis: slot indices at whole numbers, nothing between.
 fn slot_axis(mark: egui_plot::GridMark, _range: &std::ops::RangeInclusive<f64>) -> String {

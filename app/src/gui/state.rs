@@ -29,6 +29,8 @@ pub struct RunSettings {
     pub episodes: u32,
     pub max_steps: u32,
     pub replan_every: usize,
+    /// Ask the motion planner at each prediction what it would do (`--counterfactual`).
+    pub counterfactual: bool,
 }
 
 impl Default for RunSettings {
@@ -43,6 +45,7 @@ impl Default for RunSettings {
             episodes: 3,
             max_steps: 200,
             replan_every: 10,
+            counterfactual: false,
         }
     }
 }
@@ -60,6 +63,8 @@ pub struct Toggles {
     pub segmentation: bool,
     pub goal: bool,
     pub marker: bool,
+    /// The chunk's TCP path and the expert's.
+    pub paths: bool,
 }
 
 /// How opaque each raster overlay is drawn over the RGB (0 hides it, 1 hides the RGB).
@@ -93,6 +98,7 @@ impl Default for Toggles {
             segmentation: false,
             goal: true,
             marker: true,
+            paths: true,
         }
     }
 }
@@ -107,6 +113,8 @@ pub enum Layer {
     Attention,
     GoalProjection,
     MarkerCentroid,
+    /// The chunk's TCP path (blue) and the expert's (green), projected.
+    Paths,
 }
 
 /// One camera at one step, as drawn.
@@ -129,6 +137,10 @@ pub struct CameraView {
     pub binding: Option<BindingTable>,
     pub goal_px: Option<[f32; 2]>,
     pub marker_px: Option<[f32; 2]>,
+    /// The chunk in force: its TCP path in this camera, from the TCP at its prediction.
+    pub chunk_px: Vec<[f32; 2]>,
+    /// The expert's path from the same state (`counterfactual`).
+    pub expert_px: Vec<[f32; 2]>,
 }
 
 impl CameraView {
@@ -156,6 +168,8 @@ pub struct StepView {
     pub tcp_to_goal: f64,
     pub is_grasped: bool,
     pub action: Option<Action>,
+    /// The chunk's divergence from the expert's (rad), at the steps it was predicted.
+    pub divergence: Option<f64>,
 }
 
 /// One episode in the list.
@@ -389,6 +403,9 @@ impl AppState {
         if t.marker && cam.marker_px.is_some() {
             out.push(Layer::MarkerCentroid);
         }
+        if t.paths && (cam.chunk_px.len() >= 2 || cam.expert_px.len() >= 2) {
+            out.push(Layer::Paths);
+        }
         out
     }
 }
@@ -419,6 +436,8 @@ mod tests {
             binding: None,
             goal_px: Some([100.0, 80.0]),
             marker_px: None,
+            chunk_px: Vec::new(),
+            expert_px: Vec::new(),
         }
     }
 
@@ -429,6 +448,7 @@ mod tests {
             tcp_to_goal: 0.2,
             is_grasped: false,
             action: Some([0.0; 8]),
+            divergence: None,
         }
     }
 
@@ -446,6 +466,17 @@ mod tests {
             s.layers(&c),
             vec![Layer::Rgb, Layer::Segmentation, Layer::GoalProjection]
         );
+    }
+
+    #[test]
+    fn the_tcp_paths_are_drawn_when_a_prediction_has_them() {
+        let mut s = AppState::new();
+        let mut c = cam();
+        assert!(!s.layers(&c).contains(&Layer::Paths), "no chunk, no paths");
+        c.chunk_px = vec![[10.0, 10.0], [20.0, 30.0]];
+        assert_eq!(s.layers(&c).last(), Some(&Layer::Paths));
+        s.toggles.paths = false;
+        assert!(!s.layers(&c).contains(&Layer::Paths));
     }
 
     #[test]

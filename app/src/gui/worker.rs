@@ -216,6 +216,9 @@ impl State {
                 cameras: sim.camera_names().to_vec(),
                 with_slots: encoder.is_some_and(|e| e.kind().has_slots()),
                 compare: Vec::new(),
+                with_policy: matches!(actor, Actor::Policy(_)),
+                counterfactual: s.counterfactual && matches!(actor, Actor::Policy(_)),
+                robot_meshes: sim.robot_meshes().to_vec(),
             };
             let mut log = EpisodeLog::begin(file.handle(), &info, i as u64, &stamp.to_string())?
                 .with_calibration(calibration.clone());
@@ -225,7 +228,7 @@ impl State {
                 encode_every_step: true,
                 max_steps: s.max_steps,
                 interrupted: &control.stop,
-                counterfactual: false,
+                counterfactual: s.counterfactual,
             };
             let mut on_frame = |f: &FrameInfo| -> Result<()> {
                 send(WorkerEvent::Step {
@@ -377,6 +380,14 @@ pub fn step_view(f: &FrameInfo, seg: &SegmentationMap) -> StepView {
         .iter()
         .enumerate()
         .map(|(i, cam)| {
+            // A path from the TCP of the prediction's step, in this camera's pixels.
+            let project = |path: &[[f32; 3]]| -> Vec<[f32; 2]> {
+                std::iter::once(f.paths.map_or(f.obs.tcp.p, |p| p.from))
+                    .chain(path.iter().copied())
+                    .filter_map(|p| cam.camera.project(p.map(f64::from)))
+                    .map(|p| [p.pixel[0] as f32, p.pixel[1] as f32])
+                    .collect()
+            };
             let enc = f.encoded.map(|e| &e.cameras[i]);
             let winners = enc.and_then(|e| e.winners.clone());
             let binding = winners.as_ref().map(|w| {
@@ -403,6 +414,8 @@ pub fn step_view(f: &FrameInfo, seg: &SegmentationMap) -> StepView {
                     .map(|p| [p.pixel[0] as f32, p.pixel[1] as f32]),
                 marker_px: mask_stats(&cam.segmentation, cam.width(), &goal_ids)
                     .map(|m| [m.centroid[0] as f32, m.centroid[1] as f32]),
+                chunk_px: f.paths.map_or(Vec::new(), |p| project(&p.chunk)),
+                expert_px: f.paths.map_or(Vec::new(), |p| project(&p.expert)),
             }
         })
         .collect();
@@ -412,5 +425,9 @@ pub fn step_view(f: &FrameInfo, seg: &SegmentationMap) -> StepView {
         tcp_to_goal: f.obs.tcp_to_goal(),
         is_grasped: f.obs.is_grasped,
         action: f.action.copied(),
+        divergence: f
+            .paths
+            .filter(|p| p.step == f.step)
+            .and_then(|p| p.divergence),
     }
 }

@@ -9,9 +9,9 @@ use rerun::RecordingStream;
 
 pub fn send(
     rec: &RecordingStream,
-    with_slots: bool,
-    compare: &[String],
+    info: &slotscope_core::EpisodeInfo,
 ) -> rerun::RecordingStreamResult<()> {
+    let (with_slots, compare) = (info.with_slots, &info.compare);
     let top = Horizontal::new([
         Spatial2DView::new("base camera")
             .with_origin("world/cameras/base")
@@ -48,6 +48,27 @@ pub fn send(
                     .into(),
                 BarChartView::new("side: patches per slot")
                     .with_origin("slots/side/patch_counts")
+                    .into(),
+            ])
+            .into(),
+        );
+    }
+    // Why it failed: where the policy looked, and how far it was from the expert.
+    if info.with_policy {
+        plots.push(
+            BarChartView::new("policy attention (last block)")
+                .with_origin("policy/attention/bars")
+                .into(),
+        );
+    }
+    if info.counterfactual {
+        plots.push(
+            Vertical::new([
+                TimeSeriesView::new("divergence from the expert (rad)")
+                    .with_contents(["/counterfactual/divergence"])
+                    .into(),
+                TimeSeriesView::new("j1: expert vs policy chunk")
+                    .with_contents(["/counterfactual/expert/j1", "/counterfactual/policy/j1"])
                     .into(),
             ])
             .into(),

@@ -1,7 +1,8 @@
 //! The expert's counterfactual at each prediction (`record --counterfactual`): the motion
 //! planner's next H actions from the same state beside the policy's chunk, per joint
 //! (`counterfactual/{expert,policy}/{joint}` over the chunk's steps), their divergence, and
-//! both TCP paths in 3D (`world/counterfactual/…`) and in each camera.
+//! both TCP paths in 3D (`world/counterfactual/…`) and in each camera; and, for every
+//! prediction, the path its chunk's joint targets trace (`world/chunk_tcp`).
 
 use super::episode::{camera_entity, EpisodeLog, JOINTS};
 use anyhow::Result;
@@ -10,6 +11,8 @@ use slotscope_core::{Action, Observation};
 
 const EXPERT: Rgba32 = Rgba32::from_rgb(40, 200, 80);
 const POLICY: Rgba32 = Rgba32::from_rgb(230, 60, 200);
+/// The policy's predicted chunk (its joint targets).
+const CHUNK: Rgba32 = Rgba32::from_rgb(60, 170, 255);
 
 /// The joint-space distance between two chunks: the RMS over their common steps of each
 /// step's L2 distance over the 7 arm joints (rad).
@@ -28,6 +31,58 @@ pub fn divergence(policy: &[Action], expert: &[Action]) -> Option<f64> {
 }
 
 impl EpisodeLog {
+    /// Where a new action chunk sends the TCP: its joint targets through the Panda's
+    /// forward kinematics ([`crate::sim::Sim::chunk_tcp`]), in 3D and in each camera.
+    pub fn log_chunk_path(
+        &mut self,
+        step: u32,
+        obs: &Observation,
+        path: &[[f32; 3]],
+    ) -> Result<()> {
+        self.rec.set_time_sequence("step", step as i64);
+        self.log_tcp_path(obs, "chunk", path, CHUNK)
+    }
+
+    /// A TCP path from the current TCP through `path`, as `world/{name}_tcp` and
+    /// `world/cameras/{cam}/{name}`.
+    fn log_tcp_path(
+        &self,
+        obs: &Observation,
+        name: &str,
+        path: &[[f32; 3]],
+        color: Rgba32,
+    ) -> Result<()> {
+        if path.is_empty() {
+            return Ok(());
+        }
+        let rec = &self.rec;
+        let strip: Vec<[f32; 3]> = std::iter::once(obs.tcp.p)
+            .chain(path.iter().copied())
+            .collect();
+        rec.log(
+            format!("world/{name}_tcp"),
+            &LineStrips3D::new([strip.clone()])
+                .with_radii([0.003])
+                .with_colors([color]),
+        )?;
+        for cam in &obs.cameras {
+            let px: Vec<[f32; 2]> = strip
+                .iter()
+                .filter_map(|p| cam.camera.project(p.map(f64::from)))
+                .map(|p| [p.pixel[0] as f32, p.pixel[1] as f32])
+                .collect();
+            if px.len() >= 2 {
+                rec.log(
+                    format!("world/cameras/{}/{name}", camera_entity(&cam.name)),
+                    &LineStrips2D::new([px])
+                        .with_colors([color])
+                        .with_radii([1.5]),
+                )?;
+            }
+        }
+        Ok(())
+    }
+
     #[allow(clippy::too_many_arguments)]
     pub fn log_counterfactual(
         &mut self,
@@ -59,36 +114,7 @@ impl EpisodeLog {
             ("expert", expert_tcp, EXPERT),
             ("policy", policy_tcp, POLICY),
         ] {
-            if path.is_empty() {
-                continue;
-            }
-            let strip: Vec<[f32; 3]> = std::iter::once(obs.tcp.p)
-                .chain(path.iter().copied())
-                .collect();
-            rec.log(
-                format!("world/counterfactual/{who}_tcp"),
-                &LineStrips3D::new([strip.clone()])
-                    .with_radii([0.003])
-                    .with_colors([color]),
-            )?;
-            for cam in &obs.cameras {
-                let px: Vec<[f32; 2]> = strip
-                    .iter()
-                    .filter_map(|p| cam.camera.project(p.map(f64::from)))
-                    .map(|p| [p.pixel[0] as f32, p.pixel[1] as f32])
-                    .collect();
-                if px.len() >= 2 {
-                    rec.log(
-                        format!(
-                            "world/cameras/{}/counterfactual/{who}",
-                            camera_entity(&cam.name)
-                        ),
-                        &LineStrips2D::new([px])
-                            .with_colors([color])
-                            .with_radii([1.5]),
-                    )?;
-                }
-            }
+            self.log_tcp_path(obs, &format!("counterfactual/{who}"), path, color)?;
         }
         Ok(d)
     }

@@ -80,6 +80,8 @@ pub struct EpisodeLog {
     binding: HashMap<String, BindingWatch>,
     /// Also log each slot's soft mask (`world/cameras/{cam}/slots/{k}`).
     soft_masks: bool,
+    /// The links whose meshes are moved every step.
+    pub(super) robot_meshes: Vec<slotscope_core::RobotMesh>,
 }
 
 impl EpisodeLog {
@@ -91,12 +93,13 @@ impl EpisodeLog {
         episode_index: u64,
         run_id: &str,
     ) -> Result<EpisodeLog> {
-        Self::begin_with(sink, info, episode_index, run_id, FILE_BATCHING)
+        Self::begin_with(vec![sink], info, episode_index, run_id, FILE_BATCHING)
     }
 
-    /// [`EpisodeLog::begin`] with another batching (a live viewer wants low latency).
+    /// [`EpisodeLog::begin`] into several sinks at once (a file and a live viewer), with
+    /// another batching (a live viewer wants low latency).
     pub fn begin_with(
-        sink: Box<dyn rerun::sink::LogSink>,
+        sinks: Vec<Box<dyn rerun::sink::LogSink>>,
         info: &EpisodeInfo,
         episode_index: u64,
         run_id: &str,
@@ -110,10 +113,10 @@ impl EpisodeLog {
                 "{} seed {} ({})",
                 info.env_id, info.seed, info.policy
             ))
-            .set_sinks(vec![sink])?;
+            .set_sinks(sinks)?;
         // Reproducible files: no wall-clock timeline.
         rec.set_log_time_enabled(false);
-        super::blueprint::send(&rec, info.with_slots, &info.compare)?;
+        super::blueprint::send(&rec, info)?;
         rec.log_static("world", &ViewCoordinates::RIGHT_HAND_Z_UP())?;
         let classes: Vec<(u16, String, Rgba32)> = std::iter::once((
             0u16,
@@ -187,14 +190,17 @@ impl EpisodeLog {
                 }
             }
         }
-        Ok(EpisodeLog {
+        let log = EpisodeLog {
             rec,
             tcp_trail: Vec::new(),
             segmentation: info.segmentation.clone(),
             calibration: None,
             binding: HashMap::new(),
             soft_masks: false,
-        })
+            robot_meshes: info.robot_meshes.clone(),
+        };
+        log.log_robot_meshes(&info.robot_meshes)?;
+        Ok(log)
     }
 
     /// Also show where the `2d-approx` goal token points (`world/cameras/{cam}/goal_approx`).

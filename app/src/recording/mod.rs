@@ -14,7 +14,7 @@ mod sink;
 
 pub use counterfactual::divergence;
 pub use episode::{CameraEncoding, EpisodeLog, Outcome, FILE_BATCHING};
-pub use sink::{spawn_viewer, Deferred, RrdFile, Target};
+pub use sink::{file_and_live, spawn_viewer, Deferred, RrdFile, ServedViewer, Target, WebViewer};
 
 /// The Rerun application id of every slotscope recording.
 pub const APP_ID: &str = "slotscope";

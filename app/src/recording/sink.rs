@@ -55,7 +55,7 @@ impl RrdFile {
 
     /// A sink for one more recording stream into this file.
     pub fn handle(&self) -> Box<dyn LogSink> {
-        Box::new(SharedFileSink(self.sink.clone()))
+        Box::new(Shared(self.sink.clone()))
     }
 
     /// Copies the recordings of another `.rrd` file whose recording id `keep` accepts into
@@ -115,9 +115,10 @@ impl RrdFile {
     }
 }
 
-struct SharedFileSink(Arc<FileSink>);
+/// One sink (a file, a live viewer) behind every episode's recording stream.
+struct Shared<S>(Arc<S>);
 
-impl LogSink for SharedFileSink {
+impl<S: LogSink> LogSink for Shared<S> {
     fn send(&self, msg: rerun::log::LogMsg) {
         self.0.send(msg);
     }
@@ -193,4 +194,141 @@ pub fn spawn_viewer(exe: &Path) -> Result<u16> {
     Ok(rerun::spawn(&opts)
         .map_err(|e| anyhow::anyhow!("cannot start the Rerun viewer {}: {e}", exe.display()))?
         .port)
+}
+
+/// Rerun's web viewer served over HTTP by the venv's `rerun` CLI (its assets ship with
+/// rerun-sdk: no network): the page on `port`, the recording's gRPC endpoint on `port + 1`.
+/// `record --serve` streams into it live, `view --web` hands it a file.
+pub struct WebViewer {
+    pub http: u16,
+    pub grpc: u16,
+    host: &'static str,
+}
+
+impl WebViewer {
+    pub fn new(port: u16, public: bool) -> Result<WebViewer> {
+        let grpc = port
+            .checked_add(1)
+            .context("--port 65535 leaves no port for gRPC")?;
+        Ok(WebViewer {
+            http: port,
+            grpc,
+            host: if public { "0.0.0.0" } else { "127.0.0.1" },
+        })
+    }
+
+    /// The `rerun` arguments that serve it (after an optional file to load).
+    pub fn args(&self) -> Vec<String> {
+        ["--serve-web", "--bind", self.host, "--web-viewer-port"]
+            .map(String::from)
+            .into_iter()
+            .chain([
+                self.http.to_string(),
+                "--port".into(),
+                self.grpc.to_string(),
+            ])
+            .collect()
+    }
+
+    /// The page to open: the viewer, pointed at this server's recordings.
+    pub fn url(&self) -> String {
+        format!(
+            "http://{h}:{}/?url=rerun%2Bhttp%3A%2F%2F{h}%3A{}%2Fproxy",
+            self.http,
+            self.grpc,
+            h = self.host
+        )
+    }
+
+    /// Starts the server with nothing loaded and waits until its gRPC port accepts: the
+    /// sink it returns then streams into it. The server stops when the guard is dropped.
+    pub fn spawn_live(&self, exe: &Path) -> Result<ServedViewer> {
+        if !exe.is_file() {
+            anyhow::bail!(
+                "no Rerun viewer at {}: run `bash scripts/setup.sh` (it installs rerun-sdk==0.36.3)",
+                exe.display()
+            );
+        }
+        for port in [self.http, self.grpc] {
+            if std::net::TcpListener::bind(("127.0.0.1", port)).is_err() {
+                anyhow::bail!("port {port} is taken: pass another --port (the page uses it, gRPC the next one)");
+            }
+        }
+        let mut child = std::process::Command::new(exe)
+            .args(self.args())
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .with_context(|| format!("cannot start {}", exe.display()))?;
+        let start = std::time::Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", self.grpc)).is_err() {
+            if let Some(status) = child.try_wait()? {
+                anyhow::bail!(
+                    "the Rerun web viewer {} exited ({status}) before it served",
+                    exe.display()
+                );
+            }
+            if start.elapsed() > Duration::from_secs(60) {
+                let _ = child.kill();
+                anyhow::bail!(
+                    "the Rerun web viewer did not open port {} within 60 s",
+                    self.grpc
+                );
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let sink = rerun::sink::GrpcSink::new(
+            format!("rerun+http://127.0.0.1:{}/proxy", self.grpc).parse()?,
+        );
+        Ok(ServedViewer {
+            child,
+            sink: Arc::new(sink),
+        })
+    }
+}
+
+/// The sinks of an episode streamed into `file` and, with `record --serve`, a live viewer,
+/// and their batching (live: low latency).
+pub fn file_and_live(
+    file: &RrdFile,
+    live: Option<&ServedViewer>,
+) -> (Vec<Box<dyn LogSink>>, rerun::log::ChunkBatcherConfig) {
+    match live {
+        Some(l) => (
+            vec![file.handle(), l.handle()],
+            rerun::log::ChunkBatcherConfig::LOW_LATENCY,
+        ),
+        None => (vec![file.handle()], super::FILE_BATCHING),
+    }
+}
+
+/// A running web-viewer server; dropping it stops the server.
+pub struct ServedViewer {
+    child: std::process::Child,
+    sink: Arc<rerun::sink::GrpcSink>,
+}
+
+impl ServedViewer {
+    /// A sink for one more recording stream into the server.
+    pub fn handle(&self) -> Box<dyn LogSink> {
+        Box::new(Shared(self.sink.clone()))
+    }
+
+    /// Waits until the server exits by itself or `stop` is set (Ctrl-C).
+    pub fn wait(&mut self, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
+        while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+            if self.child.try_wait()?.is_some() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        Ok(())
+    }
+}
+
+impl Drop for ServedViewer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }

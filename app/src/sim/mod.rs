@@ -12,7 +12,7 @@ pub mod trajectory;
 use anyhow::{bail, Result};
 use pyo3::prelude::*;
 use python::PyResultExt;
-use slotscope_core::{Action, Observation, SegmentationMap};
+use slotscope_core::{Action, Observation, RobotMesh, SegmentationMap};
 
 /// One simulator call at a time per process. Python threads interleave at bytecode
 /// boundaries, and ManiSkill seeds episodes through torch's global RNG (`fork_rng` +
@@ -80,6 +80,7 @@ pub struct Sim {
     config: SimConfig,
     segmentation: SegmentationMap,
     cameras: Vec<String>,
+    robot_meshes: Vec<RobotMesh>,
 }
 
 impl Sim {
@@ -120,11 +121,24 @@ impl Sim {
                 .py(py)?;
             let segmentation = convert::segmentation_map(&session.getattr("segmentation")?)?;
             let cameras: Vec<String> = session.getattr("camera_names")?.extract()?;
+            type Row = (usize, String, std::path::PathBuf, [f32; 3], [f32; 4]);
+            let rows: Vec<Row> = session.call_method0("robot_meshes").py(py)?.extract()?;
+            let robot_meshes = rows
+                .into_iter()
+                .map(|(link, name, path, offset, rotation)| RobotMesh {
+                    link,
+                    name,
+                    path,
+                    offset,
+                    rotation,
+                })
+                .collect();
             Ok(Sim {
                 session: session.unbind(),
                 config,
                 segmentation,
                 cameras,
+                robot_meshes,
             })
         })
     }
@@ -141,6 +155,11 @@ impl Sim {
     /// The Python session object (for code that must run next to it, e.g. benchmarks).
     pub fn session<'py>(&self, py: Python<'py>) -> Bound<'py, PyAny> {
         self.session.bind(py).clone()
+    }
+
+    /// The robot's link meshes (the 3D scene's robot).
+    pub fn robot_meshes(&self) -> &[RobotMesh] {
+        &self.robot_meshes
     }
 
     pub fn camera_names(&self) -> &[String] {
@@ -297,6 +316,24 @@ impl Sim {
                 policy_tcp: rows(&policy_tcp),
                 planned,
             })
+        })
+    }
+}
+
+impl Sim {
+    /// Where the TCP would be at each action's joint targets: the Panda's forward kinematics
+    /// from the current state (the fingers where they are), without stepping anything.
+    pub fn chunk_tcp(&self, chunk: &[Action]) -> Result<Vec<[f32; 3]>> {
+        with_sim(|py| {
+            let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
+            let arr = numpy::PyArray1::from_vec(py, flat);
+            let res = self.session(py).call_method1("chunk_tcp", (arr,)).py(py)?;
+            let a: numpy::PyReadonlyArray2<'_, f32> = res.extract()?;
+            Ok(a.as_array()
+                .rows()
+                .into_iter()
+                .map(|r| [r[0], r[1], r[2]])
+                .collect())
         })
     }
 }

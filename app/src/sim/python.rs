@@ -21,6 +21,18 @@ pub fn venv_dir() -> PathBuf {
     home.join(".cache/slotscope/venv")
 }
 
+/// The venv's Rerun viewer (rerun-sdk 0.36.3): the native binary itself, not the
+/// `bin/rerun` Python wrapper, so that stopping the process we started stops the viewer
+/// (the wrapper leaves its child running). `bin/rerun` when the layout is unexpected.
+pub fn rerun_exe() -> PathBuf {
+    let venv = venv_dir();
+    site_packages(&venv)
+        .map(|sp| sp.join("rerun_sdk/rerun_cli/rerun"))
+        .ok()
+        .filter(|p| p.is_file())
+        .unwrap_or_else(|| venv.join("bin/rerun"))
+}
+
 fn site_packages(venv: &std::path::Path) -> Result<PathBuf> {
     let lib = venv.join("lib");
     let entries = std::fs::read_dir(&lib).with_context(|| {

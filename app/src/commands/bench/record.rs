@@ -55,6 +55,9 @@ fn episode(
         cameras: sim.camera_names().to_vec(),
         with_slots: encoder.is_some(),
         compare: Vec::new(),
+        with_policy: false,
+        counterfactual: false,
+        robot_meshes: sim.robot_meshes().to_vec(),
     };
     let mut log = EpisodeLog::begin(file.handle(), &info, 0, "bench")?;
     let done = run_episode(

@@ -70,6 +70,11 @@ pub struct EvalArgs {
     /// Failure-taxonomy thresholds (default: assets/config/taxonomy.toml).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
+    /// In failures.rrd, the expert's counterfactual at every re-plan (see `record
+    /// --counterfactual`): the motion planner runs at each prediction of every episode,
+    /// so a block costs several times more; the results are the same.
+    #[arg(long)]
+    pub counterfactual: bool,
     /// Start over in --out instead of resuming: by default the episodes an earlier run with
     /// the same settings finished there (`episodes.jsonl`) are kept and not run again.
     #[arg(long)]
@@ -269,6 +274,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     }
     let resumed = (!earlier.is_empty()).then(|| earlier.trajectories.clone());
     let mut exec = run::Executor::new(settings.clone(), &args.out, file, shard, resumed)?;
+    exec.counterfactual = args.counterfactual;
     let mut phase = |plan: Plan| -> Result<(Vec<BlockReport>, bool)> {
         let (new, stop) = if args.workers > 1 {
             workers::run(

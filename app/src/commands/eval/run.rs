@@ -48,6 +48,9 @@ pub struct Executor {
     interrupted: Arc<AtomicBool>,
     run_id: String,
     episodes_logged: u64,
+    /// `--counterfactual`: the failures' recordings carry the expert's answer at every
+    /// re-plan (the results do not change, so it is no setting).
+    pub counterfactual: bool,
 }
 
 impl Executor {
@@ -92,6 +95,7 @@ impl Executor {
                     .as_millis()
             ),
             episodes_logged: 0,
+            counterfactual: false,
         })
     }
 
@@ -338,6 +342,9 @@ impl Executor {
             cameras: sim.camera_names().to_vec(),
             with_slots: encoder.kind().has_slots(),
             compare: Vec::new(),
+            with_policy: true,
+            counterfactual: self.counterfactual,
+            robot_meshes: sim.robot_meshes().to_vec(),
         };
         let deferred = Deferred::default();
         let mut log = EpisodeLog::begin(deferred.handle(), &info, index, &run_id)?
@@ -348,7 +355,7 @@ impl Executor {
             encode_every_step: false,
             max_steps,
             interrupted: &interrupted,
-            counterfactual: false,
+            counterfactual: self.counterfactual,
         };
         let started = std::time::Instant::now();
         let done = run_episode(
@@ -413,6 +420,7 @@ pub fn child(plan_path: &Path, args: &EvalArgs) -> Result<ExitCode> {
     std::fs::create_dir_all(&args.out)?;
     let file = RrdFile::create(&args.out.join("failures.rrd"))?;
     let mut exec = Executor::new(plan.settings.clone(), &args.out, file, shard, None)?;
+    exec.counterfactual = args.counterfactual;
     let (blocks, interrupted) = exec.run(&plan, &Earlier::default())?;
     exec.finish()?;
     Report::new(

@@ -69,6 +69,7 @@ pub fn run(
             .arg(format!("{i}/{n}"))
             .arg("--out")
             .arg(&dir)
+            .args(exec.counterfactual.then_some("--counterfactual"))
             .stdin(Stdio::null())
             .stdout(std::fs::File::create(&log)?)
             .stderr(std::fs::File::options().append(true).open(&log)?);
