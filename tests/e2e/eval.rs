@@ -103,9 +103,24 @@ fn eval_runs_held_out_episodes_and_shards_merge_to_the_same_report() {
     assert_eq!(episodes(&s0).len(), 1, "the shard is untouched");
     // Workers run one thread each (the others two): MKL sums in another order, so the
     // kinematic metrics may differ in the last digits; everything else is exact.
-    let workers = eval(&["--workers", "2"], "workers");
+    // With --counterfactual (passed on to the workers): the same results, and each failure's
+    // recording holds the expert's answer at every prediction (steps 0 and 10 of 12).
+    let workers = eval(&["--workers", "2", "--counterfactual"], "workers");
     same_rows(&episodes(&workers), &want);
-    assert_eq!(recordings(&workers.join("failures.rrd")).len(), 2);
+    let recs = recordings(&workers.join("failures.rrd"));
+    assert_eq!(recs.len(), 2);
+    for store in &recs {
+        let d = rows::<rerun::components::Scalar>(
+            store,
+            "counterfactual/divergence",
+            rerun::Scalars::descriptor_scalars().component,
+        );
+        assert_eq!(d.iter().map(|r| r.0).collect::<Vec<_>>(), [0, 10]);
+    }
+    assert!(
+        !entities(&recordings(&full.join("failures.rrd"))[0]).contains("counterfactual/divergence"),
+        "only on request"
+    );
 
     // kill -9 after the first episode: the rerun keeps it, runs only the second, and the
     // report is the uninterrupted one's; other settings are refused, --restart starts over.
