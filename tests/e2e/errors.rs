@@ -449,3 +449,60 @@ fn weights_with_a_nan_are_refused_by_name() {
         text(&o)
     );
 }
+
+#[test]
+fn demos_of_another_env_are_refused_with_the_env_to_pass() {
+    // A real StackCube demo, replayed without --env (PickCube-v1 by default): its actions
+    // would play out on the wrong task, so frames and features refuse before simulating.
+    let dir = scratch("wrong-env");
+    let demos = dir.join("stack");
+    let o = run(&[
+        "demos",
+        "--env",
+        "StackCube-v1",
+        "--count",
+        "1",
+        "--seeds",
+        "0..3",
+        "--out",
+        demos.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let d = demos.to_str().unwrap();
+    for (args, out) in [
+        (vec!["frames", "--demos", d], "frames"),
+        (
+            vec!["features", "--demos", d, "--encoder", "state"],
+            "features",
+        ),
+    ] {
+        let out = dir.join(out);
+        let mut a = args.clone();
+        a.extend(["--out", out.to_str().unwrap()]);
+        let o = run(&a);
+        assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+        assert!(
+            text(&o).contains("holds StackCube-v1 demos, not PickCube-v1: pass --env StackCube-v1"),
+            "{}",
+            text(&o)
+        );
+        assert!(
+            std::fs::read_dir(&out).map_or(0, |d| d.count()) == 0,
+            "nothing written to {}",
+            out.display()
+        );
+    }
+    // With the env it names, the same command runs.
+    let o = run(&[
+        "features",
+        "--demos",
+        d,
+        "--encoder",
+        "state",
+        "--env",
+        "StackCube-v1",
+        "--out",
+        dir.join("ok").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+}

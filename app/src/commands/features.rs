@@ -97,6 +97,7 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::tokens::load_encoder(args.encoder.into(), weights(args)?, &dev)?;
     let demos_dir = args.demos.as_deref().expect("checked above");
+    crate::sim::demos::check_demos_env(demos_dir, args.env)?;
     let mut demos = load_demos(demos_dir)?;
     demos.truncate(args.limit.unwrap_or(usize::MAX));
     if demos.is_empty() {
@@ -154,6 +155,7 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
 fn run_on_states(args: &FeaturesArgs) -> Result<()> {
     let calibration = crate::session::calibration(args.calibration.as_deref())?;
     let demos_dir = args.demos.as_deref().expect("checked by run");
+    crate::sim::demos::check_demos_env(demos_dir, args.env)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = slotscope_core::encoders::Encoder::state(&Device::Cpu);

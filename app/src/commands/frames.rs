@@ -63,6 +63,7 @@ pub fn run(args: &FramesArgs) -> Result<()> {
     let calibration = crate::session::calibration(args.calibration.as_deref())?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    crate::sim::demos::check_demos_env(&args.demos, args.env)?;
     let mut demos = load_demos(&args.demos)?;
     if demos.is_empty() {
         bail!(

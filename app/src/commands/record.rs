@@ -192,7 +192,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         "policy: {}{} · encoder: {}{}",
         match &policy {
             PolicySource::Expert => "expert (motion planner)".to_owned(),
-            PolicySource::Checkpoint(d) => d.display().to_string(),
+            PolicySource::Checkpoint(d) => crate::assets::shown(d),
         },
         if args.policy.is_none() {
             " (default)"
@@ -201,7 +201,7 @@ pub fn run(args: &RecordArgs) -> Result<ExitCode> {
         },
         match &encoder_choice {
             Some((kind, w)) if w.as_os_str().is_empty() => format!("{kind} (no weights)"),
-            Some((kind, w)) => format!("{kind} ({})", w.display()),
+            Some((kind, w)) => format!("{kind} ({})", crate::assets::shown(w)),
             None => "none".into(),
         },
         match precision {

@@ -77,3 +77,39 @@ impl DemoWriter {
         })
     }
 }
+
+/// The env a `demos --out` folder (or one trajectory file) was recorded on, from its
+/// ManiSkill `.json` (`env_info.env_id`); `None` when there is no readable one.
+pub fn demos_env(demos: &Path) -> Option<String> {
+    let json = if demos.is_dir() {
+        let mut parts: Vec<_> = std::fs::read_dir(demos)
+            .ok()?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.extension().is_some_and(|x| x == "json")
+                    && p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("part-"))
+            })
+            .collect();
+        parts.sort();
+        parts.into_iter().next()?
+    } else {
+        demos.with_extension("json")
+    };
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).ok()?).ok()?;
+    let id = v["env_info"]["env_id"].as_str()?;
+    Some(id.strip_prefix("Slotscope").unwrap_or(id).to_owned())
+}
+
+/// Refuses replaying demos in another env than theirs (their actions would play out on the
+/// wrong task and every replay would fail): the one-line cause and the `--env` to pass.
+pub fn check_demos_env(demos: &Path, env: super::EnvId) -> Result<()> {
+    match demos_env(demos) {
+        Some(id) if id != env.as_str() => anyhow::bail!(
+            "{} holds {id} demos, not {env}: pass --env {id}",
+            demos.display()
+        ),
+        _ => Ok(()),
+    }
+}
