@@ -260,7 +260,8 @@ pub fn run_episode(
         } else {
             None
         };
-        let mut attention: Option<(Shares, Shares)> = None;
+        // (last block, mean over blocks, each head of the last block)
+        let mut attention: Option<(Shares, Shares, Vec<Shares>)> = None;
         let mut counterfactual: Option<(Vec<Action>, crate::sim::Counterfactual)> = None;
         let mut chunk_path: Option<Vec<[f32; 3]>> = None;
         let action = match (&mut actor, stop) {
@@ -308,11 +309,9 @@ pub fn run_episode(
                 if decision.new_chunk.is_some() && log.is_some() {
                     let cams = encoded.as_ref().map_or(0, |e| e.cameras.len()).max(1);
                     let att = agent.controller.attention(step)?;
-                    attention = Some(Shares::last_and_mean(
-                        &att,
-                        agent.controller.policy().config(),
-                        cams,
-                    )?);
+                    let cfg = agent.controller.policy().config();
+                    let (last, mean) = Shares::last_and_mean(&att, cfg, cams)?;
+                    attention = Some((last, mean, Shares::heads_of_last(&att, cfg, cams)?));
                 }
                 Some(decision.action)
             }
@@ -352,7 +351,7 @@ pub fn run_episode(
                     }
                 }
             }
-            if let Some((last, mean)) = &attention {
+            if let Some((last, mean, heads)) = &attention {
                 let names: Vec<String> = match &encoded {
                     Some(e) if !e.cameras.is_empty() => {
                         obs.cameras.iter().map(|c| c.name.clone()).collect()
@@ -360,7 +359,7 @@ pub fn run_episode(
                     _ => Vec::new(),
                 };
                 let encs = encoded.as_ref().map_or(&[][..], |e| &e.cameras[..]);
-                l.log_attention(step, last, mean, &names, encs)?;
+                l.log_attention(step, last, mean, heads, &names, encs)?;
                 if let (Some(min), false, false) = (alarm, alarmed, grasped_once) {
                     if let Some(share) = cube_share(last, &obs, encs, sim.segmentation()) {
                         if share < min {

@@ -446,6 +446,7 @@ fn record_with_no_model_flags_runs_the_bundled_models() {
         "1",
         "--max-steps",
         "12",
+        "--attention-heads",
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -490,11 +491,22 @@ fn record_with_no_model_flags_runs_the_bundled_models() {
     );
 
     // The policy's attention at each prediction (steps 0 and 10 of 12, re-planning every 10):
-    // its shares per token kind cover the whole window, in the last block and the mean.
+    // its shares per token kind cover the whole window, in the last block and the mean, and
+    // in each of the last block's 4 heads (`--attention-heads`).
     let scalar = |e: &str| {
         rows::<rerun::components::Scalar>(store, e, rerun::Scalars::descriptor_scalars().component)
     };
-    for root in ["policy/attention", "policy/attention_mean"] {
+    let roots = [
+        "policy/attention".to_owned(),
+        "policy/attention_mean".to_owned(),
+    ]
+    .into_iter()
+    .chain((0..4).map(|h| format!("policy/attention_heads/{h}")));
+    assert!(
+        !have.contains("policy/attention_heads/4/proprio"),
+        "the small policy has 4 heads"
+    );
+    for root in roots {
         let mut parts = vec![
             format!("{root}/proprio"),
             format!("{root}/goal"),

@@ -92,6 +92,10 @@ pub struct RecordArgs {
     /// With SPOT: also each slot's soft mask as its own overlay (`world/cameras/{cam}/slots/k`).
     #[arg(long)]
     pub soft_masks: bool,
+    /// With a policy: also the attention of each head of the last block, beside the mean
+    /// over heads (`policy/attention_heads/{h}/…`).
+    #[arg(long)]
+    pub attention_heads: bool,
     /// Failure-taxonomy thresholds (default: assets/config/taxonomy.toml).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
@@ -391,7 +395,8 @@ fn record_episode(
     let (sinks, batching) = crate::recording::file_and_live(file, ctx.live);
     let mut log = EpisodeLog::begin_with(sinks, &info, index, run_id, batching)?
         .with_calibration(ctx.calibration.clone())
-        .with_soft_masks(args.soft_masks);
+        .with_soft_masks(args.soft_masks)
+        .with_attention_heads(args.attention_heads);
     let Some(actor) = actor else {
         let obs = sim.reset(seed)?;
         log.log_step(0, &obs, None)?;

@@ -15,11 +15,24 @@ impl EpisodeLog {
         step: u32,
         last: &Shares,
         mean: &Shares,
+        heads: &[Shares],
         cameras: &[String],
         encodings: &[CameraEncoding],
     ) -> Result<()> {
         self.rec.set_time_sequence("step", step as i64);
-        for (root, s) in [("policy/attention", last), ("policy/attention_mean", mean)] {
+        let mut kinds = vec![
+            ("policy/attention".to_owned(), last),
+            ("policy/attention_mean".to_owned(), mean),
+        ];
+        if self.attention_heads {
+            kinds.extend(
+                heads
+                    .iter()
+                    .enumerate()
+                    .map(|(h, s)| (format!("policy/attention_heads/{h}"), s)),
+            );
+        }
+        for (root, s) in kinds {
             let mut bars = Vec::new();
             for (c, tokens) in s.visual.iter().enumerate() {
                 let cam = cameras.get(c).map_or("state", |n| camera_entity(n));

@@ -80,6 +80,8 @@ pub struct EpisodeLog {
     binding: HashMap<String, BindingWatch>,
     /// Also log each slot's soft mask (`world/cameras/{cam}/slots/{k}`).
     soft_masks: bool,
+    /// Also the attention of each head of the last block (`policy/attention_heads/{h}/…`).
+    pub(super) attention_heads: bool,
     /// The links whose meshes are moved every step.
     pub(super) robot_meshes: Vec<slotscope_core::RobotMesh>,
 }
@@ -197,6 +199,7 @@ impl EpisodeLog {
             calibration: None,
             binding: HashMap::new(),
             soft_masks: false,
+            attention_heads: false,
             robot_meshes: info.robot_meshes.clone(),
         };
         log.log_robot_meshes(&info.robot_meshes)?;
@@ -213,6 +216,12 @@ impl EpisodeLog {
     /// camera and step: off by default).
     pub fn with_soft_masks(mut self, on: bool) -> Self {
         self.soft_masks = on;
+        self
+    }
+
+    /// Also log each head of the last block's attention (`record --attention-heads`).
+    pub fn with_attention_heads(mut self, on: bool) -> Self {
+        self.attention_heads = on;
         self
     }
 

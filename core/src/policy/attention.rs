@@ -72,6 +72,19 @@ impl Shares {
         ))
     }
 
+    /// `[n_layer, n_head, T]` of one sample → the last layer's shares of each head.
+    pub fn heads_of_last(att: &Tensor, cfg: &PolicyConfig, cameras: usize) -> Result<Vec<Shares>> {
+        let n_layer = att.dim(0)?;
+        if n_layer == 0 {
+            bail!("an attention tensor without layers");
+        }
+        att.get(n_layer - 1)?
+            .to_vec2::<f32>()?
+            .iter()
+            .map(|row| Shares::of(row, cfg, cameras))
+            .collect()
+    }
+
     pub fn total(&self) -> f32 {
         self.visual.iter().flatten().sum::<f32>()
             + self.proprio
@@ -101,5 +114,29 @@ mod tests {
             Shares::of(&row, &cfg, 2).is_err(),
             "33 tokens per window now"
         );
+    }
+
+    #[test]
+    fn the_heads_of_the_last_layer_average_to_its_shares() {
+        let mut cfg = PolicyConfig::paper(GoalMode::TwoDExact);
+        cfg.frames = 2;
+        cfg.n_layer = 2;
+        cfg.n_head = 3;
+        // [2 layers, 3 heads, 34]: each head's row a different softmax-like profile.
+        let data: Vec<f32> = (0..2 * 3 * 34)
+            .map(|i| 1.0 + ((i * 7) % 11) as f32)
+            .collect();
+        let att = Tensor::from_vec(data, (2, 3, 34), &candle_core::Device::Cpu).unwrap();
+        let att = att.broadcast_div(&att.sum_keepdim(2).unwrap()).unwrap();
+        let heads = Shares::heads_of_last(&att, &cfg, 2).unwrap();
+        assert_eq!(heads.len(), 3);
+        let (last, _) = Shares::last_and_mean(&att, &cfg, 2).unwrap();
+        for h in &heads {
+            assert!((h.total() - 1.0).abs() < 1e-5, "{}", h.total());
+        }
+        let mean_older: f32 = heads.iter().map(|h| h.older_frames).sum::<f32>() / 3.0;
+        assert!((mean_older - last.older_frames).abs() < 1e-5);
+        let mean_slot: f32 = heads.iter().map(|h| h.visual[1][3]).sum::<f32>() / 3.0;
+        assert!((mean_slot - last.visual[1][3]).abs() < 1e-6);
     }
 }
