@@ -90,9 +90,9 @@ fn the_web_viewer_serves_a_recording_that_headless_chromium_renders() {
         port + 1
     );
     // The viewer compiles its WebAssembly on first load (tens of seconds on two busy cores):
-    // up to four looks, the profile (and its code cache) kept between them.
+    // up to five looks, the profile (and its code cache) kept between them.
     let mut share = 0.0;
-    for budget in [30_000, 60_000, 90_000, 180_000] {
+    for budget in [30_000, 60_000, 120_000, 240_000, 480_000] {
         let o = std::process::Command::new(chromium)
             .args([
                 "--headless=new",
