@@ -145,6 +145,20 @@ pub fn mean_std(rates: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
+/// The median of `v`: the mean of the middle two for an even count, NaN when empty or when
+/// any value is NaN.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    if v.iter().any(|x| x.is_nan()) {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
 /// The index of the best success rate; ties go to the later (longer-trained) checkpoint.
 pub fn best(rates: &[f64]) -> Option<usize> {
     rates
@@ -185,6 +199,14 @@ pub fn shard<T: Clone>(items: &[T], i: usize, n: usize) -> Vec<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn median_of_odd_even_empty_and_nan() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert!(median(Vec::new()).is_nan());
+        assert!(median(vec![1.0, f64::NAN]).is_nan());
+    }
 
     fn ep(seed: u64, steps: u32, success: bool, label: Label) -> EpisodeResult {
         EpisodeResult {

@@ -91,9 +91,41 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
             .map(|v| v.as_u64().unwrap())
             .sum();
         assert_eq!(failures + a["successes"].as_u64().unwrap(), 2, "{a}");
+        // The graded columns are the arm's own episodes: grasps and the median closest approach
+        // of its reported blocks (the sweep block left out).
+        let eval: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(format!(
+                "arms/{}/eval/report.json",
+                a["arm"].as_str().unwrap()
+            )))
+            .unwrap(),
+        )
+        .unwrap();
+        let reported: Vec<&serde_json::Value> = eval["blocks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|b| b["name"].as_str().unwrap().starts_with("run "))
+            .flat_map(|b| b["episodes"].as_array().unwrap())
+            .collect();
+        assert_eq!(reported.len(), 2, "{eval}");
+        let grasped = reported
+            .iter()
+            .filter(|e| !e["first_grasp_step"].is_null())
+            .count() as u64;
+        assert_eq!(a["grasped"].as_u64(), Some(grasped), "{a}");
+        let mut d: Vec<f64> = reported
+            .iter()
+            .map(|e| e["min_tcp_to_goal"].as_f64().unwrap())
+            .collect();
+        d.sort_by(f64::total_cmp);
+        let closest = a["closest_median_m"].as_f64().unwrap();
+        assert!((closest - 0.5 * (d[0] + d[1])).abs() < 1e-12, "{a}");
+        assert!(closest > 0.0 && closest < 1.0, "{a}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| state-2d | state | 2d-approx |"), "{md}");
+    assert!(md.contains("| grasped | closest cm |"), "{md}");
     for png in ["success.png", "taxonomy.png"] {
         let img = image::open(out.join(png)).unwrap_or_else(|e| panic!("{png}: {e}"));
         assert_eq!((img.width(), img.height()), (960, 540), "{png}");

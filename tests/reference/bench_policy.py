@@ -29,15 +29,19 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--config", choices=list(PRESETS), default="paper")
+    ap.add_argument("--tokens", type=int, default=14, help="visual tokens per frame")
+    ap.add_argument("--token-dim", type=int, help="their width (default: the preset's visual_dim)")
     ap.add_argument("--serve", action="store_true", help="time one step per stdin request (the only mode)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    kw = PRESETS[args.config]
-    p = Policy("2d-exact", **kw)
-    vd = kw["visual_dim"]
-    x1 = (torch.randn(1, 5, 14, vd), torch.randn(1, 5, 7), torch.rand(1, 5, 4))
-    xb = (torch.randn(args.batch, 5, 14, vd), torch.randn(args.batch, 5, 7), torch.rand(args.batch, 5, 4))
+    kw = dict(PRESETS[args.config])
+    if args.token_dim:
+        kw["visual_dim"] = args.token_dim
+    p = Policy("2d-exact", visual_tokens=args.tokens, **kw)
+    vd, nt = kw["visual_dim"], args.tokens
+    x1 = (torch.randn(1, 5, nt, vd), torch.randn(1, 5, 7), torch.rand(1, 5, 4))
+    xb = (torch.randn(args.batch, 5, nt, vd), torch.randn(args.batch, 5, 7), torch.rand(args.batch, 5, 4))
     yb = torch.randn(args.batch, 10, 8)
     opt = torch.optim.AdamW(p.parameters(), lr=1e-4)
 

@@ -27,6 +27,10 @@ pub struct BenchPolicyArgs {
     /// `paper`: 14 of 256, SPOT's).
     #[arg(long, value_enum, default_value = "paper")]
     pub config: PolicyPreset,
+    /// Shape the visual tokens as this encoder's (tokens per frame and width), e.g. `dense`
+    /// for the study's dense arm; default: 14 slots, 64 wide (`small`) or 256 (`paper`).
+    #[arg(long, value_enum)]
+    pub encoder: Option<crate::args::EncoderArg>,
 }
 
 /// One call of `f`, in milliseconds.
@@ -49,6 +53,11 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     let mut cfg = args.config.config(GoalMode::TwoDExact);
     if args.config != crate::args::PolicyPreset::Paper {
         cfg.visual_dim = 64; // spot-small's slots
+    }
+    if let Some(e) = args.encoder {
+        let kind = slotscope_core::encoders::EncoderKind::from(e);
+        cfg.visual_tokens = kind.tokens_per_frame();
+        cfg.visual_dim = kind.token_dim();
     }
     let preset = format!("{:?}", args.config).to_lowercase();
     let varmap = VarMap::new();
@@ -91,6 +100,10 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
             args.batch.to_string(),
             "--config".into(),
             preset.clone(),
+            "--tokens".into(),
+            cfg.visual_tokens.to_string(),
+            "--token-dim".into(),
+            cfg.visual_dim.to_string(),
         ],
     )?;
     // Step by step, candle then PyTorch, so both see the same machine load.
@@ -130,7 +143,10 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     torch.finish()?;
     let [infer, torch_infer, infer_bf16, torch_bf16, train, torch_train] = t.map(median);
     let mut table = crate::term::table([
-        format!("{preset} policy (2d-exact)"),
+        format!(
+            "{preset} policy (2d-exact), {} visual tokens of {} per frame",
+            cfg.visual_tokens, cfg.visual_dim
+        ),
         "candle (ms)".into(),
         "PyTorch (ms)".into(),
         "candle / PyTorch".into(),
@@ -168,7 +184,7 @@ pub fn run(args: &BenchPolicyArgs) -> Result<()> {
     println!("{table}");
     let per_s = |ms: f64| args.batch as f64 * 1e3 / ms;
     println!(
-        "training throughput, batch {}: candle {:.0} samples/s, PyTorch {:.0} samples/s; CPU: {}",
+        "training throughput, batch {}: candle {:.1} samples/s, PyTorch {:.1} samples/s; CPU: {}",
         args.batch,
         per_s(train),
         per_s(torch_train),

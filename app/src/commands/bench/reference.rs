@@ -75,11 +75,7 @@ impl TorchServer {
     }
 }
 
-/// The median of `v` (NaN when empty).
-pub fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-}
+pub use slotscope_core::evaluation::median;
 
 /// `tests/reference` of the checkout.
 pub fn reference_dir() -> PathBuf {

@@ -30,6 +30,11 @@ pub struct Row {
     pub episodes: u64,
     pub successes: u64,
     pub failures: BTreeMap<String, u64>,
+    /// Counted episodes that grasped the object at some step (successes included): the first
+    /// skill, graded where success is 0 for every arm.
+    pub grasped: u64,
+    /// Median over the counted episodes of the closest TCP-to-goal approach (m).
+    pub closest_median_m: f64,
     /// Wall seconds per stage (features, train, eval) on this machine.
     pub seconds: BTreeMap<String, f64>,
     pub paper_mean: Option<f64>,
@@ -80,6 +85,8 @@ fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
         episodes: 0,
         successes: 0,
         failures: CLASSES.iter().map(|c| (c.to_string(), 0)).collect(),
+        grasped: 0,
+        closest_median_m: f64::NAN,
         seconds: read_json(&d.logs.join("seconds.json"))
             .and_then(|v| serde_json::from_value(v).ok())
             .unwrap_or_default(),
@@ -108,9 +115,17 @@ fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
             .file_name()
             .map_or(c.to_owned(), |n| n.to_string_lossy().into_owned())
     });
+    let mut closest = Vec::new();
     for b in r["blocks"].as_array().into_iter().flatten() {
         if !b["name"].as_str().is_some_and(|n| n.starts_with("run ")) {
             continue; // the sweep block chose the checkpoint; it is not reported
+        }
+        for e in b["episodes"].as_array().into_iter().flatten() {
+            if e["trivial"].as_bool() == Some(true) {
+                continue;
+            }
+            row.grasped += u64::from(!e["first_grasp_step"].is_null());
+            closest.extend(e["min_tcp_to_goal"].as_f64());
         }
         let s = &b["summary"];
         row.episodes += s["counted"].as_u64().unwrap_or(0);
@@ -121,6 +136,7 @@ fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
             }
         }
     }
+    row.closest_median_m = slotscope_core::evaluation::median(closest);
     Ok(row)
 }
 
@@ -151,6 +167,8 @@ pub fn table(rows: &[Row]) -> comfy_table::Table {
         "Drop",
         "Near-Miss",
         "Idle",
+        "grasped",
+        "closest cm",
         "train min",
         "eval min",
     ]);
@@ -177,6 +195,16 @@ fn cells(r: &Row) -> Vec<String> {
         r.failures["Drop"].to_string(),
         r.failures["Near-Miss"].to_string(),
         r.failures["Idle"].to_string(),
+        if r.done {
+            format!("{} / {}", r.grasped, r.episodes)
+        } else {
+            "—".into()
+        },
+        if r.closest_median_m.is_nan() {
+            "—".into()
+        } else {
+            format!("{:.1}", 100.0 * r.closest_median_m)
+        },
         minutes(r, "train"),
         minutes(r, "eval"),
     ]
@@ -192,7 +220,8 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
          --batch-size {} --lr {} --normalize-tokens {}`; the checkpoint sweep on seeds 10000–{} \
          (chooses the checkpoint, not reported), then {} blocks × {} held-out episodes on the \
          seeds after it, {} steps at most. Success is mean ± std over the blocks (percent); \
-         the taxonomy counts are summed over the blocks.\n",
+         the taxonomy counts are summed over the blocks; `grasped` counts the reported episodes \
+         that grasped at some step, `closest cm` is their median closest TCP-to-goal approach.\n",
         b.demos,
         b.preset,
         b.epochs,
@@ -207,9 +236,9 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
     );
     let _ = writeln!(
         md,
-        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | train min | eval min |"
+        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | grasped | closest cm | train min | eval min |"
     );
-    let _ = writeln!(md, "|{}", "---|".repeat(13));
+    let _ = writeln!(md, "|{}", "---|".repeat(15));
     for r in rows {
         let _ = writeln!(md, "| {} |", cells(r).join(" | "));
     }
