@@ -135,6 +135,21 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         assert!(colored > 10_000, "{png}: {colored} non-white pixels");
     }
 
+    // `--arm` runs only the named arms (here: nothing left to do) and refuses an unknown one.
+    let one = [&args[..], &["--arm", "state-2d"]].concat();
+    let o = run(&one);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("state-2d: eval done earlier"), "{t}");
+    assert!(!t.contains("state-none:"), "only the named arm: {t}");
+    let o = run(&[&args[..], &["--arm", "nope"]].concat());
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--arm nope: ") && text(&o).contains("state-none, state-2d"),
+        "{}",
+        text(&o)
+    );
+
     // A bad plan is refused in one line before any job.
     std::fs::write(
         &plan,

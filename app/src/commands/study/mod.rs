@@ -29,6 +29,10 @@ pub struct StudyArgs {
     /// Run only every N-th arm from the I-th (`I/N`, I from 0): one machine of N.
     #[arg(long)]
     pub shard: Option<String>,
+    /// Run only the arms of these names (repeatable; with `--shard`, shard what is left):
+    /// re-run one arm, or the cheap arms first. The report still lists every arm.
+    #[arg(long = "arm", value_name = "NAME")]
+    pub arms: Vec<String>,
     /// Only join what the arms' folders hold into the report and figures (after the shards).
     #[arg(long)]
     pub report: bool,
@@ -47,16 +51,29 @@ pub fn run(args: &StudyArgs) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     crate::files::write_bytes(&out.join("plan.toml"), toml::to_string(&plan)?)?;
     if !args.report {
-        let arms = match &args.shard {
-            Some(s) => {
-                let (i, n) = crate::args::parse_shard(s)?;
-                plan.shard(i, n)
+        let mut arms: Vec<&Arm> = plan.arms.iter().collect();
+        if !args.arms.is_empty() {
+            if let Some(bad) = args
+                .arms
+                .iter()
+                .find(|n| !arms.iter().any(|a| &a.name == *n))
+            {
+                let names: Vec<&str> = arms.iter().map(|a| a.name.as_str()).collect();
+                bail!(
+                    "--arm {bad}: {} has no such arm (its arms: {})",
+                    args.plan.display(),
+                    names.join(", ")
+                );
             }
-            None => plan.arms.iter().collect(),
-        };
+            arms.retain(|a| args.arms.contains(&a.name));
+        }
+        if let Some(s) = &args.shard {
+            let (i, n) = crate::args::parse_shard(s)?;
+            arms = arms.into_iter().skip(i).step_by(n).collect();
+        }
         let interrupted = crate::term::on_interrupt()?;
         let bar = crate::term::bar(3 * arms.len() as u64, "stages");
-        for arm in arms {
+        for arm in &arms {
             if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
                 bail!("interrupted: run the same command again to continue");
             }
@@ -64,10 +81,12 @@ pub fn run(args: &StudyArgs) -> Result<()> {
             crate::fault::point("study:arm-done");
         }
         bar.finish_and_clear();
-        if args.shard.is_some() {
+        if args.shard.is_some() || !args.arms.is_empty() {
+            let what: Vec<&str> = arms.iter().map(|a| a.name.as_str()).collect();
             eprintln!(
-                "study: shard {} done; after every shard, `slotscope study {} --out {} --report`",
-                args.shard.as_deref().unwrap_or(""),
+                "study: {} done (shard {}); after every shard and arm, `slotscope study {} --out {} --report`",
+                what.join(", "),
+                args.shard.as_deref().unwrap_or("all"),
                 args.plan.display(),
                 out.display()
             );

@@ -147,11 +147,6 @@ impl Plan {
         }
         Ok(())
     }
-
-    /// The arms shard `i` of `n` runs (round robin, in plan order).
-    pub fn shard(&self, i: usize, n: usize) -> Vec<&Arm> {
-        self.arms.iter().skip(i).step_by(n).collect()
-    }
 }
 
 impl Arm {
