@@ -122,10 +122,24 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         let closest = a["closest_median_m"].as_f64().unwrap();
         assert!((closest - 0.5 * (d[0] + d[1])).abs() < 1e-12, "{a}");
         assert!(closest > 0.0 && closest < 1.0, "{a}");
+        let csv = std::fs::read_to_string(
+            out.join(format!("arms/{}/run/loss.csv", a["arm"].as_str().unwrap())),
+        )
+        .unwrap();
+        let last: f64 = csv
+            .lines()
+            .last()
+            .unwrap()
+            .split(',')
+            .nth(1)
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert_eq!(a["final_loss"].as_f64(), Some(last), "{a}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| state-2d | state | 2d-approx |"), "{md}");
-    assert!(md.contains("| grasped | closest cm |"), "{md}");
+    assert!(md.contains("| grasped | closest cm | train loss |"), "{md}");
     for png in ["success.png", "taxonomy.png"] {
         let img = image::open(out.join(png)).unwrap_or_else(|e| panic!("{png}: {e}"));
         assert_eq!((img.width(), img.height()), (960, 540), "{png}");

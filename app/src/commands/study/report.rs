@@ -35,6 +35,9 @@ pub struct Row {
     pub grasped: u64,
     /// Median over the counted episodes of the closest TCP-to-goal approach (m).
     pub closest_median_m: f64,
+    /// The training loss of the last epoch (`run/loss.csv`): how well the arm's tokens fit
+    /// the demos, beside how well its policy then acts.
+    pub final_loss: f64,
     /// Wall seconds per stage (features, train, eval) on this machine.
     pub seconds: BTreeMap<String, f64>,
     pub paper_mean: Option<f64>,
@@ -87,6 +90,7 @@ fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
         failures: CLASSES.iter().map(|c| (c.to_string(), 0)).collect(),
         grasped: 0,
         closest_median_m: f64::NAN,
+        final_loss: last_loss(&d.run.join("loss.csv")),
         seconds: read_json(&d.logs.join("seconds.json"))
             .and_then(|v| serde_json::from_value(v).ok())
             .unwrap_or_default(),
@@ -140,6 +144,19 @@ fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
     Ok(row)
 }
 
+/// The `loss` of the last row of a `loss.csv` (`epoch,loss`); NaN when there is none.
+fn last_loss(path: &Path) -> f64 {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .skip(1)
+                .filter_map(|l| l.split(',').nth(1)?.trim().parse().ok())
+                .last()
+        })
+        .unwrap_or(f64::NAN)
+}
+
 fn pct(mean: f64, std: Option<f64>) -> String {
     match std {
         _ if mean.is_nan() => "—".into(),
@@ -169,6 +186,7 @@ pub fn table(rows: &[Row]) -> comfy_table::Table {
         "Idle",
         "grasped",
         "closest cm",
+        "train loss",
         "train min",
         "eval min",
     ]);
@@ -205,6 +223,11 @@ fn cells(r: &Row) -> Vec<String> {
         } else {
             format!("{:.1}", 100.0 * r.closest_median_m)
         },
+        if r.final_loss.is_nan() {
+            "—".into()
+        } else {
+            format!("{:.3}", r.final_loss)
+        },
         minutes(r, "train"),
         minutes(r, "eval"),
     ]
@@ -221,7 +244,8 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
          (chooses the checkpoint, not reported), then {} blocks × {} held-out episodes on the \
          seeds after it, {} steps at most. Success is mean ± std over the blocks (percent); \
          the taxonomy counts are summed over the blocks; `grasped` counts the reported episodes \
-         that grasped at some step, `closest cm` is their median closest TCP-to-goal approach.\n",
+         that grasped at some step, `closest cm` is their median closest TCP-to-goal approach; `train loss` is the \
+         last epoch's.\n",
         b.demos,
         b.preset,
         b.epochs,
@@ -236,9 +260,9 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
     );
     let _ = writeln!(
         md,
-        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | grasped | closest cm | train min | eval min |"
+        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | grasped | closest cm | train loss | train min | eval min |"
     );
-    let _ = writeln!(md, "|{}", "---|".repeat(15));
+    let _ = writeln!(md, "|{}", "---|".repeat(16));
     for r in rows {
         let _ = writeln!(md, "| {} |", cells(r).join(" | "));
     }
