@@ -135,7 +135,11 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
             .unwrap()
             .parse()
             .unwrap();
-        assert_eq!(a["final_loss"].as_f64(), Some(last), "{a}");
+        // serde_json's default float parsing may land one ulp off the written value.
+        assert!(
+            (a["final_loss"].as_f64().unwrap() - last).abs() < 1e-12,
+            "{a}"
+        );
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| state-2d | state | 2d-approx |"), "{md}");
