@@ -183,6 +183,76 @@ fn frames_feed_train_encoder_and_features() {
     assert!(rows
         .iter()
         .any(|r| r["camera"] == "base_camera" && r["env"] == "PickCube-v1"));
+    // Fine-tuning from it with the position term: the state tokens of the same demo give the
+    // cube's position; the term falls, and the start is the trained encoder (its mask part
+    // starts below the fresh run's).
+    let state = dir.join("state");
+    let o = run(&[
+        "features",
+        "--demos",
+        demos.to_str().unwrap(),
+        "--encoder",
+        "state",
+        "--out",
+        state.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let tuned = dir.join("enc_pos");
+    let o = run(&[
+        "train-encoder",
+        "--frames",
+        frames.to_str().unwrap(),
+        "--positions",
+        state.to_str().unwrap(),
+        "--init",
+        a.join("encoder.safetensors").to_str().unwrap(),
+        "--stride",
+        "5",
+        "--epochs",
+        "3",
+        "--batch-size",
+        "4",
+        "--lr",
+        "3e-3",
+        "--out",
+        tuned.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let tinfo: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("train.json")).unwrap()).unwrap();
+    let curve = |k: &str| -> Vec<f64> {
+        tinfo[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e[1].as_f64().unwrap())
+            .collect()
+    };
+    let (total, pos) = (curve("loss"), curve("position_loss"));
+    assert!(pos[2] < pos[0], "the position term falls: {pos:?}");
+    assert!(
+        total[0] - pos[0] < loss[0],
+        "--init starts from the trained encoder: mask part {} vs fresh {}",
+        total[0] - pos[0],
+        loss[0]
+    );
+    let o = run(&[
+        "train-encoder",
+        "--frames",
+        frames.to_str().unwrap(),
+        "--positions",
+        state.to_str().unwrap(),
+        "--positions",
+        state.to_str().unwrap(),
+        "--out",
+        dir.join("enc_bad").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("one `features --encoder state` folder per --frames folder"),
+        "{}",
+        text(&o)
+    );
     let weights = a.join("encoder.safetensors");
     let feats = |src: &str, path: &std::path::Path, out: &str| {
         let out = dir.join(out);

@@ -8,6 +8,13 @@
 //! against the patch labels of [`crate::binding::pool_segmentation`] — the labels the
 //! binding IoU is measured on. The weights lift the rare, small objects (the cube covers
 //! 1–3 of 196 patches).
+//!
+//! Masks alone say *which* patches a slot holds, not *where* its object is to the centimetre a
+//! grasp needs: the mask-trained slots place the cube within ~3.7 cm (a ridge probe). So an
+//! optional second term, [`position_loss`], asks a linear read-out of the cube's and the goal's
+//! slot for the object's world position (privileged too, training only; the read-out is
+//! discarded), which the frozen ViT of DINO brings from its pre-training and this 3-block one
+//! cannot learn from masks.
 
 use crate::segmentation::ObjectClass;
 use candle_core::{bail, DType, Result, Tensor, D};
@@ -75,6 +82,23 @@ pub fn mask_loss(masks: &Tensor, roles: &Tensor, weights: &Tensor) -> Result<Ten
     (nll * &w)?.sum_all()? / w.sum_all()?.to_scalar::<f32>()? as f64
 }
 
+/// Mean squared error over the images where the object is in view: `pred, target [B, 3]`
+/// (z-scored positions), `present [B]` (1 or 0). Zero when it is nowhere in view.
+pub fn position_loss(pred: &Tensor, target: &Tensor, present: &Tensor) -> Result<Tensor> {
+    let (b, c) = pred.dims2()?;
+    if target.dims() != [b, c] || present.dims() != [b] {
+        bail!(
+            "position_loss: pred {:?}, target {:?}, present {:?}",
+            pred.dims(),
+            target.dims(),
+            present.dims()
+        );
+    }
+    let n = present.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+    let sq = (pred - target)?.sqr()?.sum(D::Minus1)?;
+    (sq * present)?.sum_all()? / (n * c as f64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -104,5 +128,23 @@ mod tests {
             .unwrap();
         let want = (-(0.8f64 + 1e-6).ln() - 3.0 * (0.25f64 + 1e-6).ln()) / 4.0;
         assert!((got as f64 - want).abs() < 1e-5, "{got} vs {want}");
+    }
+
+    #[test]
+    fn position_loss_averages_the_images_in_view_only() {
+        let d = Device::Cpu;
+        let pred = Tensor::new(&[[1f32, 0.0, 0.0], [0.0, 0.0, 0.0], [5.0, 5.0, 5.0]], &d).unwrap();
+        let target =
+            Tensor::new(&[[0f32, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 0.0]], &d).unwrap();
+        let present = Tensor::new(&[1f32, 1.0, 0.0], &d).unwrap();
+        let got = position_loss(&pred, &target, &present)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        // (1 + 4) over 2 images × 3 axes; the third image is out of view.
+        assert!((got - 5.0 / 6.0).abs() < 1e-6, "{got}");
+        let none = Tensor::zeros(3, DType::F32, &d).unwrap();
+        let zero = position_loss(&pred, &target, &none).unwrap();
+        assert_eq!(zero.to_scalar::<f32>().unwrap(), 0.0);
     }
 }

@@ -6,6 +6,14 @@
 //! (`--out`): `encoder.safetensors` in SPOT's key naming
 //! (`encoder.*`, `slot_attn.*`, loaded by the same code as the released SPOT checkpoint),
 //! `train.json` (command, data, time, loss curve, binding), `binding.md`.
+//!
+//! With `--positions` (state features of the same demos, `features --encoder state`) a second
+//! term asks the cube's and the goal's slot for the object's world position
+//! ([`slotscope_core::encoders::supervision::position_loss`]); `--init` fine-tunes an
+//! existing spot-small checkpoint instead of starting from a seeded one.
+
+mod images;
+mod positions;
 
 use crate::args::EncoderArg;
 use anyhow::{bail, Context, Result};
@@ -13,15 +21,16 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use clap::Args;
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
+pub use images::ImageSet;
+use positions::PositionHeads;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use slotscope_core::binding::{BindingTable, OBJECTS};
-use slotscope_core::encoders::supervision::{class_weights, mask_loss, slot_of};
+use slotscope_core::encoders::supervision::{class_weights, mask_loss, position_loss};
 use slotscope_core::encoders::PATCHES;
-use slotscope_core::encoders::{plain_error, preprocess_u8, Encoder, EncoderKind, IMAGE_SIZE};
+use slotscope_core::encoders::{plain_error, Encoder, EncoderKind};
 use slotscope_core::nn::init::{seeded, Fill};
 use slotscope_core::nn::optim::AdamW;
-use slotscope_core::segmentation::ObjectClass;
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -73,98 +82,44 @@ pub struct TrainEncoderArgs {
     /// scripts/train_bundled.sh for that).
     #[arg(long)]
     pub out: PathBuf,
+    /// Start from this spot-small checkpoint (`encoder.safetensors`) instead of a seeded one.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// `features --encoder state` folders of the same demos, one per --frames folder in its
+    /// order: adds the position term (cube and goal slot → world position).
+    #[arg(long)]
+    pub positions: Vec<PathBuf>,
+    /// Weight of the position term against the mask cross-entropy.
+    #[arg(long, default_value_t = 1.0)]
+    pub position_weight: f64,
 }
 
-const PIXELS: usize = IMAGE_SIZE * IMAGE_SIZE * 3;
-/// Images (one camera each) with their patch roles, from one or more frames folders.
-pub struct ImageSet {
-    rgb: Vec<u8>,
-    /// Slot role per patch ([`slot_of`]).
-    roles: Vec<u32>,
-    /// Object class per patch (for the binding IoU).
-    labels: Vec<ObjectClass>,
-    /// (folder's env, camera index) of each image.
-    source: Vec<(String, usize)>,
-}
-
-impl ImageSet {
-    pub fn len(&self) -> usize {
-        self.source.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.source.is_empty()
-    }
-
-    /// Every `stride`-th step of every shard of `dirs`, both cameras.
-    pub fn load(dirs: &[PathBuf], stride: usize, max_per_dir: Option<usize>) -> Result<ImageSet> {
-        let mut set = ImageSet {
-            rgb: Vec::new(),
-            roles: Vec::new(),
-            labels: Vec::new(),
-            source: Vec::new(),
+/// Overwrites the freshly built variables with a spot-small checkpoint's (SPOT's names).
+fn load_init(varmap: &VarMap, path: &std::path::Path) -> Result<()> {
+    let file = candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("cannot read --init {}", path.display()))?;
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        let key = match name.strip_prefix("vit.") {
+            Some(rest) => format!("encoder.{rest}"),
+            None => name.clone(),
         };
-        for dir in dirs {
-            let manifest: serde_json::Value = serde_json::from_str(
-                &std::fs::read_to_string(dir.join("frames.json")).with_context(|| {
-                    format!(
-                        "{}: no frames.json (make it with `slotscope frames`)",
-                        dir.display()
-                    )
-                })?,
-            )?;
-            let env = manifest["env"].as_str().unwrap_or("?").to_owned();
-            let mut shards = crate::data::shards(dir)?;
-            if let Some(n) = max_per_dir {
-                shards.truncate(n);
-            }
-            for path in shards {
-                let t = candle_core::safetensors::load(&path, &Device::Cpu)
-                    .with_context(|| format!("cannot read {}", path.display()))?;
-                let (rgb, labels) = match (t.get("rgb"), t.get("labels")) {
-                    (Some(r), Some(l)) => (r, l),
-                    _ => bail!("{}: not a frames shard (no rgb/labels)", path.display()),
-                };
-                let (steps, cams, _, _, _) = rgb.dims5()?;
-                let rgb = rgb.flatten_all()?.to_vec1::<u8>()?;
-                let labels = labels.flatten_all()?.to_vec1::<u8>()?;
-                for s in (0..steps).step_by(stride.max(1)) {
-                    for c in 0..cams {
-                        let i = s * cams + c;
-                        set.rgb
-                            .extend_from_slice(&rgb[i * PIXELS..(i + 1) * PIXELS]);
-                        for &l in &labels[i * PATCHES..(i + 1) * PATCHES] {
-                            let class = ObjectClass::ALL[l as usize];
-                            set.labels.push(class);
-                            set.roles.push(slot_of(class) as u32);
-                        }
-                        set.source.push((env.clone(), c));
-                    }
-                }
-            }
+        let t = file.get(&key).with_context(|| {
+            format!(
+                "--init {}: no {key}; pass a spot-small encoder.safetensors",
+                path.display()
+            )
+        })?;
+        if t.dims() != var.dims() {
+            bail!(
+                "--init {}: {key} is {:?}, spot-small needs {:?}",
+                path.display(),
+                t.dims(),
+                var.dims()
+            );
         }
-        Ok(set)
+        var.set(t)?;
     }
-
-    fn batch(&self, idx: &[usize], dev: &Device) -> Result<(Tensor, Tensor)> {
-        let mut rgb = Vec::with_capacity(idx.len() * PIXELS);
-        let mut roles = Vec::with_capacity(idx.len() * PATCHES);
-        for &i in idx {
-            rgb.extend_from_slice(&self.rgb[i * PIXELS..(i + 1) * PIXELS]);
-            roles.extend_from_slice(&self.roles[i * PATCHES..(i + 1) * PATCHES]);
-        }
-        let s = IMAGE_SIZE;
-        let pixels = preprocess_u8(&Tensor::from_vec(rgb, (idx.len(), s, s, 3), dev)?)?;
-        Ok((pixels, Tensor::from_vec(roles, (idx.len(), PATCHES), dev)?))
-    }
-
-    fn role_counts(&self) -> [u64; 7] {
-        let mut c = [0u64; 7];
-        for &r in &self.roles {
-            c[r as usize] += 1;
-        }
-        c
-    }
+    Ok(())
 }
 
 /// Mean best-slot IoU per object, per (env, camera): the binding of the recordings issue,
@@ -303,7 +258,7 @@ pub fn binding(args: &BindingArgs) -> Result<()> {
         (None, None) => bail!("--encoder {kind} needs --weights"),
     };
     let encoder = crate::tokens::load_encoder(kind, &weights, &Device::Cpu)?;
-    let set = ImageSet::load(&args.frames, args.stride, None)?;
+    let set = ImageSet::load(&args.frames, args.stride, None, &[])?;
     let rows = binding_report(&encoder, &set, &CAMERAS.map(String::from))?;
     println!("{}", binding_table(&rows, false));
     if let Some(out) = &args.out {
@@ -327,8 +282,8 @@ pub fn run(args: &TrainEncoderArgs) -> Result<()> {
 fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
     let weights = args.out.join("encoder.safetensors");
     let start = Instant::now();
-    let train = ImageSet::load(&args.frames, args.stride, args.max_demos)?;
-    let heldout = ImageSet::load(&args.heldout, args.heldout_stride, None)?;
+    let train = ImageSet::load(&args.frames, args.stride, args.max_demos, &args.positions)?;
+    let heldout = ImageSet::load(&args.heldout, args.heldout_stride, None, &[])?;
     if train.is_empty() {
         bail!("no training images in --frames");
     }
@@ -345,11 +300,32 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
         "training".into(),
     )?;
     init_weights(&varmap, args.seed)?;
+    if let Some(init) = &args.init {
+        load_init(&varmap, init)?;
+    }
+    let aux = VarMap::new();
+    let heads = if train.has_positions() {
+        Some(PositionHeads::new(
+            kind.token_dim(),
+            VarBuilder::from_varmap(&aux, DType::F32, &dev),
+        )?)
+    } else {
+        None
+    };
+    let stats = train.position_stats();
     let counts = train.role_counts();
     let w = class_weights(&counts);
     let weights_t = Tensor::new(&w, &dev)?;
+    let mut vars = varmap.data().lock().unwrap().clone();
+    vars.extend(
+        aux.data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (format!("aux.{k}"), v.clone())),
+    );
     let mut opt = AdamW::new(
-        &varmap.data().lock().unwrap(),
+        &vars,
         candle_nn::ParamsAdamW {
             lr: args.lr,
             weight_decay: 0.0,
@@ -366,12 +342,13 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
         w.map(|x| (x * 100.0).round() / 100.0)
     );
     let mut curve = Vec::new();
+    let mut position_curve = Vec::new();
     let mut step = 0usize;
     for epoch in 1..=args.epochs {
         let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed ^ ((epoch as u64) << 32));
         let mut order: Vec<usize> = (0..train.len()).collect();
         order.shuffle(&mut rng);
-        let (mut sum, mut n) = (0.0, 0usize);
+        let (mut sum, mut n, mut pos_sum) = (0.0, 0usize, 0.0);
         for chunk in order.chunks(args.batch_size) {
             // Linear warm-up over the first 5 % of steps, then cosine decay to 10 %.
             let warm = (total_steps / 20).max(1);
@@ -383,11 +360,20 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
             };
             opt.set_learning_rate(lr);
             let (pixels, roles) = train.batch(chunk, &dev)?;
-            let masks = encoder
-                .encode(&pixels)?
-                .masks
-                .expect("spot-small has slots");
-            let loss = mask_loss(&masks, &roles, &weights_t)?;
+            let out = encoder.encode(&pixels)?;
+            let masks = out.masks.as_ref().expect("spot-small has slots");
+            let mut loss = mask_loss(masks, &roles, &weights_t)?;
+            if let Some(heads) = &heads {
+                let (pos, seen, base) = train.targets(chunk, &stats, &dev)?;
+                let mut term = Tensor::zeros((), DType::F32, &dev)?;
+                for (k, pred) in heads.forward(&out.tokens, &base)?.iter().enumerate() {
+                    let target = pos.narrow(1, 3 * k, 3)?;
+                    let present = seen.narrow(1, k, 1)?.squeeze(1)?;
+                    term = (term + position_loss(pred, &target, &present)?)?;
+                }
+                pos_sum += term.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+                loss = (loss + (term * args.position_weight)?)?;
+            }
             opt.backward_step(&loss)?;
             let l = loss.to_scalar::<f32>()? as f64;
             sum += l * chunk.len() as f64;
@@ -397,11 +383,20 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
             bar.inc(1);
         }
         curve.push((epoch, sum / n as f64));
+        let pos_note = if heads.is_some() {
+            position_curve.push((epoch, pos_sum / n as f64));
+            format!(", position term {:.4}", pos_sum / n as f64)
+        } else {
+            String::new()
+        };
         if !bar.is_hidden() {
-            bar.println(format!("epoch {epoch}: mean loss {:.4}", sum / n as f64));
+            bar.println(format!(
+                "epoch {epoch}: mean loss {:.4}{pos_note}",
+                sum / n as f64
+            ));
         } else {
             eprintln!(
-                "epoch {epoch}: mean loss {:.4} ({:.0} s)",
+                "epoch {epoch}: mean loss {:.4}{pos_note} ({:.0} s)",
                 sum / n as f64,
                 start.elapsed().as_secs_f64()
             );
@@ -437,7 +432,17 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
         "encoder": kind.id(),
         "vit": kind.vit_config(),
         "slot_attention": kind.slot_config(),
-        "objective": "slot-mask cross-entropy against the simulator segmentation pooled to 14×14 (privileged supervision), one role per slot",
+        "objective": if heads.is_some() {
+            "slot-mask cross-entropy against the simulator segmentation pooled to 14×14, plus the position term: a per-camera linear read-out of the cube's and the goal's slot regresses its z-scored world position (both privileged supervision), one role per slot"
+        } else {
+            "slot-mask cross-entropy against the simulator segmentation pooled to 14×14 (privileged supervision), one role per slot"
+        },
+        "init": args.init,
+        "positions": args.positions,
+        "position_weight": heads.as_ref().map(|_| args.position_weight),
+        "position_mean": heads.as_ref().map(|_| stats.0),
+        "position_std": heads.as_ref().map(|_| stats.1),
+        "position_loss": position_curve,
         "slot_roles": slotscope_core::encoders::supervision::SLOT_ROLES.iter().map(|c| c.name()).collect::<Vec<_>>(),
         "role_weights": w,
         "frames": args.frames,
