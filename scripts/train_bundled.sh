@@ -39,6 +39,16 @@ RAYON_NUM_THREADS=1 $S train-encoder \
   --epochs "$ENC_EPOCHS" --heldout "$DATA/frames/heldout-PickCube-v1" --heldout "$DATA/frames/heldout-StackCube-v1" \
   --heldout-stride 2 --out "$OUT/spot-small"
 
+# 3b. spot-small-pos: the encoder fine-tuned with the position term (the cube's and the goal's
+#     slot regress their world position; the state tokens of the same demos give it), on the
+#     renders of demos 0-199 — not the pixel policy's encoder, the study's
+#     (docs/study/demos-probe-slots-pos.toml).
+$S features --demos "$DATA/demos/PickCube-v1" --limit 200 --encoder state --out "$DATA/features/state-enc"
+$S train-encoder --frames "$DATA/frames/PickCube-v1" --positions "$DATA/features/state-enc" --max-demos 200 \
+  --stride 2 --epochs 8 --init "$OUT/spot-small/encoder.safetensors" --lr 1e-3 --out "$OUT/spot-small-pos"
+$S binding --frames "$DATA/frames/heldout-PickCube-v1" --stride 2 \
+  --weights "$OUT/spot-small-pos/encoder.safetensors" --out "$OUT/spot-small-pos/binding.md"
+
 # 4. Features from the cached renders, then behaviour cloning with the 2d-exact goal.
 for i in 0 1; do
   RAYON_NUM_THREADS=1 $S features --frames "$DATA/frames/PickCube-v1" --shard "$i/2" --encoder spot-small \
@@ -85,7 +95,8 @@ run["features"] = "data/bundled/features/state (scripts/train_bundled.sh)"
 run["checkpoint"] = sys.argv[3].rsplit("/", 1)[-1]
 json.dump(run, open(sys.argv[2], "w"), indent=2)
 PY
-(cd "$OUT" && sha256sum spot-small/encoder.safetensors spot-small/train.json pickcube-policy/run.json \
+(cd "$OUT" && sha256sum spot-small/encoder.safetensors spot-small/train.json \
+  spot-small-pos/encoder.safetensors spot-small-pos/train.json pickcube-policy/run.json \
   pickcube-policy/seeds.json pickcube-policy/ckpt/model.safetensors pickcube-policy/ckpt/config.json \
   pickcube-policy/ckpt/normalization.json pickcube-state-policy/run.json pickcube-state-policy/seeds.json \
   pickcube-state-policy/ckpt/model.safetensors pickcube-state-policy/ckpt/config.json \
