@@ -258,6 +258,18 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
         b.block_episodes,
         b.max_steps
     );
+    // The pixel arms' backbone: the plan's `weights`, else the bundled spot-small.
+    if plan.arms.iter().any(|a| a.encoder != "state") {
+        let w = plan
+            .weights
+            .clone()
+            .unwrap_or_else(crate::assets::encoder_weights);
+        let _ = writeln!(
+            md,
+            "Pixel arms' encoder weights: `{}`.\n",
+            crate::assets::shown(&w)
+        );
+    }
     let _ = writeln!(
         md,
         "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | grasped | closest cm | train loss | train min | eval min |"
