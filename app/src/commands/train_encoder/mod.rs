@@ -94,15 +94,20 @@ pub struct TrainEncoderArgs {
     pub position_weight: f64,
 }
 
+/// A variable's name in SPOT's checkpoint naming (`vit.*` → `encoder.*`; the rest as is).
+fn spot_key(name: &str) -> String {
+    match name.strip_prefix("vit.") {
+        Some(rest) => format!("encoder.{rest}"),
+        None => name.to_owned(),
+    }
+}
+
 /// Overwrites the freshly built variables with a spot-small checkpoint's (SPOT's names).
 fn load_init(varmap: &VarMap, path: &std::path::Path) -> Result<()> {
     let file = candle_core::safetensors::load(path, &Device::Cpu)
         .with_context(|| format!("cannot read --init {}", path.display()))?;
     for (name, var) in varmap.data().lock().unwrap().iter() {
-        let key = match name.strip_prefix("vit.") {
-            Some(rest) => format!("encoder.{rest}"),
-            None => name.clone(),
-        };
+        let key = spot_key(name);
         let t = file.get(&key).with_context(|| {
             format!(
                 "--init {}: no {key}; pass a spot-small encoder.safetensors",
@@ -236,13 +241,7 @@ fn spot_named(varmap: &VarMap) -> Result<HashMap<String, Tensor>> {
     let data = varmap.data().lock().unwrap();
     Ok(data
         .iter()
-        .map(|(k, v)| {
-            let name = match k.strip_prefix("vit.") {
-                Some(rest) => format!("encoder.{rest}"),
-                None => k.clone(),
-            };
-            (name, v.as_tensor().clone())
-        })
+        .map(|(k, v)| (spot_key(k), v.as_tensor().clone()))
         .collect())
 }
 
