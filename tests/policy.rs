@@ -204,10 +204,8 @@ fn every_parameter_gets_a_gradient() {
     assert!(data.len() > 20);
 }
 
-#[test]
-fn train_learns_a_synthetic_task_and_checkpoints_load() {
-    use std::collections::HashMap;
-    let dir = scratch("train");
+/// `DIR/features`: what `slotscope features` writes, for a synthetic task.
+fn synthetic_features(dir: &Path) -> PathBuf {
     let feats = dir.join("features");
     std::fs::create_dir_all(&feats).unwrap();
     let dev = Device::Cpu;
@@ -256,6 +254,14 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         r#"{"env": "PickCube-v1", "encoder": "synthetic", "weights": "", "demos": [{"seed": 0}, {"seed": 1}, {"seed": 2}, {"seed": 3}]}"#,
     )
     .unwrap();
+    feats
+}
+
+#[test]
+fn train_learns_a_synthetic_task_and_checkpoints_load() {
+    let dir = scratch("train");
+    let feats = synthetic_features(&dir);
+    let dev = Device::Cpu;
     let out = dir.join("run");
     let o = run(&[
         "train",
@@ -419,6 +425,68 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         trainer["optimizer_steps"],
         44 * 8,
         "120 samples / 16 = 8 steps per epoch"
+    );
+}
+
+#[test]
+fn training_with_dropout_repeats_from_its_seed_and_through_a_resume() {
+    let dir = scratch("train-seeded");
+    let feats = synthetic_features(&dir);
+    let dev = Device::Cpu;
+    // Dropout at 0.3 (every dropout site draws masks), 3 epochs of 8 steps.
+    let train = |out: &str, epochs: &str, seed: &str, resume: bool| {
+        let out = dir.join(out);
+        let mut args = vec![
+            "train",
+            "--features",
+            feats.to_str().unwrap(),
+            "--config",
+            "tiny",
+            "--epochs",
+            epochs,
+            "--save-every",
+            "1",
+            "--batch-size",
+            "16",
+            "--lr",
+            "3e-3",
+            "--dropout",
+            "0.3",
+            "--seed",
+            seed,
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        let o = run(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        out
+    };
+    let weights = |run: &Path| -> Vec<(String, Vec<f32>)> {
+        let mut w: Vec<_> =
+            candle_core::safetensors::load(run.join("ckpt_0003/model.safetensors"), &dev)
+                .unwrap()
+                .into_iter()
+                .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+                .collect();
+        w.sort_by(|a, b| a.0.cmp(&b.0));
+        w
+    };
+    let a = weights(&train("a", "3", "5", false));
+    assert_eq!(
+        weights(&train("b", "3", "5", false)),
+        a,
+        "one seed, one run"
+    );
+    // Stopped after epoch 2 and resumed: the masks of epoch 3 are the unbroken run's.
+    train("c", "2", "5", false);
+    assert_eq!(weights(&train("c", "3", "5", true)), a, "the resumed run");
+    assert_ne!(
+        weights(&train("d", "3", "6", false)),
+        a,
+        "another seed, another run"
     );
 }
 

@@ -389,6 +389,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let (mut sum, mut count) = (0.0f64, 0usize);
         for chunk in order.chunks(args.batch_size) {
             let (inputs, target) = batch(&demos, chunk, &cfg, &norm, &dev)?;
+            // Dropout from (seed, step): a run repeats, and a resumed one draws as if unbroken.
+            slotscope_core::nn::ops::seed_dropout(args.seed ^ (opt.steps() as u64).rotate_left(32));
             let pred = policy.forward(&inputs, true)?;
             let loss = slotscope_core::policy::loss::bc_loss(&pred, &target)?;
             let value = loss.to_scalar::<f32>()?;

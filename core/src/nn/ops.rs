@@ -264,19 +264,50 @@ pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
     })
 }
 
+thread_local! {
+    /// The dropout stream of this thread: `None` draws each mask's seed from the OS.
+    static DROPOUT_STREAM: std::cell::Cell<Option<u64>> = const { std::cell::Cell::new(None) };
+}
+
+/// Seeds this thread's dropout masks, so a training run repeats: training calls it before each
+/// optimizer step with (training seed, step), which also makes a resumed run draw the masks an
+/// uninterrupted one would.
+pub fn seed_dropout(seed: u64) {
+    DROPOUT_STREAM.with(|s| s.set(Some(seed)));
+}
+
+/// The next mask's seed: splitmix64 over the seeded stream, or the OS's where unseeded.
+fn next_dropout_seed() -> u64 {
+    use rand::Rng;
+    DROPOUT_STREAM.with(|s| match s.get() {
+        None => rand::rng().random(),
+        Some(state) => {
+            let state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            s.set(Some(state));
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^ (z >> 31)
+        }
+    })
+}
+
+/// Values per generator in a dropout mask: each block from its own stream, so the mask
+/// depends on the seed only, not on how many threads draw it.
+const DROPOUT_BLOCK: usize = 4096;
+
 /// `n` inverted-dropout multipliers for `0 < p < 1`: each 0 with probability `p`, else
-/// `1/(1 − p)`, drawn on MKL's threads (each range from its own small fast generator, two
-/// 32-bit draws per 64-bit output).
+/// `1/(1 − p)`, drawn on MKL's threads (each block of [`DROPOUT_BLOCK`] from its own small
+/// fast generator, two 32-bit draws per 64-bit output).
 pub(crate) fn dropout_mask(n: usize, p: f32) -> Vec<f32> {
-    use rand::{Rng, RngCore, SeedableRng};
-    let seed: u64 = rand::rng().random();
+    use rand::{RngCore, SeedableRng};
+    let seed = next_dropout_seed();
     let scale = 1.0 / (1.0 - p);
     // A value is kept where its 32-bit draw is at least p · 2³².
     let threshold = (f64::from(p) * 4294967296.0).round() as u32;
     let keep = |r: u32| if r >= threshold { scale } else { 0.0 };
-    let mut mask = scratch(n);
-    par_rows(&mut mask, 1, |range, m| {
-        let stream = (range.start as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let fill = |block: usize, m: &mut [f32]| {
+        let stream = (block as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
         let mut rng = rand::rngs::SmallRng::seed_from_u64(seed ^ stream);
         let mut pairs = m.chunks_exact_mut(2);
         for pair in &mut pairs {
@@ -287,7 +318,16 @@ pub(crate) fn dropout_mask(n: usize, p: f32) -> Vec<f32> {
         for v in pairs.into_remainder() {
             *v = keep(rng.next_u32());
         }
+    };
+    let mut mask = scratch(n);
+    let whole = n / DROPOUT_BLOCK;
+    let (head, tail) = mask.split_at_mut(whole * DROPOUT_BLOCK);
+    par_rows(head, DROPOUT_BLOCK, |range, m| {
+        for (block, m) in range.zip(m.chunks_exact_mut(DROPOUT_BLOCK)) {
+            fill(block, m);
+        }
     });
+    fill(whole, tail);
     mask
 }
 
@@ -472,6 +512,22 @@ mod tests {
     }
 
     #[test]
+    fn seeded_dropout_masks_repeat_and_ignore_the_thread_split() {
+        let n = 5 * DROPOUT_BLOCK + 17;
+        seed_dropout(7);
+        let (a, b) = (dropout_mask(n, 0.1), dropout_mask(n, 0.1));
+        assert_ne!(a, b, "successive masks of one stream differ");
+        seed_dropout(7);
+        assert_eq!(dropout_mask(n, 0.1), a, "the same seed, the same mask");
+        // A longer mask splits into other thread ranges, yet starts with the same values.
+        seed_dropout(7);
+        let long = dropout_mask(3 * n, 0.1);
+        assert_eq!(&long[..n], &a[..]);
+        seed_dropout(8);
+        assert_ne!(dropout_mask(n, 0.1), a, "another seed, another mask");
+    }
+
+    #[test]
     fn dropout_keeps_its_mask_for_the_gradient() {
         let d = Device::Cpu;
         // Large enough that the mask is drawn on several threads.
@@ -485,7 +541,7 @@ mod tests {
         let share = kept.iter().filter(|k| **k).count() as f64 / kept.len() as f64;
         // 320k draws: the kept share within ~10 standard deviations (7.7e-4) of 1 − p.
         assert!((share - 0.75).abs() < 0.008, "kept {share}");
-        // Each thread's range from its own stream: the halves' masks differ.
+        // Each block from its own stream: the halves' masks differ.
         let half = kept.len() / 2;
         assert_ne!(kept[..half], kept[half..2 * half]);
         for ((x, y), k) in xv.iter().zip(&yv).zip(&kept) {
