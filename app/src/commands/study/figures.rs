@@ -43,6 +43,17 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
     staged("taxonomy.png", &|p| taxonomy(plan, rows, p))
 }
 
+fn title(name: &str, what: &str) -> String {
+    format!("{name}: {what}")
+}
+
+/// The caption's font size: 24 px, smaller for a long plan name, so the title fits the width
+/// (DejaVu Sans averages ~0.55 em per character; the longer of the two titles is 22 more).
+fn title_size(name: &str) -> u32 {
+    let chars = name.chars().count() as u32 + 22;
+    (SIZE.0 - 60).div_euclid(chars * 11 / 20).clamp(12, 24)
+}
+
 fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
     move |v| match v {
         SegmentValue::CenterOf(i) if (*i as usize) < rows.len() => rows[*i as usize].arm.clone(),
@@ -53,11 +64,13 @@ fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
 fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE)?;
+    // The legend in a strip below, where no bar or cross can be.
+    let (plot, strip) = root.split_vertically(SIZE.1 - 36);
     let n = rows.len() as i32;
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(&plot)
         .caption(
-            format!("{}: success per arm", plan.name),
-            ("sans-serif", 24),
+            title(&plan.name, "success per arm"),
+            ("sans-serif", title_size(&plan.name)),
         )
         .margin(16)
         .x_label_area_size(60)
@@ -73,26 +86,23 @@ fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
         .label_style(("sans-serif", 15))
         .draw()?;
     let ours = RGBColor(31, 119, 180);
-    chart
-        .draw_series(
-            rows.iter()
-                .enumerate()
-                .filter(|(_, r)| r.done)
-                .map(|(i, r)| {
-                    let i = i as i32;
-                    let mut bar = Rectangle::new(
-                        [
-                            (SegmentValue::Exact(i), 0.0),
-                            (SegmentValue::Exact(i + 1), r.mean),
-                        ],
-                        ours.mix(0.8).filled(),
-                    );
-                    bar.set_margin(0, 0, 18, 18);
-                    bar
-                }),
-        )?
-        .label("slotscope (this machine)")
-        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], ours.filled()));
+    chart.draw_series(
+        rows.iter()
+            .enumerate()
+            .filter(|(_, r)| r.done)
+            .map(|(i, r)| {
+                let i = i as i32;
+                let mut bar = Rectangle::new(
+                    [
+                        (SegmentValue::Exact(i), 0.0),
+                        (SegmentValue::Exact(i + 1), r.mean),
+                    ],
+                    ours.mix(0.8).filled(),
+                );
+                bar.set_margin(0, 0, 18, 18);
+                bar
+            }),
+    )?;
     chart.draw_series(
         rows.iter()
             .enumerate()
@@ -108,24 +118,27 @@ fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
                 )
             }),
     )?;
-    chart
-        .draw_series(rows.iter().enumerate().filter_map(|(i, r)| {
-            r.paper_mean.map(|m| {
-                Cross::new(
-                    (SegmentValue::CenterOf(i as i32), m),
-                    8,
-                    RED.stroke_width(3),
-                )
-            })
-        }))?
-        .label("the paper (its analogue)")
-        .legend(|(x, y)| Cross::new((x + 7, y), 6, RED.stroke_width(3)));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
-        .draw()?;
+    chart.draw_series(rows.iter().enumerate().filter_map(|(i, r)| {
+        r.paper_mean.map(|m| {
+            Cross::new(
+                (SegmentValue::CenterOf(i as i32), m),
+                8,
+                RED.stroke_width(3),
+            )
+        })
+    }))?;
+    strip.draw(&Rectangle::new([(72, 8), (86, 22)], ours.filled()))?;
+    strip.draw(&Text::new(
+        "slotscope (this machine)",
+        (92, 7),
+        ("sans-serif", 15),
+    ))?;
+    strip.draw(&Cross::new((319, 15), 6, RED.stroke_width(3)))?;
+    strip.draw(&Text::new(
+        "the paper (its analogue)",
+        (332, 7),
+        ("sans-serif", 15),
+    ))?;
     root.present()?;
     Ok(())
 }
@@ -133,11 +146,13 @@ fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
 fn taxonomy(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE)?;
+    // The bars fill every column to 100 %: the legend goes in a strip below, not over them.
+    let (plot, strip) = root.split_vertically(SIZE.1 - 36);
     let n = rows.len() as i32;
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(&plot)
         .caption(
-            format!("{}: episodes by outcome", plan.name),
-            ("sans-serif", 24),
+            title(&plan.name, "episodes by outcome"),
+            ("sans-serif", title_size(&plan.name)),
         )
         .margin(16)
         .x_label_area_size(60)
@@ -163,40 +178,30 @@ fn taxonomy(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
     let names: Vec<&str> = std::iter::once("Success").chain(CLASSES).collect();
     for (k, name) in names.iter().enumerate() {
         let color = colors[k];
-        chart
-            .draw_series(
-                rows.iter()
-                    .enumerate()
-                    .filter(|(_, r)| r.episodes > 0)
-                    .map(|(i, r)| {
-                        let count = |j: usize| match j {
-                            0 => r.successes,
-                            j => r.failures[CLASSES[j - 1]],
-                        };
-                        let share = |j: usize| 100.0 * count(j) as f64 / r.episodes as f64;
-                        let below: f64 = (0..k).map(share).sum();
-                        let i = i as i32;
-                        let mut bar = Rectangle::new(
-                            [
-                                (SegmentValue::Exact(i), below),
-                                (SegmentValue::Exact(i + 1), below + share(k)),
-                            ],
-                            color.filled(),
-                        );
-                        bar.set_margin(0, 0, 18, 18);
-                        bar
-                    }),
-            )?
-            .label(*name)
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
+        chart.draw_series(rows.iter().enumerate().filter(|(_, r)| r.episodes > 0).map(
+            |(i, r)| {
+                let count = |j: usize| match j {
+                    0 => r.successes,
+                    j => r.failures[CLASSES[j - 1]],
+                };
+                let share = |j: usize| 100.0 * count(j) as f64 / r.episodes as f64;
+                let below: f64 = (0..k).map(share).sum();
+                let i = i as i32;
+                let mut bar = Rectangle::new(
+                    [
+                        (SegmentValue::Exact(i), below),
+                        (SegmentValue::Exact(i + 1), below + share(k)),
+                    ],
+                    color.filled(),
+                );
+                bar.set_margin(0, 0, 18, 18);
+                bar
+            },
+        ))?;
+        let x = 72 + 140 * k as i32;
+        strip.draw(&Rectangle::new([(x, 8), (x + 14, 22)], color.filled()))?;
+        strip.draw(&Text::new(*name, (x + 20, 7), ("sans-serif", 15)))?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
-        .draw()?;
     root.present()?;
     Ok(())
 }
