@@ -266,29 +266,24 @@ pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
 
 thread_local! {
     /// The dropout stream of this thread: `None` draws each mask's seed from the OS.
-    static DROPOUT_STREAM: std::cell::Cell<Option<u64>> = const { std::cell::Cell::new(None) };
+    static DROPOUT_STREAM: std::cell::RefCell<Option<rand::rngs::SmallRng>> =
+        const { std::cell::RefCell::new(None) };
 }
 
 /// Seeds this thread's dropout masks, so a training run repeats: training calls it before each
 /// optimizer step with (training seed, step), which also makes a resumed run draw the masks an
 /// uninterrupted one would.
 pub fn seed_dropout(seed: u64) {
-    DROPOUT_STREAM.with(|s| s.set(Some(seed)));
+    use rand::SeedableRng;
+    DROPOUT_STREAM.with(|s| *s.borrow_mut() = Some(rand::rngs::SmallRng::seed_from_u64(seed)));
 }
 
-/// The next mask's seed: splitmix64 over the seeded stream, or the OS's where unseeded.
+/// The next mask's seed: from the seeded stream, or the OS's where unseeded.
 fn next_dropout_seed() -> u64 {
-    use rand::Rng;
-    DROPOUT_STREAM.with(|s| match s.get() {
+    use rand::{Rng, RngCore};
+    DROPOUT_STREAM.with(|s| match s.borrow_mut().as_mut() {
+        Some(stream) => stream.next_u64(),
         None => rand::rng().random(),
-        Some(state) => {
-            let state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            s.set(Some(state));
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            z ^ (z >> 31)
-        }
     })
 }
 
