@@ -153,6 +153,85 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         assert!(colored > 10_000, "{png}: {colored} non-white pixels");
     }
 
+    // `--join` gathers arms of studies from their report.json into one report, pooled over
+    // seeds: here both arms are state tokens on one budget but differ in goal, so two lines.
+    let join = dir.join("together.toml");
+    let pick = |arm: &str, label: &str| {
+        format!(
+            "[[section.arm]]\nreport = \"{}\"\narm = \"{arm}\"\nlabel = \"{label}\"\n",
+            out.join("report.json").display()
+        )
+    };
+    std::fs::write(
+        &join,
+        format!(
+            "title = \"both\"\n[[section]]\nid = \"x\"\ntitle = \"the two arms\"\nnote = \"a note\"\n{}{}",
+            pick("state-2d", "with goal"),
+            pick("state-none", "no goal")
+        ),
+    )
+    .unwrap();
+    let joined = dir.join("joined");
+    let o = run(&[
+        "study",
+        join.to_str().unwrap(),
+        "--join",
+        "--out",
+        joined.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let md = std::fs::read_to_string(joined.join("together.md")).unwrap();
+    let r2d = arms.iter().find(|a| a["arm"] == "state-2d").unwrap();
+    let line = format!(
+        "| with goal | state | 2d-approx | PickCube-v1 | 0 | 3 | B1 | 2 | {:.1} ± {:.1} |",
+        r2d["mean"].as_f64().unwrap(),
+        r2d["std"].as_f64().unwrap()
+    );
+    assert!(md.contains(&line), "{line}\n{md}");
+    assert!(md.contains("| no goal | state | none |"), "{md}");
+    assert!(
+        md.contains("- B1: 1 demos, `tiny`, 1 epochs, batch 16"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| state | none | PickCube-v1 | B1 | 0 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("a note") && md.contains("(together/x-success.png)"),
+        "{md}"
+    );
+    let pooled: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(joined.join("together.json")).unwrap())
+            .unwrap();
+    assert_eq!(pooled["sections"][0]["pooled"].as_array().unwrap().len(), 2);
+    for png in ["x-success.png", "x-taxonomy.png"] {
+        let img =
+            image::open(joined.join("together").join(png)).unwrap_or_else(|e| panic!("{png}: {e}"));
+        assert_eq!((img.width(), img.height()), (960, 540), "{png}");
+    }
+    // An arm the report does not hold is named with the arms it does.
+    std::fs::write(
+        &join,
+        std::fs::read_to_string(&join)
+            .unwrap()
+            .replace("\"state-none\"", "\"nope\""),
+    )
+    .unwrap();
+    let o = run(&[
+        "study",
+        join.to_str().unwrap(),
+        "--join",
+        "--out",
+        joined.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("has no arm \"nope\" (its arms: state-none, state-2d)"),
+        "{}",
+        text(&o)
+    );
+
     // `--arm` runs only the named arms (here: nothing left to do) and refuses an unknown one.
     let one = [&args[..], &["--arm", "state-2d"]].concat();
     let o = run(&one);
@@ -183,6 +262,36 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         "{}",
         text(&o)
     );
+}
+
+/// docs/study/report.md is what `study docs/study/report.toml --join` builds from the
+/// committed studies' report.json files: regenerate it after a study changes.
+#[test]
+fn the_committed_study_report_is_its_join_file_rebuilt() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = scratch("study-join");
+    let o = bin()
+        .current_dir(&root)
+        .args(["study", "docs/study/report.toml", "--join", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let built = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    let committed = std::fs::read_to_string(root.join("docs/study/report.md")).unwrap();
+    assert!(
+        built == committed,
+        "docs/study/report.md is stale: run `scripts/slotscope study docs/study/report.toml --join`"
+    );
+    for s in ["a", "b", "c"] {
+        assert!(
+            built.contains(&format!("(report/{s}-success.png)")),
+            "{built}"
+        );
+        assert!(root
+            .join(format!("docs/study/report/{s}-taxonomy.png"))
+            .is_file());
+    }
 }
 
 /// Single-node Slurm from Debian's slurm-wlm (scripts/setup.sh installs it): munged,

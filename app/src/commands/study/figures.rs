@@ -1,7 +1,6 @@
 //! The study's figures (plotters): success per arm with std bars and the paper's number, and
 //! each arm's episodes by outcome stacked (the paper's failure-analysis figure).
 
-use super::plan::Plan;
 use super::report::{Row, CLASSES};
 use anyhow::{Context, Result};
 use plotters::coord::ranged1d::SegmentValue;
@@ -9,7 +8,12 @@ use plotters::prelude::*;
 use std::path::Path;
 
 const FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
-const SIZE: (u32, u32) = (960, 540);
+const HEIGHT: u32 = 540;
+
+/// 960 px wide, wider where many arms would crowd their labels (~130 px per arm).
+fn size(rows: &[Row]) -> (u32, u32) {
+    ((120 + 130 * rows.len() as u32).max(960), HEIGHT)
+}
 
 /// Plotters draws text with a font it is given: Debian's DejaVu Sans (fonts-dejavu-core,
 /// installed by scripts/setup.sh).
@@ -26,10 +30,10 @@ fn register_font() -> Result<()> {
     .map_err(anyhow::Error::msg)
 }
 
-pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
+/// Draws the success figure to `success_png` and the taxonomy figure to `taxonomy_png`.
+pub fn write(name: &str, rows: &[Row], success_png: &Path, taxonomy_png: &Path) -> Result<()> {
     register_font()?;
-    let staged = |name: &str, draw: &dyn Fn(&Path) -> Result<()>| {
-        let path = out.join(name);
+    let staged = |path: &Path, draw: &dyn Fn(&Path) -> Result<()>| {
         // The bitmap backend writes by extension: stage under a name that keeps `.png`.
         crate::files::write_atomic(&path, |tmp| {
             let png = tmp.with_extension("png");
@@ -39,8 +43,8 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
         })
         .with_context(|| format!("cannot draw {}", path.display()))
     };
-    staged("success.png", &|p| success(plan, rows, p))?;
-    staged("taxonomy.png", &|p| taxonomy(plan, rows, p))
+    staged(success_png, &|p| success(name, rows, p))?;
+    staged(taxonomy_png, &|p| taxonomy(name, rows, p))
 }
 
 fn title(name: &str, what: &str) -> String {
@@ -49,9 +53,9 @@ fn title(name: &str, what: &str) -> String {
 
 /// The caption's font size: 24 px, smaller for a long plan name, so the title fits the width
 /// (DejaVu Sans averages ~0.55 em per character; the longer of the two titles is 22 more).
-fn title_size(name: &str) -> u32 {
+fn title_size(name: &str, width: u32) -> u32 {
     let chars = name.chars().count() as u32 + 22;
-    (SIZE.0 - 60).div_euclid(chars * 11 / 20).clamp(12, 24)
+    (width - 60).div_euclid(chars * 11 / 20).clamp(12, 24)
 }
 
 fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
@@ -61,16 +65,17 @@ fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
     }
 }
 
-fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
+    let (width, _) = size(rows);
+    let root = BitMapBackend::new(path, size(rows)).into_drawing_area();
     root.fill(&WHITE)?;
     // The legend in a strip below, where no bar or cross can be.
-    let (plot, strip) = root.split_vertically(SIZE.1 - 36);
+    let (plot, strip) = root.split_vertically(HEIGHT - 36);
     let n = rows.len() as i32;
     let mut chart = ChartBuilder::on(&plot)
         .caption(
-            title(&plan.name, "success per arm"),
-            ("sans-serif", title_size(&plan.name)),
+            title(name, "success per arm"),
+            ("sans-serif", title_size(name, width)),
         )
         .margin(16)
         .x_label_area_size(60)
@@ -143,16 +148,17 @@ fn success(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
     Ok(())
 }
 
-fn taxonomy(plan: &Plan, rows: &[Row], path: &Path) -> Result<()> {
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+fn taxonomy(name: &str, rows: &[Row], path: &Path) -> Result<()> {
+    let (width, _) = size(rows);
+    let root = BitMapBackend::new(path, size(rows)).into_drawing_area();
     root.fill(&WHITE)?;
     // The bars fill every column to 100 %: the legend goes in a strip below, not over them.
-    let (plot, strip) = root.split_vertically(SIZE.1 - 36);
+    let (plot, strip) = root.split_vertically(HEIGHT - 36);
     let n = rows.len() as i32;
     let mut chart = ChartBuilder::on(&plot)
         .caption(
-            title(&plan.name, "episodes by outcome"),
-            ("sans-serif", title_size(&plan.name)),
+            title(name, "episodes by outcome"),
+            ("sans-serif", title_size(name, width)),
         )
         .margin(16)
         .x_label_area_size(60)

@@ -7,6 +7,7 @@
 //! many machines (docs/study/slurm.sh); a last run with `--report` joins them.
 
 mod figures;
+mod join;
 mod plan;
 mod report;
 
@@ -36,9 +37,17 @@ pub struct StudyArgs {
     /// Only join what the arms' folders hold into the report and figures (after the shards).
     #[arg(long)]
     pub report: bool,
+    /// PLAN is a join file (docs/study/report.toml): gather arms of several studies from their
+    /// report.json files into `<stem>.md`, `<stem>.json` and `<stem>/*.png` beside it (or in
+    /// --out), pooled over training seeds.
+    #[arg(long, conflicts_with_all = ["shard", "arms", "report"])]
+    pub join: bool,
 }
 
 pub fn run(args: &StudyArgs) -> Result<()> {
+    if args.join {
+        return join::run(&args.plan, args.out.as_deref());
+    }
     let plan = Plan::load(&args.plan)?;
     let out = match &args.out {
         Some(o) => o.clone(),
@@ -95,7 +104,12 @@ pub fn run(args: &StudyArgs) -> Result<()> {
     }
     let rows = report::collect(&plan, &out)?;
     report::write(&plan, &rows, &out)?;
-    figures::write(&plan, &rows, &out)?;
+    figures::write(
+        &plan.name,
+        &rows,
+        &out.join("success.png"),
+        &out.join("taxonomy.png"),
+    )?;
     println!("{}", report::table(&rows));
     println!(
         "study: {} (report.md, report.json, success.png, taxonomy.png)",

@@ -179,15 +179,17 @@ impl Arm {
                 Some((1.0, None))
             }
             ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "none") => {
-                Some((31.0, None))
+                Some((31.0, Some(2.8)))
             }
             ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "2d-exact") => {
-                Some((58.7, None))
+                Some((58.7, Some(3.4)))
             }
             ("PickCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, "3d-oracle") => {
-                Some((71.7, None))
+                Some((71.7, Some(4.1)))
             }
-            ("StackCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, _) => Some((5.3, None)),
+            ("StackCube-v1", EncoderKind::SpotSmall | EncoderKind::Spot, _) => {
+                Some((5.3, Some(2.2)))
+            }
             _ => None,
         }
     }

@@ -3,7 +3,7 @@
 use super::plan::{Arm, Plan};
 use super::ArmDirs;
 use anyhow::{Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Deserializer, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -11,7 +11,7 @@ use std::path::Path;
 /// The taxonomy's classes, in the report's order.
 pub const CLASSES: [&str; 5] = ["Idle", "No-Grasp", "Drop", "Near-Miss", "Unknown"];
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Row {
     pub arm: String,
     pub encoder: String,
@@ -23,7 +23,9 @@ pub struct Row {
     pub done: bool,
     /// Percent per stability block, their mean and sample std.
     pub success_rates: Vec<f64>,
+    #[serde(deserialize_with = "nan_if_null")]
     pub mean: f64,
+    #[serde(deserialize_with = "nan_if_null")]
     pub std: f64,
     pub checkpoint: Option<String>,
     /// Over the stability blocks: episodes counted, successes, failures per class.
@@ -34,14 +36,21 @@ pub struct Row {
     /// skill, graded where success is 0 for every arm.
     pub grasped: u64,
     /// Median over the counted episodes of the closest TCP-to-goal approach (m).
+    #[serde(deserialize_with = "nan_if_null")]
     pub closest_median_m: f64,
     /// The training loss of the last epoch (`run/loss.csv`): how well the arm's tokens fit
     /// the demos, beside how well its policy then acts.
+    #[serde(deserialize_with = "nan_if_null")]
     pub final_loss: f64,
     /// Wall seconds per stage (features, train, eval) on this machine.
     pub seconds: BTreeMap<String, f64>,
     pub paper_mean: Option<f64>,
     pub paper_std: Option<f64>,
+}
+
+/// JSON writes NaN (an arm not yet scored) as null: read it back as NaN.
+fn nan_if_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// Whether an eval folder holds its finished report with `blocks` stability blocks.
