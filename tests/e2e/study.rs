@@ -35,6 +35,13 @@ goal = "2d-approx"
     )
 }
 
+/// Replaces `from` with `to` in the file at `path`.
+fn edit(path: &std::path::Path, from: &str, to: &str) {
+    let text = std::fs::read_to_string(path).unwrap();
+    assert!(text.contains(from), "{}: no {from:?}", path.display());
+    std::fs::write(path, text.replace(from, to)).unwrap();
+}
+
 #[test]
 fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     use std::os::unix::process::ExitStatusExt;
@@ -172,13 +179,14 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     )
     .unwrap();
     let joined = dir.join("joined");
-    let o = run(&[
+    let join_args = [
         "study",
         join.to_str().unwrap(),
         "--join",
         "--out",
         joined.to_str().unwrap(),
-    ]);
+    ];
+    let o = run(&join_args);
     assert!(o.status.success(), "{}", text(&o));
     let md = std::fs::read_to_string(joined.join("together.md")).unwrap();
     let r2d = arms.iter().find(|a| a["arm"] == "state-2d").unwrap();
@@ -211,20 +219,8 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         assert_eq!((img.width(), img.height()), (960, 540), "{png}");
     }
     // An arm the report does not hold is named with the arms it does.
-    std::fs::write(
-        &join,
-        std::fs::read_to_string(&join)
-            .unwrap()
-            .replace("\"state-none\"", "\"nope\""),
-    )
-    .unwrap();
-    let o = run(&[
-        "study",
-        join.to_str().unwrap(),
-        "--join",
-        "--out",
-        joined.to_str().unwrap(),
-    ]);
+    edit(&join, "\"state-none\"", "\"nope\"");
+    let o = run(&join_args);
     assert!(!o.status.success());
     assert!(
         text(&o).contains("has no arm \"nope\" (its arms: state-none, state-2d)"),
@@ -248,13 +244,11 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     );
 
     // A bad plan is refused in one line before any job.
-    std::fs::write(
+    edit(
         &plan,
-        std::fs::read_to_string(&plan)
-            .unwrap()
-            .replace("\"state\"\ngoal = \"none\"", "\"slots\"\ngoal = \"none\""),
-    )
-    .unwrap();
+        "\"state\"\ngoal = \"none\"",
+        "\"slots\"\ngoal = \"none\"",
+    );
     let o = run(&args);
     assert!(!o.status.success());
     assert!(
