@@ -72,6 +72,7 @@ pub struct Pooled {
 }
 
 pub fn run(file: &Path, out: Option<&Path>) -> Result<()> {
+    let file = &crate::assets::resolve(&file.to_string_lossy());
     let text = std::fs::read_to_string(file)
         .with_context(|| format!("cannot read the join file {}", file.display()))?;
     let join: Join = toml::from_str(&text).with_context(|| {
@@ -106,7 +107,7 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<()> {
                 s.id
             );
         }
-        let picked = s.arm.iter().map(|p| pick(p)).collect::<Result<Vec<_>>>()?;
+        let picked = s.arm.iter().map(pick).collect::<Result<Vec<_>>>()?;
         let pooled = pool(&picked);
         section_md(&mut md, s, &picked, &pooled, &stem);
         let rows: Vec<Row> = picked
