@@ -35,7 +35,7 @@ pub fn write(name: &str, rows: &[Row], success_png: &Path, taxonomy_png: &Path) 
     register_font()?;
     let staged = |path: &Path, draw: &dyn Fn(&Path) -> Result<()>| {
         // The bitmap backend writes by extension: stage under a name that keeps `.png`.
-        crate::files::write_atomic(&path, |tmp| {
+        crate::files::write_atomic(path, |tmp| {
             let png = tmp.with_extension("png");
             draw(&png)?;
             std::fs::rename(&png, tmp)?;
@@ -66,8 +66,8 @@ fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
 }
 
 fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
-    let (width, _) = size(rows);
-    let root = BitMapBackend::new(path, size(rows)).into_drawing_area();
+    let (width, height) = size(rows);
+    let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
     root.fill(&WHITE)?;
     // The legend in a strip below, where no bar or cross can be.
     let (plot, strip) = root.split_vertically(HEIGHT - 36);
@@ -149,8 +149,8 @@ fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
 }
 
 fn taxonomy(name: &str, rows: &[Row], path: &Path) -> Result<()> {
-    let (width, _) = size(rows);
-    let root = BitMapBackend::new(path, size(rows)).into_drawing_area();
+    let (width, height) = size(rows);
+    let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
     root.fill(&WHITE)?;
     // The bars fill every column to 100 %: the legend goes in a strip below, not over them.
     let (plot, strip) = root.split_vertically(HEIGHT - 36);

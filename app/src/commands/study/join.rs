@@ -6,7 +6,7 @@
 
 use super::figures;
 use super::plan::Arm;
-use super::report::Row;
+use super::report::{self, Row};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
@@ -317,11 +317,6 @@ fn section_md(md: &mut String, s: &Section, picked: &[Picked], pooled: &[Pooled]
             }
         };
         let num = |v: f64, f: &dyn Fn(f64) -> String| if v.is_nan() { "—".into() } else { f(v) };
-        let mins = |k: &str| {
-            r.seconds
-                .get(k)
-                .map_or("—".into(), |s| format!("{:.1}", s / 60.0))
-        };
         let cells = [
             p.label.clone(),
             r.encoder.clone(),
@@ -331,16 +326,14 @@ fn section_md(md: &mut String, s: &Section, picked: &[Picked], pooled: &[Pooled]
             r.tokens_per_frame.to_string(),
             letter(&p.budget),
             r.episodes.to_string(),
-            done(num(r.mean, &|m| format!("{m:.1} ± {:.1}", r.std))),
+            done(report::pct(r.mean, Some(r.std))),
             r.success_rates
                 .iter()
                 .map(|v| format!("{v:.0}"))
                 .collect::<Vec<_>>()
                 .join(", "),
-            r.paper_mean.map_or("—".into(), |m| match r.paper_std {
-                Some(s) => format!("{m:.1} ± {s:.1}"),
-                None => format!("{m:.1}"),
-            }),
+            r.paper_mean
+                .map_or("—".into(), |m| report::pct(m, r.paper_std)),
             count("No-Grasp"),
             count("Drop"),
             count("Near-Miss"),
@@ -349,8 +342,8 @@ fn section_md(md: &mut String, s: &Section, picked: &[Picked], pooled: &[Pooled]
             done(format!("{}/{}", r.grasped, r.episodes)),
             num(r.closest_median_m, &|m| format!("{:.1}", 100.0 * m)),
             num(r.final_loss, &|l| format!("{l:.3}")),
-            mins("train"),
-            mins("eval"),
+            report::minutes(r, "train"),
+            report::minutes(r, "eval"),
             format!("`{}`", p.report.trim_end_matches("/report.json")),
         ];
         let _ = writeln!(md, "| {} |", cells.join(" | "));

@@ -166,7 +166,7 @@ fn last_loss(path: &Path) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn pct(mean: f64, std: Option<f64>) -> String {
+pub fn pct(mean: f64, std: Option<f64>) -> String {
     match std {
         _ if mean.is_nan() => "—".into(),
         Some(s) if !s.is_nan() => format!("{mean:.1} ± {s:.1}"),
@@ -174,7 +174,7 @@ fn pct(mean: f64, std: Option<f64>) -> String {
     }
 }
 
-fn minutes(row: &Row, stage: &str) -> String {
+pub fn minutes(row: &Row, stage: &str) -> String {
     row.seconds
         .get(stage)
         .map_or("—".into(), |s| format!("{:.1}", s / 60.0))
