@@ -200,6 +200,10 @@ pub fn check_run_matches(
     Ok(())
 }
 
+/// A run folder's mid-epoch save (`train --snapshot-minutes`), beside its `ckpt_<epoch>`
+/// folders: `train --resume` continues from it; the sweep never reads it.
+pub const SNAPSHOT: &str = "snapshot";
+
 pub fn save_checkpoint(
     dir: &Path,
     varmap: &VarMap,

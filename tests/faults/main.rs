@@ -237,6 +237,73 @@ fn train_killed_inside_a_checkpoint_save_resumes_to_the_same_weights() {
     }
 }
 
+/// A kill mid-epoch loses at most the batches since the last snapshot: the resumed run
+/// continues at the snapshot's batch, with dropout, and ends where an unbroken run does.
+#[test]
+fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
+    let dir = scratch("faults-train-snapshot");
+    let feats = state_run().join("features");
+    let args = |out: &Path| {
+        [
+            "train",
+            "--features",
+            s(&feats),
+            "--config",
+            "tiny",
+            "--epochs",
+            "2",
+            "--save-every",
+            "2",
+            "--batch-size",
+            "8",
+            // A snapshot after every batch.
+            "--snapshot-minutes",
+            "1e-9",
+            "--out",
+            s(out),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let (whole, cut) = (dir.join("whole"), dir.join("cut"));
+    ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
+    assert!(
+        !whole.join("snapshot").exists(),
+        "the last checkpoint leaves an older snapshot behind"
+    );
+    let cut_args = args(&cut);
+    let cut_args: Vec<&str> = cut_args.iter().map(|a| a.as_str()).collect();
+    killed_at("train:snapshot-saved@3", &cut_args);
+    assert!(!cut.join("ckpt_0002").exists());
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cut.join("snapshot/trainer.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        (state["epoch"].as_u64(), state["step"].as_u64()),
+        (Some(0), Some(3))
+    );
+    let o = run(&cut_args);
+    assert!(
+        !o.status.success() && text(&o).contains("pass --resume"),
+        "a snapshot without --resume: {}",
+        text(&o)
+    );
+    let mut resume = cut_args.clone();
+    resume.push("--resume");
+    let o = ok(&resume);
+    assert!(text(&o).contains("at epoch 1, batch 4"), "{}", text(&o));
+    for f in [
+        "ckpt_0002/model.safetensors",
+        "ckpt_0002/optimizer.safetensors",
+        "loss.csv",
+    ] {
+        assert!(
+            std::fs::read(cut.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f}: the run resumed mid-epoch differs from the uninterrupted one"
+        );
+    }
+}
+
 #[test]
 fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
     let dir = scratch("faults-eval");

@@ -6,10 +6,12 @@
 //! binary cross-entropy on the gripper logit (the gripper is a two-valued command, decoded
 //! by a hard step, so a classification loss fits it; MSE would pull it to the mean near 0).
 //! AdamW; dropout only in training; a checkpoint (safetensors weights + config.json +
-//! normalization.json) every `--save-every` epochs and at the end.
+//! normalization.json) every `--save-every` epochs and at the end, and between them a
+//! `snapshot/` every `--snapshot-minutes`, from which `--resume` continues mid-epoch (an epoch
+//! of the dense arm's windows takes over an hour on two cores).
 
 use crate::args::{DeviceArg, GoalArg, PolicyPreset};
-use crate::session::save_checkpoint;
+use crate::session::{save_checkpoint, SNAPSHOT};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -84,10 +86,15 @@ pub struct TrainArgs {
     /// optimizer.safetensors, trainer.json}, loss.csv, seeds.json, run.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Continue the run in --out from its latest checkpoint (weights, AdamW moments, epoch)
-    /// up to --epochs.
+    /// Continue the run in --out from its latest checkpoint or snapshot (weights, AdamW
+    /// moments, epoch and step) up to --epochs.
     #[arg(long)]
     pub resume: bool,
+    /// Minutes between the `snapshot/` saves within and between checkpoints: what a kill
+    /// loses at most. A snapshot is for `--resume` only (the sweep reads `ckpt_*`), and a
+    /// resumed run is bit-identical to an uninterrupted one.
+    #[arg(long, default_value_t = 15.0)]
+    pub snapshot_minutes: f64,
     /// Where the policy trains: `cuda` (a binary built with `--features cuda`) for the
     /// paper's scale; the checkpoints load on either device.
     #[arg(long, value_enum, default_value = "cpu")]
@@ -281,10 +288,17 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    if !(args.snapshot_minutes > 0.0) {
+        bail!(
+            "--snapshot-minutes {} must be above 0",
+            args.snapshot_minutes
+        );
+    }
     let latest = latest_checkpoint(&args.out)?;
-    let any_checkpoint = std::fs::read_dir(&args.out)?
-        .flatten()
-        .any(|e| e.file_name().to_string_lossy().starts_with("ckpt_"));
+    let any_checkpoint = std::fs::read_dir(&args.out)?.flatten().any(|e| {
+        let name = e.file_name().to_string_lossy().into_owned();
+        name.starts_with("ckpt_") || name == SNAPSHOT
+    });
     if any_checkpoint && !args.resume {
         bail!(
             "{} already holds checkpoints: pass --resume to continue that run, or choose another --out",
@@ -343,9 +357,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     )?;
     let mut history: Vec<(u32, f64)> = Vec::new();
     let mut first_epoch = 1;
+    // Where the first epoch run here starts: batches already done and their loss sum.
+    let (mut skip, mut partial) = (0usize, (0.0f64, 0usize));
     if let Some((epoch, dir)) = latest.filter(|_| args.resume) {
         let state = resume(&dir, &varmap, &mut opt, &cfg, &norm)
             .with_context(|| format!("cannot resume from {}", dir.display()))?;
+        (skip, partial) = (state.step, (state.loss_sum, state.loss_count));
         if state.epoch >= args.epochs {
             bail!(
                 "{} is at epoch {}: pass --epochs above it to train further",
@@ -367,8 +384,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             .collect();
         first_epoch = epoch + 1;
         eprintln!(
-            "resuming {} at epoch {first_epoch} ({} optimizer steps so far)",
+            "resuming {} at epoch {first_epoch}, batch {} ({} optimizer steps so far)",
             args.out.display(),
+            skip + 1,
             opt.steps()
         );
     }
@@ -378,16 +396,26 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .flat_map(|(i, dm)| (0..dm.actions.len()).map(move |t| (i, t)))
         .collect();
     let steps_per_epoch = samples.len().div_ceil(args.batch_size);
+    if skip >= steps_per_epoch {
+        bail!(
+            "{} was saved at batch {skip} of an epoch of {steps_per_epoch}: resume with the same features",
+            args.out.display()
+        );
+    }
     let bar = crate::term::bar((args.epochs as usize * steps_per_epoch) as u64, "steps");
-    bar.set_position(((first_epoch - 1) as usize * steps_per_epoch) as u64);
+    bar.set_position(((first_epoch - 1) as usize * steps_per_epoch + skip) as u64);
     let start = Instant::now();
+    let snapshot_every = std::time::Duration::from_secs_f64(args.snapshot_minutes * 60.0);
+    let mut last_save = Instant::now();
+    let snapshot = args.out.join(SNAPSHOT);
     for epoch in first_epoch..=args.epochs {
         // One RNG per epoch, so a resumed run shuffles exactly as an uninterrupted one.
         let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed ^ ((epoch as u64) << 32));
         let mut order = samples.clone();
         order.shuffle(&mut rng);
-        let (mut sum, mut count) = (0.0f64, 0usize);
-        for chunk in order.chunks(args.batch_size) {
+        let (mut sum, mut count) = std::mem::take(&mut partial);
+        let first = std::mem::take(&mut skip);
+        for (i, chunk) in order.chunks(args.batch_size).enumerate().skip(first) {
             let (inputs, target) = batch(&demos, chunk, &cfg, &norm, &dev)?;
             // Dropout from (seed, step): a run repeats, and a resumed one draws as if unbroken.
             slotscope_core::nn::ops::seed_dropout(args.seed ^ (opt.steps() as u64).rotate_left(32));
@@ -405,6 +433,23 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             sum += value as f64 * chunk.len() as f64;
             count += chunk.len();
             bar.inc(1);
+            if last_save.elapsed() >= snapshot_every && i + 1 < steps_per_epoch {
+                let state = TrainerState {
+                    epoch: epoch - 1,
+                    optimizer_steps: opt.steps(),
+                    batch_size: args.batch_size,
+                    seed: args.seed,
+                    step: i + 1,
+                    loss_sum: sum,
+                    loss_count: count,
+                };
+                crate::files::write_dir_atomic(&snapshot, |tmp| {
+                    save_checkpoint(tmp, &varmap, &cfg, &norm)?;
+                    save_trainer_state(tmp, &opt, &state)
+                })?;
+                crate::fault::point("train:snapshot-saved");
+                last_save = Instant::now();
+            }
         }
         let mean = sum / count as f64;
         bar.set_message(format!("epoch {epoch}: loss {mean:.4}"));
@@ -428,10 +473,19 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                         optimizer_steps: opt.steps(),
                         batch_size: args.batch_size,
                         seed: args.seed,
+                        step: 0,
+                        loss_sum: 0.0,
+                        loss_count: 0,
                     },
                 )
             })?;
             crate::fault::point("train:checkpoint-saved");
+            // An older snapshot would only lose this checkpoint's epochs to a resume.
+            if snapshot.exists() {
+                std::fs::remove_dir_all(&snapshot)
+                    .with_context(|| format!("cannot remove {}", snapshot.display()))?;
+            }
+            last_save = Instant::now();
         }
     }
     bar.finish_and_clear();
@@ -499,10 +553,19 @@ fn batch(
 /// What a checkpoint needs besides the weights to continue training (`trainer.json`).
 #[derive(serde::Serialize, serde::Deserialize)]
 struct TrainerState {
+    /// Epochs completed.
     epoch: u32,
     optimizer_steps: usize,
     batch_size: usize,
     seed: u64,
+    /// Batches of the next epoch done (a snapshot's; 0 at a checkpoint) and their summed
+    /// loss over `loss_count` samples, so the epoch's mean loss is the uninterrupted one.
+    #[serde(default)]
+    step: usize,
+    #[serde(default)]
+    loss_sum: f64,
+    #[serde(default)]
+    loss_count: usize,
 }
 
 fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<()> {
@@ -515,7 +578,8 @@ fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<(
     Ok(())
 }
 
-/// The newest `ckpt_<epoch>` of a run folder with its trainer state.
+/// The newest `ckpt_<epoch>` of a run folder with its trainer state, or its `snapshot/` where
+/// that is further on (its epoch: the epochs it completed).
 fn latest_checkpoint(run: &Path) -> Result<Option<(u32, PathBuf)>> {
     let mut best = None;
     for e in std::fs::read_dir(run)?.flatten() {
@@ -529,6 +593,14 @@ fn latest_checkpoint(run: &Path) -> Result<Option<(u32, PathBuf)>> {
         if e.path().join("trainer.json").is_file() && best.as_ref().is_none_or(|(b, _)| epoch > *b)
         {
             best = Some((epoch, e.path()));
+        }
+    }
+    let snapshot = run.join(SNAPSHOT);
+    if let Ok(text) = std::fs::read_to_string(snapshot.join("trainer.json")) {
+        let state: TrainerState = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a trainer state", snapshot.display()))?;
+        if best.as_ref().is_none_or(|(b, _)| state.epoch >= *b) {
+            best = Some((state.epoch, snapshot));
         }
     }
     Ok(best)

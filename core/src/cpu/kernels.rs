@@ -183,11 +183,19 @@ fn layer_norm_backward(
 /// Three passes per row (max, exponentials and their sum, scale), each over the whole row
 /// with the masked entries selected away, so no pass has a scalar tail.
 pub fn softmax_rows_inplace<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F) {
-    simd_dispatch!(softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F))
+    let lse: &mut [f32] = &mut [];
+    simd_dispatch!(softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &mut [f32]))
+}
+
+/// [`softmax_rows_inplace`] that also writes each row's log-sum-exp `max + ln Σ eˣ⁻ᵐᵃˣ`
+/// into `lse` (one per row), from which [`exp_rows_shifted`] gives the probabilities again.
+pub fn softmax_rows_lse<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &mut [f32]) {
+    assert_eq!(lse.len() * row, x.len());
+    simd_dispatch!(softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &mut [f32]))
 }
 
 #[inline(always)]
-fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F) {
+fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &mut [f32]) {
     assert!(row > 0 && x.len().is_multiple_of(row));
     for (i, r) in x.chunks_exact_mut(row).enumerate() {
         let len = len(i).clamp(1, row);
@@ -203,8 +211,91 @@ fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F) {
                 *a += e;
             }
         }
-        let inv = 1.0 / acc.iter().sum::<f32>();
+        let sum = acc.iter().sum::<f32>();
+        if let Some(l) = lse.get_mut(i) {
+            *l = max + sum.ln();
+        }
+        let inv = 1.0 / sum;
         live.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// `x ← exp(x − lse[i])` over the first `len(i)` entries of each `row`-long row `i`, 0 after:
+/// the probabilities [`softmax_rows_lse`] gave, again from the scores and the log-sum-exp.
+pub fn exp_rows_shifted<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &[f32]) {
+    assert!(row > 0 && lse.len() * row == x.len());
+    simd_dispatch!(exp_shifted<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &[f32]))
+}
+
+#[inline(always)]
+fn exp_shifted<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &[f32]) {
+    for (i, (r, l)) in x.chunks_exact_mut(row).zip(lse).enumerate() {
+        let len = len(i).clamp(1, row);
+        let (live, masked) = r.split_at_mut(len.next_multiple_of(16).min(row));
+        masked.fill(0.0);
+        for (c, start) in live.chunks_mut(16).zip((0..).step_by(16)) {
+            for (k, v) in c.iter_mut().enumerate() {
+                *v = if start + k < len { exp(*v - l) } else { 0.0 };
+            }
+        }
+    }
+}
+
+/// One row of inverted-dropout multipliers from a counter-based hash: entry `j` is 0 where
+/// `fmix32(key ⊕ j·φ)` (MurmurHash3's finaliser, φ the 32-bit golden ratio) is below
+/// `threshold`, else `scale`. A row is drawn again from its key alone, so the backward pass
+/// of an op need not keep the forward pass's mask.
+pub fn dropout_row(key: u32, threshold: u32, scale: f32, out: &mut [f32]) {
+    simd_dispatch!(dropout_hash(key: u32, threshold: u32, scale: f32, out: &mut [f32]))
+}
+
+#[inline(always)]
+fn dropout_hash(key: u32, threshold: u32, scale: f32, out: &mut [f32]) {
+    for (j, v) in out.iter_mut().enumerate() {
+        let mut h = key ^ (j as u32).wrapping_mul(0x9e37_79b9);
+        h ^= h >> 16;
+        h = h.wrapping_mul(0x85eb_ca6b);
+        h ^= h >> 13;
+        h = h.wrapping_mul(0xc2b2_ae35);
+        h ^= h >> 16;
+        *v = if h >= threshold { scale } else { 0.0 };
+    }
+}
+
+/// Attention's softmax gradient with dropout, in place of `g = dY·Vᵀ` (one row per query):
+/// `g ← p·(g·m − d[i])`, from the probabilities `p`, the dropout multipliers `m` and
+/// `d[i] = dYᵢ·Yᵢ` (which equals `Σⱼ pᵢⱼ·mᵢⱼ·gᵢⱼ`, so no pass over the row computes it).
+pub fn softmax_dropout_backward_rows(p: &[f32], m: &[f32], g: &mut [f32], d: &[f32]) {
+    assert!(p.len() == g.len() && m.len() == g.len() && !d.is_empty());
+    assert!(g.len().is_multiple_of(d.len()));
+    simd_dispatch!(softmax_dropout_backward(p: &[f32], m: &[f32], g: &mut [f32], d: &[f32]))
+}
+
+#[inline(always)]
+fn softmax_dropout_backward(p: &[f32], m: &[f32], g: &mut [f32], d: &[f32]) {
+    let row = g.len() / d.len();
+    for (((g, p), m), d) in g
+        .chunks_exact_mut(row)
+        .zip(p.chunks_exact(row))
+        .zip(m.chunks_exact(row))
+        .zip(d)
+    {
+        for ((g, p), m) in g.iter_mut().zip(p).zip(m) {
+            *g = p * (*g * m - d);
+        }
+    }
+}
+
+/// `out ← a ⊙ b`.
+pub fn mul_into(a: &[f32], b: &[f32], out: &mut [f32]) {
+    assert!(a.len() == out.len() && b.len() == out.len());
+    simd_dispatch!(mul(a: &[f32], b: &[f32], out: &mut [f32]))
+}
+
+#[inline(always)]
+fn mul(a: &[f32], b: &[f32], out: &mut [f32]) {
+    for ((o, a), b) in out.iter_mut().zip(a).zip(b) {
+        *o = a * b;
     }
 }
 

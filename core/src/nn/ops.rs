@@ -279,7 +279,7 @@ pub fn seed_dropout(seed: u64) {
 }
 
 /// The next mask's seed: from the seeded stream, or the OS's where unseeded.
-fn next_dropout_seed() -> u64 {
+pub(crate) fn next_dropout_seed() -> u64 {
     use rand::{Rng, RngCore};
     DROPOUT_STREAM.with(|s| match s.borrow_mut().as_mut() {
         Some(stream) => stream.next_u64(),

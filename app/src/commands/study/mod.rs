@@ -242,10 +242,12 @@ fn features_done(dir: &Path, demos: usize) -> bool {
         .unwrap_or(false)
 }
 
+/// Whether `train --resume` has something to continue from: a checkpoint or a snapshot.
 fn has_checkpoint(run: &Path) -> bool {
     std::fs::read_dir(run).is_ok_and(|r| {
         r.flatten().any(|e| {
-            e.file_name().to_string_lossy().starts_with("ckpt_")
+            let name = e.file_name().to_string_lossy().into_owned();
+            (name.starts_with("ckpt_") || name == crate::session::SNAPSHOT)
                 && e.path().join("trainer.json").is_file()
         })
     })

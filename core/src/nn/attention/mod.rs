@@ -3,6 +3,8 @@
 //! form is [`train`].
 
 #[cfg(any(feature = "mkl", feature = "openblas"))]
+mod blocked;
+#[cfg(any(feature = "mkl", feature = "openblas"))]
 pub mod train;
 
 use crate::cpu::with_f32;

@@ -13,9 +13,14 @@ use crate::cpu::blas::{sgemm, sgemm_t, Mat};
 use crate::cpu::kernels::{scratch, softmax_backward_rows, softmax_rows_inplace};
 use crate::cpu::team::{par_rows, Disjoint};
 use crate::cpu::with_f32;
-use crate::nn::ops::{dropout_mask, values};
+use crate::nn::ops::{dropout_mask, next_dropout_seed, values};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
+
+/// Windows longer than this take [`super::blocked`], which never holds `[T, T]`; shorter ones
+/// keep this op, whose dropout stream trained every committed study arm (the slots' 85 tokens,
+/// the 4×4 grid's 175), so that those runs repeat bit for bit.
+const LONG: usize = 256;
 
 /// `softmax(scale · q·kᵀ [+ causal mask]) · v` per head, dropout `p` on the probabilities;
 /// `None` off the CPU or outside f32 (the caller composes tensor ops).
@@ -32,6 +37,10 @@ pub fn attention(
         return Ok(None);
     }
     let (b, t, _) = q.dims3()?;
+    if t > LONG {
+        let dropout = (p > 0.0).then(|| (p, next_dropout_seed()));
+        return super::blocked::attention(q, k, v, heads, causal, dropout).map(Some);
+    }
     let mask = (p > 0.0).then(|| dropout_mask(b * heads * t * t, p));
     attention_masked(q, k, v, heads, causal, mask).map(Some)
 }
