@@ -19,6 +19,16 @@ pub fn bar(len: u64, unit: &str) -> ProgressBar {
     )
 }
 
+/// A line above the bar, or on stderr where the bar is hidden (a job's log file), so that a
+/// long job's log shows how far it is.
+pub fn note(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
 /// The summary-table style of every command.
 pub fn table(header: impl Into<comfy_table::Row>) -> Table {
     let mut t = Table::new();

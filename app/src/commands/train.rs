@@ -448,11 +448,27 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                     save_trainer_state(tmp, &opt, &state)
                 })?;
                 crate::fault::point("train:snapshot-saved");
+                crate::term::note(
+                    &bar,
+                    format!(
+                        "snapshot at epoch {epoch}, batch {}/{steps_per_epoch} ({:.0} s)",
+                        i + 1,
+                        start.elapsed().as_secs_f64()
+                    ),
+                );
                 last_save = Instant::now();
             }
         }
         let mean = sum / count as f64;
         bar.set_message(format!("epoch {epoch}: loss {mean:.4}"));
+        crate::term::note(
+            &bar,
+            format!(
+                "epoch {epoch}/{}: mean loss {mean:.5} ({:.0} s)",
+                args.epochs,
+                start.elapsed().as_secs_f64()
+            ),
+        );
         history.push((epoch, mean));
         let curve: String = std::iter::once("epoch,loss\n".to_owned())
             .chain(history.iter().map(|(e, l)| format!("{e},{l}\n")))

@@ -388,18 +388,14 @@ fn run_inner(args: &TrainEncoderArgs) -> Result<()> {
         } else {
             String::new()
         };
-        if !bar.is_hidden() {
-            bar.println(format!(
-                "epoch {epoch}: mean loss {:.4}{pos_note}",
-                sum / n as f64
-            ));
-        } else {
-            eprintln!(
+        crate::term::note(
+            &bar,
+            format!(
                 "epoch {epoch}: mean loss {:.4}{pos_note} ({:.0} s)",
                 sum / n as f64,
                 start.elapsed().as_secs_f64()
-            );
-        }
+            ),
+        );
         crate::data::save_atomic(&spot_named(&varmap)?, &weights)?;
     }
     bar.finish_and_clear();
