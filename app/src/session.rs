@@ -200,9 +200,10 @@ pub fn check_run_matches(
     Ok(())
 }
 
-/// A run folder's mid-epoch save (`train --snapshot-minutes`), beside its `ckpt_<epoch>`
-/// folders: `train --resume` continues from it; the sweep never reads it.
-pub const SNAPSHOT: &str = "snapshot";
+/// A run folder's mid-epoch saves (`train --snapshot-minutes`), `snapshot_<optimizer steps>`
+/// beside its `ckpt_<epoch>` folders: `train --resume` continues from the newest; the sweep
+/// never reads them.
+pub const SNAPSHOT_PREFIX: &str = "snapshot_";
 
 pub fn save_checkpoint(
     dir: &Path,

@@ -43,6 +43,18 @@ fn partials(dir: &Path) -> Vec<String> {
         .collect()
 }
 
+/// A run folder's `snapshot_*` folders, sorted.
+fn snapshot_dirs(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("snapshot_"))
+        .collect();
+    v.sort();
+    v
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -268,16 +280,23 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     let (whole, cut) = (dir.join("whole"), dir.join("cut"));
     ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
     assert!(
-        !whole.join("snapshot").exists(),
-        "the last checkpoint leaves an older snapshot behind"
+        snapshot_dirs(&whole).is_empty(),
+        "the last checkpoint leaves snapshots behind: {:?}",
+        snapshot_dirs(&whole)
     );
     let cut_args = args(&cut);
     let cut_args: Vec<&str> = cut_args.iter().map(|a| a.as_str()).collect();
+    // Killed after the third snapshot was written, before the second was removed.
     killed_at("train:snapshot-saved@3", &cut_args);
     assert!(!cut.join("ckpt_0002").exists());
-    let state: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(cut.join("snapshot/trainer.json")).unwrap())
-            .unwrap();
+    assert_eq!(
+        snapshot_dirs(&cut),
+        ["snapshot_000000002", "snapshot_000000003"]
+    );
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(cut.join("snapshot_000000003/trainer.json")).unwrap(),
+    )
+    .unwrap();
     assert_eq!(
         (state["epoch"].as_u64(), state["step"].as_u64()),
         (Some(0), Some(3))
@@ -292,6 +311,8 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     resume.push("--resume");
     let o = ok(&resume);
     assert!(text(&o).contains("at epoch 1, batch 4"), "{}", text(&o));
+    assert!(partials(&cut).is_empty(), "{:?}", partials(&cut));
+    assert!(snapshot_dirs(&cut).is_empty(), "{:?}", snapshot_dirs(&cut));
     for f in [
         "ckpt_0002/model.safetensors",
         "ckpt_0002/optimizer.safetensors",

@@ -7,11 +7,11 @@
 //! by a hard step, so a classification loss fits it; MSE would pull it to the mean near 0).
 //! AdamW; dropout only in training; a checkpoint (safetensors weights + config.json +
 //! normalization.json) every `--save-every` epochs and at the end, and between them a
-//! `snapshot/` every `--snapshot-minutes`, from which `--resume` continues mid-epoch (an epoch
+//! `snapshot_<steps>/` every `--snapshot-minutes`, from which `--resume` continues mid-epoch (an epoch
 //! of the dense arm's windows takes over an hour on two cores).
 
 use crate::args::{DeviceArg, GoalArg, PolicyPreset};
-use crate::session::{save_checkpoint, SNAPSHOT};
+use crate::session::{save_checkpoint, SNAPSHOT_PREFIX};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -90,8 +90,8 @@ pub struct TrainArgs {
     /// moments, epoch and step) up to --epochs.
     #[arg(long)]
     pub resume: bool,
-    /// Minutes between the `snapshot/` saves within and between checkpoints: what a kill
-    /// loses at most. A snapshot is for `--resume` only (the sweep reads `ckpt_*`), and a
+    /// Minutes between the `snapshot_<steps>/` saves within and between checkpoints: what a
+    /// kill loses at most. A snapshot is for `--resume` only (the sweep reads `ckpt_*`), and a
     /// resumed run is bit-identical to an uninterrupted one.
     #[arg(long, default_value_t = 15.0)]
     pub snapshot_minutes: f64,
@@ -250,6 +250,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     // Checked first: a missing CUDA build must not leave a half-made run folder.
     let dev = crate::args::device(args.device)?;
     check_hyperparameters(args)?;
+    let snapshot_every = std::time::Duration::try_from_secs_f64(args.snapshot_minutes * 60.0)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .with_context(|| {
+            format!(
+                "--snapshot-minutes {}: give a positive number of minutes (default 15)",
+                args.snapshot_minutes
+            )
+        })?;
     let goal = args.goal.into();
     let mut demos = load_features(&args.features, goal)?;
     let (_, v, d) = demos[0].tokens.dims3()?;
@@ -288,16 +297,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
-    if !(args.snapshot_minutes > 0.0) {
-        bail!(
-            "--snapshot-minutes {} must be above 0",
-            args.snapshot_minutes
-        );
-    }
     let latest = latest_checkpoint(&args.out)?;
     let any_checkpoint = std::fs::read_dir(&args.out)?.flatten().any(|e| {
         let name = e.file_name().to_string_lossy().into_owned();
-        name.starts_with("ckpt_") || name == SNAPSHOT
+        name.starts_with("ckpt_") || name.starts_with(SNAPSHOT_PREFIX)
     });
     if any_checkpoint && !args.resume {
         bail!(
@@ -362,7 +365,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     if let Some((epoch, dir)) = latest.filter(|_| args.resume) {
         let state = resume(&dir, &varmap, &mut opt, &cfg, &norm)
             .with_context(|| format!("cannot resume from {}", dir.display()))?;
-        (skip, partial) = (state.step, (state.loss_sum, state.loss_count));
+        (skip, partial) = (
+            state.step,
+            (f64::from_bits(state.loss_sum_bits), state.loss_count),
+        );
         if state.epoch >= args.epochs {
             bail!(
                 "{} is at epoch {}: pass --epochs above it to train further",
@@ -405,9 +411,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let bar = crate::term::bar((args.epochs as usize * steps_per_epoch) as u64, "steps");
     bar.set_position(((first_epoch - 1) as usize * steps_per_epoch + skip) as u64);
     let start = Instant::now();
-    let snapshot_every = std::time::Duration::from_secs_f64(args.snapshot_minutes * 60.0);
     let mut last_save = Instant::now();
-    let snapshot = args.out.join(SNAPSHOT);
     for epoch in first_epoch..=args.epochs {
         // One RNG per epoch, so a resumed run shuffles exactly as an uninterrupted one.
         let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed ^ ((epoch as u64) << 32));
@@ -424,8 +428,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             let value = loss.to_scalar::<f32>()?;
             if !value.is_finite() {
                 bail!(
-                    "the loss is {value} at epoch {epoch}: training diverged, nothing of this epoch was saved; \
-                     lower --lr (now {}) and run again (--resume continues from the last checkpoint)",
+                    "the loss is {value} at epoch {epoch}, batch {}: training diverged; lower --lr (now {}) \
+                     and start a new run in another --out (--resume would repeat this run, divergence included)",
+                    i + 1,
                     args.lr
                 );
             }
@@ -433,6 +438,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             sum += value as f64 * chunk.len() as f64;
             count += chunk.len();
             bar.inc(1);
+            // The epoch's last batch is saved below, after its loss line.
             if last_save.elapsed() >= snapshot_every && i + 1 < steps_per_epoch {
                 let state = TrainerState {
                     epoch: epoch - 1,
@@ -440,14 +446,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                     batch_size: args.batch_size,
                     seed: args.seed,
                     step: i + 1,
-                    loss_sum: sum,
+                    loss_sum_bits: sum.to_bits(),
                     loss_count: count,
                 };
-                crate::files::write_dir_atomic(&snapshot, |tmp| {
-                    save_checkpoint(tmp, &varmap, &cfg, &norm)?;
-                    save_trainer_state(tmp, &opt, &state)
-                })?;
-                crate::fault::point("train:snapshot-saved");
+                save_snapshot(&args.out, &varmap, &cfg, &norm, &opt, &state)?;
                 crate::term::note(
                     &bar,
                     format!(
@@ -490,17 +492,26 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                         batch_size: args.batch_size,
                         seed: args.seed,
                         step: 0,
-                        loss_sum: 0.0,
+                        loss_sum_bits: 0,
                         loss_count: 0,
                     },
                 )
             })?;
             crate::fault::point("train:checkpoint-saved");
             // An older snapshot would only lose this checkpoint's epochs to a resume.
-            if snapshot.exists() {
-                std::fs::remove_dir_all(&snapshot)
-                    .with_context(|| format!("cannot remove {}", snapshot.display()))?;
-            }
+            remove_snapshots(&args.out, usize::MAX)?;
+            last_save = Instant::now();
+        } else if last_save.elapsed() >= snapshot_every {
+            let state = TrainerState {
+                epoch,
+                optimizer_steps: opt.steps(),
+                batch_size: args.batch_size,
+                seed: args.seed,
+                step: 0,
+                loss_sum_bits: 0,
+                loss_count: 0,
+            };
+            save_snapshot(&args.out, &varmap, &cfg, &norm, &opt, &state)?;
             last_save = Instant::now();
         }
     }
@@ -575,13 +586,61 @@ struct TrainerState {
     batch_size: usize,
     seed: u64,
     /// Batches of the next epoch done (a snapshot's; 0 at a checkpoint) and their summed
-    /// loss over `loss_count` samples, so the epoch's mean loss is the uninterrupted one.
+    /// loss over `loss_count` samples, so the epoch's mean loss is the uninterrupted one. The
+    /// sum is kept as its f64 bits: serde_json's decimal parse may round it by an ulp.
     #[serde(default)]
     step: usize,
     #[serde(default)]
-    loss_sum: f64,
+    loss_sum_bits: u64,
     #[serde(default)]
     loss_count: usize,
+}
+
+/// Writes `snapshot_<optimizer steps>/` (complete before it appears under its name), then
+/// removes the older ones: at any kill at least one complete snapshot is left.
+fn save_snapshot(
+    out: &Path,
+    varmap: &VarMap,
+    cfg: &PolicyConfig,
+    norm: &Normalization,
+    opt: &AdamW,
+    state: &TrainerState,
+) -> Result<()> {
+    let dir = out.join(format!("{SNAPSHOT_PREFIX}{:09}", state.optimizer_steps));
+    crate::files::write_dir_atomic(&dir, |tmp| {
+        save_checkpoint(tmp, varmap, cfg, norm)?;
+        save_trainer_state(tmp, opt, state)
+    })?;
+    crate::fault::point("train:snapshot-saved");
+    remove_snapshots(out, state.optimizer_steps)
+}
+
+/// The `snapshot_<steps>` folders of a run (complete ones: with trainer.json), by steps.
+fn snapshots(run: &Path) -> Result<Vec<(usize, PathBuf)>> {
+    let mut found: Vec<(usize, PathBuf)> = std::fs::read_dir(run)?
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let steps = name.strip_prefix(SNAPSHOT_PREFIX)?.parse().ok()?;
+            e.path()
+                .join("trainer.json")
+                .is_file()
+                .then(|| (steps, e.path()))
+        })
+        .collect();
+    found.sort();
+    Ok(found)
+}
+
+/// Removes the snapshots of fewer optimizer steps than `keep` (all: `usize::MAX`).
+fn remove_snapshots(run: &Path, keep: usize) -> Result<()> {
+    for (steps, dir) in snapshots(run)? {
+        if steps < keep {
+            std::fs::remove_dir_all(&dir)
+                .with_context(|| format!("cannot remove {}", dir.display()))?;
+        }
+    }
+    Ok(())
 }
 
 fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<()> {
@@ -594,8 +653,8 @@ fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<(
     Ok(())
 }
 
-/// The newest `ckpt_<epoch>` of a run folder with its trainer state, or its `snapshot/` where
-/// that is further on (its epoch: the epochs it completed).
+/// The newest `ckpt_<epoch>` of a run folder with its trainer state, or its newest snapshot
+/// where that is further on (its epoch: the epochs it completed).
 fn latest_checkpoint(run: &Path) -> Result<Option<(u32, PathBuf)>> {
     let mut best = None;
     for e in std::fs::read_dir(run)?.flatten() {
@@ -611,10 +670,11 @@ fn latest_checkpoint(run: &Path) -> Result<Option<(u32, PathBuf)>> {
             best = Some((epoch, e.path()));
         }
     }
-    let snapshot = run.join(SNAPSHOT);
-    if let Ok(text) = std::fs::read_to_string(snapshot.join("trainer.json")) {
-        let state: TrainerState = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not a trainer state", snapshot.display()))?;
+    if let Some((_, snapshot)) = snapshots(run)?.pop() {
+        let file = snapshot.join("trainer.json");
+        let state: TrainerState = serde_json::from_str(&std::fs::read_to_string(&file)?)
+            .with_context(|| format!("{} is not a trainer state", file.display()))?;
+        // A snapshot of epoch E (done) with batches of E + 1 is ahead of ckpt_E.
         if best.as_ref().is_none_or(|(b, _)| state.epoch >= *b) {
             best = Some((state.epoch, snapshot));
         }

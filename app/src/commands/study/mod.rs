@@ -247,7 +247,7 @@ fn has_checkpoint(run: &Path) -> bool {
     std::fs::read_dir(run).is_ok_and(|r| {
         r.flatten().any(|e| {
             let name = e.file_name().to_string_lossy().into_owned();
-            (name.starts_with("ckpt_") || name == crate::session::SNAPSHOT)
+            (name.starts_with("ckpt_") || name.starts_with(crate::session::SNAPSHOT_PREFIX))
                 && e.path().join("trainer.json").is_file()
         })
     })

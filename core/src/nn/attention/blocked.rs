@@ -465,5 +465,7 @@ mod tests {
         let mut other = vec![0f32; t];
         Dropout::new(p, 6).row(3, 0, &mut other);
         assert_ne!(m[..t], other[..], "another seed drew the same row");
+        dr.row(4, 0, &mut other);
+        assert_ne!(m[..t], other[..], "another pair drew the same row");
     }
 }

@@ -368,4 +368,23 @@ mod tests {
             }
         }
     }
+
+    /// A window over `LONG` takes the blocked op through this entry point, with
+    /// its heads and mask: without dropout it equals this op, which keeps `[T, T]`.
+    #[test]
+    fn long_windows_take_the_blocked_op_and_agree_with_the_square_one() {
+        let dev = Device::Cpu;
+        let (b, t, c, h) = (1, 300, 32, 4);
+        let [q, k, v] = [0, 1, 2].map(|_| Tensor::randn(0f32, 1.0, (b, t, c), &dev).unwrap());
+        let long = attention(&q, &k, &v, h, true, 0.0).unwrap().unwrap();
+        let square = attention_masked(&q, &k, &v, h, true, None).unwrap();
+        let d = max_diff(&long, &square);
+        assert!(d < 1e-5, "Δ {d}");
+        let ours = super::super::blocked::attention(&q, &k, &v, h, true, None).unwrap();
+        assert_eq!(
+            max_diff(&long, &ours),
+            0.0,
+            "the entry point took another path"
+        );
+    }
 }
