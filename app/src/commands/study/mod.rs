@@ -253,8 +253,9 @@ fn has_checkpoint(run: &Path) -> bool {
     })
 }
 
-/// Runs this binary with `args`, its output into `logs/<stage>.log`; the seconds it took are
-/// added to `logs/seconds.json` (so a resumed stage's time is its parts' sum).
+/// Runs this binary with `args`, its output into `logs/<stage>.log`; the seconds it takes are
+/// added to `logs/seconds.json` each minute and at its end (so a resumed stage's time is its
+/// parts' sum, and a study killed mid-stage — a session's end — loses at most a minute of it).
 fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path) -> Result<()> {
     let log_path = logs.join(format!("{name}.log"));
     let log = std::fs::OpenOptions::new()
@@ -263,14 +264,24 @@ fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path) -> Result<()> {
         .open(&log_path)
         .with_context(|| format!("cannot write {}", log_path.display()))?;
     eprintln!("study: {}: {name} (log: {})", arm.name, log_path.display());
-    let start = Instant::now();
-    let status = Command::new(std::env::current_exe()?)
+    let mut child = Command::new(std::env::current_exe()?)
         .args(args)
         .stdout(log.try_clone()?)
         .stderr(log)
-        .status()
+        .spawn()
         .with_context(|| format!("cannot start slotscope {name}"))?;
-    report::add_seconds(logs, name, start.elapsed().as_secs_f64())?;
+    let mut counted = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait()? {
+            break status;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        if counted.elapsed().as_secs() >= 60 {
+            report::add_seconds(logs, name, counted.elapsed().as_secs_f64())?;
+            counted = Instant::now();
+        }
+    };
+    report::add_seconds(logs, name, counted.elapsed().as_secs_f64())?;
     if !status.success() {
         let text = std::fs::read_to_string(&log_path).unwrap_or_default();
         let tail: Vec<&str> = text.lines().rev().take(6).collect();
