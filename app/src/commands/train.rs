@@ -440,15 +440,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             bar.inc(1);
             // The epoch's last batch is saved below, after its loss line.
             if last_save.elapsed() >= snapshot_every && i + 1 < steps_per_epoch {
-                let state = TrainerState {
-                    epoch: epoch - 1,
-                    optimizer_steps: opt.steps(),
-                    batch_size: args.batch_size,
-                    seed: args.seed,
-                    step: i + 1,
-                    loss_sum_bits: sum.to_bits(),
-                    loss_count: count,
-                };
+                let state = TrainerState::at(epoch - 1, &opt, args, (i + 1, sum, count));
                 save_snapshot(&args.out, &varmap, &cfg, &norm, &opt, &state)?;
                 crate::term::note(
                     &bar,
@@ -483,34 +475,14 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             crate::files::write_dir_atomic(&dir, |tmp| {
                 save_checkpoint(tmp, &varmap, &cfg, &norm)?;
                 crate::fault::point("train:checkpoint-half-saved");
-                save_trainer_state(
-                    tmp,
-                    &opt,
-                    &TrainerState {
-                        epoch,
-                        optimizer_steps: opt.steps(),
-                        batch_size: args.batch_size,
-                        seed: args.seed,
-                        step: 0,
-                        loss_sum_bits: 0,
-                        loss_count: 0,
-                    },
-                )
+                save_trainer_state(tmp, &opt, &TrainerState::at(epoch, &opt, args, (0, 0.0, 0)))
             })?;
             crate::fault::point("train:checkpoint-saved");
             // An older snapshot would only lose this checkpoint's epochs to a resume.
             remove_snapshots(&args.out, usize::MAX)?;
             last_save = Instant::now();
         } else if last_save.elapsed() >= snapshot_every {
-            let state = TrainerState {
-                epoch,
-                optimizer_steps: opt.steps(),
-                batch_size: args.batch_size,
-                seed: args.seed,
-                step: 0,
-                loss_sum_bits: 0,
-                loss_count: 0,
-            };
+            let state = TrainerState::at(epoch, &opt, args, (0, 0.0, 0));
             save_snapshot(&args.out, &varmap, &cfg, &norm, &opt, &state)?;
             last_save = Instant::now();
         }
@@ -594,6 +566,27 @@ struct TrainerState {
     loss_sum_bits: u64,
     #[serde(default)]
     loss_count: usize,
+}
+
+impl TrainerState {
+    /// After `epoch` epochs and `step` batches of the next, whose loss sums to `sum` over
+    /// `count` samples.
+    fn at(
+        epoch: u32,
+        opt: &AdamW,
+        args: &TrainArgs,
+        (step, sum, count): (usize, f64, usize),
+    ) -> Self {
+        TrainerState {
+            epoch,
+            optimizer_steps: opt.steps(),
+            batch_size: args.batch_size,
+            seed: args.seed,
+            step,
+            loss_sum_bits: sum.to_bits(),
+            loss_count: count,
+        }
+    }
 }
 
 /// Writes `snapshot_<optimizer steps>/` (complete before it appears under its name), then

@@ -417,16 +417,7 @@ mod tests {
         let (q, k, v) = (part(0), part(1), part(2));
         let mut s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
         if causal {
-            let mask: Vec<f32> = (0..n * n)
-                .map(|i| {
-                    if i % n > i / n {
-                        f32::NEG_INFINITY
-                    } else {
-                        0.0
-                    }
-                })
-                .collect();
-            let mask = Tensor::from_vec(mask, (n, n), qkv.device()).unwrap();
+            let mask = crate::nn::ops::causal_mask(n, qkv.device()).unwrap();
             s = s.broadcast_add(&mask).unwrap();
         }
         let a = candle_nn::ops::softmax(&s, candle_core::D::Minus1).unwrap();

@@ -48,6 +48,47 @@ pub fn check_finite<'a>(
 pub(crate) mod tests {
     use candle_core::Tensor;
 
+    /// Multi-head attention of `q, k, v [B, T, C]` from candle's tensor ops, with dropout's
+    /// multipliers `mask` (`[B, H, T, T]`) on the probabilities: the reference of the training
+    /// attention ops.
+    pub(crate) fn composed_attention(
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        h: usize,
+        causal: bool,
+        mask: Option<&Tensor>,
+    ) -> Tensor {
+        let (b, t, c) = q.dims3().unwrap();
+        let heads = |x: &Tensor| {
+            x.reshape((b, t, h, c / h))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let (q, k, v) = (heads(q), heads(k), heads(v));
+        let s = (q.matmul(&k.t().unwrap()).unwrap() * ((c / h) as f64).powf(-0.5)).unwrap();
+        let s = if causal {
+            let m = super::ops::causal_mask(t, q.device()).unwrap();
+            s.broadcast_add(&m).unwrap()
+        } else {
+            s
+        };
+        let p = candle_nn::ops::softmax(&s, candle_core::D::Minus1).unwrap();
+        let p = match mask {
+            Some(m) => (p * m).unwrap(),
+            None => p,
+        };
+        p.matmul(&v)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, t, c))
+            .unwrap()
+    }
+
     /// max |a − b| (core's tests; the integration tests have `tests/support`'s).
     pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)

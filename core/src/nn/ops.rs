@@ -177,6 +177,20 @@ impl CustomOp3 for LinearOp {
     }
 }
 
+/// The additive `[t, t]` causal mask: −∞ above the diagonal (a query's later keys), 0 elsewhere.
+pub(crate) fn causal_mask(t: usize, dev: &candle_core::Device) -> Result<Tensor> {
+    let mask: Vec<f32> = (0..t * t)
+        .map(|i| {
+            if i % t > i / t {
+                f32::NEG_INFINITY
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    Tensor::from_vec(mask, (t, t), dev)
+}
+
 /// Softmax of `scale · x` over the last dimension, each row's keys after its own position
 /// masked (exactly 0) when `causal` (square `[.., t, t]` scores: the GPT's token-level mask),
 /// with a gradient.
@@ -187,17 +201,7 @@ pub fn softmax(x: &Tensor, scale: f32, causal: bool) -> Result<Tensor> {
     let x = (x * scale as f64)?;
     let x = if causal {
         let t = x.dim(candle_core::D::Minus1)?;
-        let mask: Vec<f32> = (0..t * t)
-            .map(|i| {
-                if i % t > i / t {
-                    f32::NEG_INFINITY
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let mask = Tensor::from_vec(mask, (t, t), x.device())?.to_dtype(x.dtype())?;
-        x.broadcast_add(&mask)?
+        x.broadcast_add(&causal_mask(t, x.device())?.to_dtype(x.dtype())?)?
     } else {
         x.clone()
     };
@@ -464,17 +468,7 @@ mod tests {
     fn softmax_values_and_gradients_match_the_composed_ops() {
         let d = Device::Cpu;
         let x = Var::randn(0f32, 2.0, (2, 3, 19, 19), &d).unwrap();
-        let t = 19;
-        let mask: Vec<f32> = (0..t * t)
-            .map(|i| {
-                if i % t > i / t {
-                    f32::NEG_INFINITY
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let mask = Tensor::from_vec(mask, (t, t), &d).unwrap();
+        let mask = causal_mask(19, &d).unwrap();
         let last = candle_core::D::Minus1;
         let scaled = (&*x * 0.7).unwrap();
         let composed =

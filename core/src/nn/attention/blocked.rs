@@ -11,6 +11,7 @@
 //! backward pass. Under the causal mask a block reads only the keys up to its last row, half
 //! the products of the full square.
 
+use super::Dims;
 use crate::cpu::blas::{sgemm, sgemm_t, Mat};
 use crate::cpu::kernels::{
     dropout_row, exp_rows_shifted, mul_into, scratch, softmax_dropout_backward_rows,
@@ -103,49 +104,9 @@ struct BlockedOp {
     lse: std::sync::Mutex<Option<Vec<f32>>>,
 }
 
-/// Shape of one call: `t` tokens of width `c` in `heads` heads of `hd`.
-#[derive(Clone, Copy)]
-struct Dims {
-    t: usize,
-    c: usize,
-    heads: usize,
-    hd: usize,
-}
-
-impl Dims {
-    /// Rows `r0..` of pair `u`'s `[T, hd]` view in a `[B, T, C]` buffer.
-    fn head<'a>(&self, x: &'a [f32], u: usize, r0: usize) -> Mat<'a, f32> {
-        let (b, h) = (u / self.heads, u % self.heads);
-        Mat {
-            data: &x[(b * self.t + r0) * self.c + h * self.hd..],
-            ld: self.c,
-        }
-    }
-
-    /// `src` (rows of `hd`) into pair `u`'s columns of `out` from row `r0`.
-    ///
-    /// # Safety
-    /// `out` holds `[B, T, C]` values and no other thread writes these rows of pair `u`.
-    unsafe fn put(&self, out: &Disjoint<f32>, u: usize, r0: usize, src: &[f32]) {
-        let (b, h) = (u / self.heads, u % self.heads);
-        out.put(
-            (b * self.t + r0) * self.c + h * self.hd,
-            self.c,
-            src,
-            self.hd,
-        );
-    }
-}
-
 impl BlockedOp {
     fn dims(&self, l: &Layout) -> Result<Dims> {
-        let (_, t, c) = l.shape().dims3()?;
-        Ok(Dims {
-            t,
-            c,
-            heads: self.heads,
-            hd: c / self.heads,
-        })
+        Dims::of(l, self.heads)
     }
 
     /// The blocks of rows, each with the keys it reads (`n`: all, or up to its last row).
@@ -370,42 +331,8 @@ impl BlockedOp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::tests::max_diff;
+    use crate::nn::tests::{composed_attention, max_diff};
     use candle_core::{Device, Var};
-
-    /// The same function from candle's tensor ops, with the same dropout multipliers.
-    fn composed(
-        q: &Tensor,
-        k: &Tensor,
-        v: &Tensor,
-        h: usize,
-        causal: bool,
-        mask: &Tensor,
-    ) -> Tensor {
-        let (b, t, c) = q.dims3().unwrap();
-        let heads = |x: &Tensor| {
-            let x = x.reshape((b, t, h, c / h)).unwrap();
-            x.transpose(1, 2).unwrap().contiguous().unwrap()
-        };
-        let (q, k, v) = (heads(q), heads(k), heads(v));
-        let s = (q.matmul(&k.t().unwrap()).unwrap() * ((c / h) as f64).powf(-0.5)).unwrap();
-        let above = |i: usize| i % t > i / t;
-        let m: Vec<f32> = (0..t * t)
-            .map(|i| {
-                if causal && above(i) {
-                    f32::NEG_INFINITY
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let s = s
-            .broadcast_add(&Tensor::from_vec(m, (t, t), q.device()).unwrap())
-            .unwrap();
-        let p = (candle_nn::ops::softmax(&s, candle_core::D::Minus1).unwrap() * mask).unwrap();
-        let y = p.matmul(&v).unwrap().transpose(1, 2).unwrap();
-        y.reshape((b, t, c)).unwrap()
-    }
 
     /// The `[B, H, T, T]` multipliers the op draws (all 1 without dropout).
     fn full_mask(dropout: Option<Dropout>, b: usize, h: usize, t: usize) -> Tensor {
@@ -434,7 +361,7 @@ mod tests {
             let dropout = p.map(|p| (p, 17));
             let ours = attention(&q, &k, &v, h, causal, dropout).unwrap();
             let mask = full_mask(dropout.map(|(p, s)| Dropout::new(p, s)), b, h, t);
-            let theirs = composed(&q, &k, &v, h, causal, &mask);
+            let theirs = composed_attention(&q, &k, &v, h, causal, Some(&mask));
             let dy = max_diff(&ours, &theirs);
             assert!(dy < 1e-5, "causal {causal}, dropout {p:?}: values Δ {dy}");
             let w = Tensor::randn(0f32, 1.0, (b, t, c), &dev).unwrap();

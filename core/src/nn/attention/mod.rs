@@ -8,6 +8,7 @@ mod blocked;
 pub mod train;
 
 use crate::cpu::with_f32;
+
 use candle_core::{Result, Tensor};
 
 /// Multi-head attention straight on a `[b, n, 3c]` qkv buffer (PyTorch's layout: q, k, v
@@ -183,4 +184,57 @@ pub(crate) fn head_attention(
     softmax_rows_inplace(a, n, |i| if causal { q0 + i + 1 } else { n });
     let p = Mat { data: &*a, ld: n };
     sgemm(m, hd, n, 1.0, p, col(2, 0), false, 0.0, out, ldo);
+}
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+/// The training ops' shape of one call: `t` tokens of width `c` in `heads` heads of `hd`.
+#[derive(Clone, Copy)]
+pub(crate) struct Dims {
+    pub t: usize,
+    pub c: usize,
+    pub heads: usize,
+    pub hd: usize,
+}
+
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+impl Dims {
+    /// Of `[B, T, C]` operands in `heads` heads.
+    pub fn of(l: &candle_core::Layout, heads: usize) -> Result<Dims> {
+        let (_, t, c) = l.shape().dims3()?;
+        Ok(Dims {
+            t,
+            c,
+            heads,
+            hd: c / heads,
+        })
+    }
+
+    /// Rows `r0..` of pair `u`'s `[T, hd]` view in a `[B, T, C]` buffer.
+    pub fn head<'a>(&self, x: &'a [f32], u: usize, r0: usize) -> crate::cpu::blas::Mat<'a, f32> {
+        let (b, h) = (u / self.heads, u % self.heads);
+        crate::cpu::blas::Mat {
+            data: &x[(b * self.t + r0) * self.c + h * self.hd..],
+            ld: self.c,
+        }
+    }
+
+    /// `src` (rows of `hd`) into pair `u`'s columns of `out` from row `r0`.
+    ///
+    /// # Safety
+    /// `out` holds `[B, T, C]` values and no other thread writes these rows of pair `u`.
+    pub unsafe fn put(
+        &self,
+        out: &crate::cpu::team::Disjoint<f32>,
+        u: usize,
+        r0: usize,
+        src: &[f32],
+    ) {
+        let (b, h) = (u / self.heads, u % self.heads);
+        out.put(
+            (b * self.t + r0) * self.c + h * self.hd,
+            self.c,
+            src,
+            self.hd,
+        );
+    }
 }

@@ -9,6 +9,7 @@
 //! threads, and only the probabilities and the dropout mask are kept for the backward pass.
 //! candle's composed ops remain the path off the CPU.
 
+use super::Dims;
 use crate::cpu::blas::{sgemm, sgemm_t, Mat};
 use crate::cpu::kernels::{scratch, softmax_backward_rows, softmax_rows_inplace};
 use crate::cpu::team::{par_rows, Disjoint};
@@ -87,44 +88,9 @@ struct AttentionOp {
     probs: Mutex<Option<Vec<f32>>>,
 }
 
-/// Shape of one op call: `t` tokens of width `c` in `heads` heads of `hd`.
-#[derive(Clone, Copy)]
-struct Dims {
-    t: usize,
-    c: usize,
-    heads: usize,
-    hd: usize,
-}
-
-impl Dims {
-    /// The `[T, hd]` view of pair `u` in a `[B, T, C]` buffer.
-    fn head<'a>(&self, x: &'a [f32], u: usize) -> Mat<'a, f32> {
-        let (b, h) = (u / self.heads, u % self.heads);
-        Mat {
-            data: &x[b * self.t * self.c + h * self.hd..],
-            ld: self.c,
-        }
-    }
-
-    /// `src [T, hd]` into pair `u`'s columns of `out`.
-    ///
-    /// # Safety
-    /// `out` holds `[B, T, C]` values and only this thread writes pair `u`'s columns.
-    unsafe fn put(&self, out: &Disjoint<f32>, u: usize, src: &[f32]) {
-        let (b, h) = (u / self.heads, u % self.heads);
-        out.put(b * self.t * self.c + h * self.hd, self.c, src, self.hd);
-    }
-}
-
 impl AttentionOp {
     fn dims(&self, l: &Layout) -> Result<Dims> {
-        let (_, t, c) = l.shape().dims3()?;
-        Ok(Dims {
-            t,
-            c,
-            heads: self.heads,
-            hd: c / self.heads,
-        })
+        Dims::of(l, self.heads)
     }
 
     /// Pair `u`'s share of the backward pass, from its probabilities `p` and the `[B, T, C]`
@@ -146,16 +112,16 @@ impl AttentionOp {
         outs: &[Disjoint<f32>; 3],
     ) {
         let (t, hd) = (d.t, d.hd);
-        let gy = d.head(g, u);
+        let gy = d.head(g, u, 0);
         // dV = P_droppedᵀ · dY.
         let pd = Mat {
             data: self.dropped(p, u, buf),
             ld: t,
         };
         sgemm_t(t, hd, t, 1.0, (pd, true), (gy, false), 0.0, o, hd);
-        d.put(&outs[2], u, o);
+        d.put(&outs[2], u, 0, o);
         // dS = softmax′((dY · Vᵀ) ⊙ mask); dQ = scale · dS · K, dK = scale · dSᵀ · Q.
-        sgemm(t, t, hd, 1.0, gy, d.head(v, u), true, 0.0, ds, t);
+        sgemm(t, t, hd, 1.0, gy, d.head(v, u, 0), true, 0.0, ds, t);
         if let Some(m) = &self.mask {
             ds.iter_mut()
                 .zip(&m[u * t * t..])
@@ -163,20 +129,20 @@ impl AttentionOp {
         }
         softmax_backward_rows(p, ds, t);
         let ds = Mat { data: &*ds, ld: t };
-        sgemm(t, hd, t, self.scale, ds, d.head(k, u), false, 0.0, o, hd);
-        d.put(&outs[0], u, o);
+        sgemm(t, hd, t, self.scale, ds, d.head(k, u, 0), false, 0.0, o, hd);
+        d.put(&outs[0], u, 0, o);
         sgemm_t(
             t,
             hd,
             t,
             self.scale,
             (ds, true),
-            (d.head(q, u), false),
+            (d.head(q, u, 0), false),
             0.0,
             o,
             hd,
         );
-        d.put(&outs[1], u, o);
+        d.put(&outs[1], u, 0, o);
     }
 
     /// Probabilities after dropout, of pair `u`.
@@ -220,8 +186,8 @@ impl CustomOp3 for AttentionOp {
                     t,
                     d.hd,
                     self.scale,
-                    d.head(q, u),
-                    d.head(k, u),
+                    d.head(q, u, 0),
+                    d.head(k, u, 0),
                     true,
                     0.0,
                     p,
@@ -232,9 +198,20 @@ impl CustomOp3 for AttentionOp {
                     data: self.dropped(p, u, &mut buf),
                     ld: t,
                 };
-                sgemm(t, d.hd, t, 1.0, pd, d.head(v, u), false, 0.0, &mut o, d.hd);
+                sgemm(
+                    t,
+                    d.hd,
+                    t,
+                    1.0,
+                    pd,
+                    d.head(v, u, 0),
+                    false,
+                    0.0,
+                    &mut o,
+                    d.hd,
+                );
                 // SAFETY: y holds [B, T, C]; pair u is this thread's alone.
-                unsafe { d.put(&out, u, &o) };
+                unsafe { d.put(&out, u, 0, &o) };
             }
         });
         *self.probs.lock().expect("a poisoned attention op") = Some(probs);
@@ -290,56 +267,8 @@ impl CustomOp3 for AttentionOp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::tests::max_diff;
+    use crate::nn::tests::{composed_attention as composed, max_diff};
     use candle_core::{Device, Var};
-
-    /// The same function from tensor ops, with the same dropout multipliers.
-    fn composed(
-        q: &Tensor,
-        k: &Tensor,
-        v: &Tensor,
-        h: usize,
-        causal: bool,
-        mask: Option<&Tensor>,
-    ) -> Tensor {
-        let (b, t, c) = q.dims3().unwrap();
-        let heads = |x: &Tensor| {
-            x.reshape((b, t, h, c / h))
-                .unwrap()
-                .transpose(1, 2)
-                .unwrap()
-                .contiguous()
-                .unwrap()
-        };
-        let (q, k, v) = (heads(q), heads(k), heads(v));
-        let s = (q.matmul(&k.t().unwrap()).unwrap() * ((c / h) as f64).powf(-0.5)).unwrap();
-        let s = if causal {
-            let m: Vec<f32> = (0..t * t)
-                .map(|i| {
-                    if i % t > i / t {
-                        f32::NEG_INFINITY
-                    } else {
-                        0.0
-                    }
-                })
-                .collect();
-            s.broadcast_add(&Tensor::from_vec(m, (t, t), q.device()).unwrap())
-                .unwrap()
-        } else {
-            s
-        };
-        let p = candle_nn::ops::softmax(&s, candle_core::D::Minus1).unwrap();
-        let p = match mask {
-            Some(m) => (p * m).unwrap(),
-            None => p,
-        };
-        p.matmul(&v)
-            .unwrap()
-            .transpose(1, 2)
-            .unwrap()
-            .reshape((b, t, c))
-            .unwrap()
-    }
 
     #[test]
     fn attention_op_matches_composed_ops_in_values_and_gradients() {
