@@ -83,7 +83,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub dropout: Option<f64>,
     /// Run folder: ckpt_<epoch>/{model.safetensors, config.json, normalization.json,
-    /// optimizer.safetensors, trainer.json}, loss.csv, seeds.json, run.json.
+    /// optimizer.safetensors, trainer.json}, snapshot_<steps>/ (the same, mid-epoch), loss.csv,
+    /// seeds.json, run.json.
     #[arg(long)]
     pub out: PathBuf,
     /// Continue the run in --out from its latest checkpoint or snapshot (weights, AdamW
