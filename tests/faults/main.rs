@@ -43,6 +43,21 @@ fn partials(dir: &Path) -> Vec<String> {
         .collect()
 }
 
+/// `train` of a tiny policy on the shared state-token features into `out`, with `extra`.
+fn train_args(out: &Path, extra: &[&str]) -> Vec<String> {
+    let feats = state_run().join("features");
+    let head = [
+        "train",
+        "--features",
+        s(&feats),
+        "--config",
+        "tiny",
+        "--out",
+        s(out),
+    ];
+    head.iter().chain(extra).map(|a| a.to_string()).collect()
+}
+
 /// A run folder's `snapshot_*` folders, sorted.
 fn snapshot_dirs(dir: &Path) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(dir)
@@ -201,27 +216,20 @@ fn frames_killed_before_a_shard_is_renamed_render_it_again() {
 #[test]
 fn train_killed_inside_a_checkpoint_save_resumes_to_the_same_weights() {
     let dir = scratch("faults-train");
-    let feats = state_run().join("features");
     let args = |out: &Path| {
-        [
-            "train",
-            "--features",
-            s(&feats),
-            "--config",
-            "tiny",
-            "--epochs",
-            "3",
-            "--save-every",
-            "1",
-            "--batch-size",
-            "16",
-            "--dropout",
-            "0",
-            "--out",
-            s(out),
-        ]
-        .map(String::from)
-        .to_vec()
+        train_args(
+            out,
+            &[
+                "--epochs",
+                "3",
+                "--save-every",
+                "1",
+                "--batch-size",
+                "16",
+                "--dropout",
+                "0",
+            ],
+        )
     };
     let (whole, cut) = (dir.join("whole"), dir.join("cut"));
     ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
@@ -254,28 +262,11 @@ fn train_killed_inside_a_checkpoint_save_resumes_to_the_same_weights() {
 #[test]
 fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     let dir = scratch("faults-train-snapshot");
-    let feats = state_run().join("features");
     let args = |out: &Path| {
-        [
-            "train",
-            "--features",
-            s(&feats),
-            "--config",
-            "tiny",
-            "--epochs",
-            "2",
-            "--save-every",
-            "2",
-            "--batch-size",
-            "8",
-            // A snapshot after every batch.
-            "--snapshot-minutes",
-            "1e-9",
-            "--out",
-            s(out),
-        ]
-        .map(String::from)
-        .to_vec()
+        // A snapshot after every batch.
+        let snapshots = ["--snapshot-minutes", "1e-9"];
+        let budget = ["--epochs", "2", "--save-every", "2", "--batch-size", "8"];
+        train_args(out, &[&budget[..], &snapshots[..]].concat())
     };
     let (whole, cut) = (dir.join("whole"), dir.join("cut"));
     ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
