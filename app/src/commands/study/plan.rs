@@ -194,3 +194,26 @@ impl Arm {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every committed plan under docs/study/ loads and passes the checks a study runs before
+    /// its first job (the join files, with `[[section]]`s, are `--join`'s and tested there).
+    #[test]
+    fn committed_plans_load() {
+        let dir = crate::assets::path("docs/study");
+        let mut plans = 0;
+        for e in std::fs::read_dir(&dir).unwrap().flatten() {
+            let p = e.path();
+            let text = std::fs::read_to_string(&p).unwrap_or_default();
+            if p.extension().is_some_and(|x| x == "toml") && !text.contains("[[section]]") {
+                let plan = Plan::load(&p).unwrap_or_else(|e| panic!("{e:#}"));
+                assert!(!plan.arms.is_empty(), "{}", p.display());
+                plans += 1;
+            }
+        }
+        assert!(plans >= 10, "only {plans} plans under {}", dir.display());
+    }
+}
