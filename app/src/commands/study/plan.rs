@@ -207,8 +207,10 @@ mod tests {
         let mut plans = 0;
         for e in std::fs::read_dir(&dir).unwrap().flatten() {
             let p = e.path();
-            let text = std::fs::read_to_string(&p).unwrap_or_default();
-            if p.extension().is_some_and(|x| x == "toml") && !text.contains("[[section]]") {
+            if p.extension().is_none_or(|x| x != "toml") {
+                continue;
+            }
+            if !std::fs::read_to_string(&p).unwrap().contains("[[section]]") {
                 let plan = Plan::load(&p).unwrap_or_else(|e| panic!("{e:#}"));
                 assert!(!plan.arms.is_empty(), "{}", p.display());
                 plans += 1;
