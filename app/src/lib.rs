@@ -3,11 +3,12 @@
 //!
 //! Layers (ARCHITECTURE.md at the root has the rules): `cli` dispatches to `commands`; a
 //! command never imports another one; what two share lives beneath them (`session`,
-//! `rollout`, `tokens`, `data`, `args`, `term`, `assets`, `files`, `fault`), and only `sim` talks to
+//! `rollout`, `tokens`, `data`, `args`, `term`, `assets`, `files`, `fault`, `child`), and only `sim` talks to
 //! Python, only `recording` to Rerun.
 
 pub mod args;
 pub mod assets;
+pub mod child;
 pub mod cli;
 pub mod commands;
 pub mod data;

@@ -360,4 +360,108 @@ fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
         .collect();
     kept.sort();
     assert_eq!(kept, [10000, 10001], "each trajectory once");
+    // Once more, all done: the killed try's recording (still beside the files) stays out.
+    let o = ok(&args);
+    assert!(text(&o).contains("resuming: 2 episodes"), "{}", text(&o));
+    assert_eq!(recordings(&out.join("failures.rrd")).len(), 2);
+}
+
+#[test]
+fn eval_killed_while_its_workers_run_keeps_their_episodes_and_takes_them_down() {
+    let dir = scratch("faults-eval-workers");
+    let ckpt = state_run().join("run/ckpt_0002");
+    let out = dir.join("eval");
+    let mut args = vec![
+        "eval",
+        "--policy",
+        s(&ckpt),
+        "--episodes",
+        "4",
+        "--max-steps",
+        "12",
+        "--workers",
+        "2",
+        "--out",
+        s(&out),
+    ];
+    // The parent dies once a worker has finished an episode; the workers die with it.
+    killed_at("eval:workers-progress@1", &args);
+    let plan = format!("{}", out.join("plan-0.json").display());
+    let orphans = || {
+        std::fs::read_dir("/proc")
+            .unwrap()
+            .flatten()
+            .filter_map(|e| std::fs::read(e.path().join("cmdline")).ok())
+            .filter(|c| String::from_utf8_lossy(c).contains(&plan))
+            .count()
+    };
+    let t = std::time::Instant::now();
+    while orphans() > 0 && t.elapsed().as_secs() < 10 {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    assert_eq!(orphans(), 0, "the workers outlived their killed parent");
+    let finished: usize = std::fs::read_dir(out.join("workers"))
+        .unwrap()
+        .flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path().join("episodes.jsonl")).ok())
+        .map(|t| {
+            // A line torn by the kill is not an episode.
+            t.lines()
+                .filter(|l| serde_json::from_str::<serde_json::Value>(l).is_ok())
+                .count()
+        })
+        .sum();
+    assert!(finished >= 1, "a worker had finished an episode");
+
+    let o = ok(&args);
+    let resumed = format!("resuming: {finished} episodes");
+    assert!(
+        text(&o).contains(&resumed),
+        "want {resumed:?}: {}",
+        text(&o)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let mut seeds: Vec<u64> = r["blocks"][0]["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seed"].as_u64().unwrap())
+        .collect();
+    seeds.sort();
+    assert_eq!(seeds, [10000, 10001, 10002, 10003], "each episode once");
+    assert_eq!(
+        recordings(&out.join("failures.rrd")).len(),
+        4,
+        "each failed episode recorded once"
+    );
+    let traj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
+    let mut kept: Vec<u64> = traj["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["episode_seed"].as_u64().unwrap())
+        .collect();
+    kept.sort();
+    assert_eq!(kept, [10000, 10001, 10002, 10003], "each trajectory once");
+
+    // Run again with everything done: no worker has an episode to run, and it is all kept.
+    let o = ok(&args);
+    assert!(text(&o).contains("resuming: 4 episodes"), "{}", text(&o));
+    assert_eq!(recordings(&out.join("failures.rrd")).len(), 4);
+
+    // --restart starts over: nothing the earlier runs left is joined by a later resume.
+    args[8] = "1"; // --workers
+    args.push("--restart");
+    let o = ok(&args);
+    assert!(!text(&o).contains("resuming"), "{}", text(&o));
+    let left: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("earlier-") || n == "workers" || n.starts_with("plan-"))
+        .collect();
+    assert!(left.is_empty(), "--restart left {left:?}");
+    assert_eq!(recordings(&out.join("failures.rrd")).len(), 4);
 }

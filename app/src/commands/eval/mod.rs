@@ -98,6 +98,10 @@ pub struct MergeArgs {
 pub struct Plan {
     pub settings: Settings,
     pub blocks: Vec<Block>,
+    /// The run id of the process that hands the plan to `--workers`: they record under it,
+    /// so that the lines that process writes for them name the run of their recordings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<String>,
 }
 
 /// The checkpoints of a run folder, in epoch order.
@@ -264,8 +268,21 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
     }
     resume::save_settings(&args.out, &settings)?;
     let file = RrdFile::create(&args.out.join("failures.rrd"))?;
+    // A recording can be in two of the files (a worker's, and the merged file of the phase
+    // it finished in): the first file that has it gives it.
+    let mut joined = std::collections::HashSet::new();
     for f in &earlier.failures {
-        if let Err(e) = file.append_rrd(f, |id| earlier.keeps_recording(id)) {
+        let here = std::cell::RefCell::new(std::collections::HashSet::new());
+        let keep = |id: &str| {
+            let keep = !joined.contains(id) && earlier.keeps_recording(id);
+            if keep {
+                here.borrow_mut().insert(id.to_owned());
+            }
+            keep
+        };
+        let result = file.append_rrd(f, keep);
+        joined.extend(here.into_inner());
+        if let Err(e) = result {
             eprintln!(
                 "warning: {} could not be joined ({e:#}); it stays there",
                 f.display()
@@ -302,6 +319,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
                     seeds: sweep_seeds.clone(),
                 })
                 .collect(),
+            run: None,
         };
         let (blocks, stop) = phase(plan)?;
         done.extend(blocks);
@@ -323,6 +341,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
                     seeds: s.clone(),
                 })
                 .collect(),
+            run: None,
         };
         let (blocks, stop) = phase(plan)?;
         done.extend(blocks);

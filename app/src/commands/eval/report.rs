@@ -16,6 +16,10 @@ pub struct EpisodeLine {
     pub checkpoint: PathBuf,
     #[serde(flatten)]
     pub result: EpisodeResult,
+    /// The run id in the episode's recording (failures only): a resumed run keeps that
+    /// recording and no other of the episode (an earlier try killed before its line).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<String>,
 }
 
 /// Everything that must be equal for two shard reports to be merged.

@@ -1,6 +1,7 @@
 //! Resuming an evaluation: the episodes an earlier run of the same settings finished (its
-//! `episodes.jsonl`) are kept and not run again; its failures and trajectories are kept
-//! beside the new ones and joined at the end. A run with other settings is refused.
+//! `episodes.jsonl`, and its `--workers`' own files when it was killed inside a phase) are
+//! kept and not run again; its failures and trajectories are kept beside the new ones and
+//! joined at the end. A run with other settings is refused.
 
 use super::report::EpisodeLine;
 use super::{BlockReport, Plan, Settings};
@@ -17,54 +18,85 @@ type Key = (String, PathBuf, u64);
 #[derive(Default)]
 pub struct Earlier {
     episodes: HashMap<Key, EpisodeResult>,
+    /// The run id of each failed episode's recording, where its line names it.
+    runs: HashMap<Key, String>,
     /// `failures.rrd` files of earlier runs, appended to the new one.
     pub failures: Vec<PathBuf>,
     /// `episodes.h5` files of earlier runs, merged with the new trajectories.
     pub trajectories: Vec<PathBuf>,
 }
 
-/// Reads `out/episodes.jsonl` of an earlier run with these settings (nothing when `restart`
-/// or when there is none). A torn last line (a kill inside a write) is dropped; the file is
-/// rewritten with the whole lines only, so the new run appends after them.
+/// Reads `out/episodes.jsonl` of an earlier run with these settings, and the episodes its
+/// `--workers` had finished when it was killed inside a phase (their `workers/` folders, not
+/// yet merged); nothing when `restart` (which clears what the earlier runs left) or when
+/// there is none. A torn last line (a kill inside a write) is dropped; the file is rewritten
+/// with the whole lines of both, so the new run appends after them.
 pub fn open(out: &Path, settings: &Settings, restart: bool) -> Result<Earlier> {
-    let jsonl = out.join("episodes.jsonl");
-    let saved = out.join("settings.json");
-    if restart || !jsonl.is_file() {
+    if restart {
+        discard(out)?;
         return Ok(Earlier::default());
     }
-    let text = std::fs::read_to_string(&jsonl)
-        .with_context(|| format!("cannot read {}", jsonl.display()))?;
+    let jsonl = out.join("episodes.jsonl");
     let mut lines = Vec::new();
     let mut episodes = HashMap::new();
-    for line in text.lines().filter(|l| !l.trim().is_empty()) {
-        // Only a torn last line can fail to parse (lines are flushed whole).
-        let Ok(e) = serde_json::from_str::<EpisodeLine>(line) else {
+    let mut runs = HashMap::new();
+    let mut add = |text: &str, lines: &mut Vec<String>| {
+        let mut added = 0;
+        for line in text.lines().filter(|l| !l.trim().is_empty()) {
+            // Only a torn last line can fail to parse (lines are flushed whole).
+            let Ok(e) = serde_json::from_str::<EpisodeLine>(line) else {
+                continue;
+            };
+            let key = (e.block, e.checkpoint, e.result.seed);
+            if !episodes.contains_key(&key) {
+                if let Some(run) = e.run {
+                    runs.insert(key.clone(), run);
+                }
+                episodes.insert(key, e.result);
+                lines.push(line.to_owned());
+                added += 1;
+            }
+        }
+        added
+    };
+    if jsonl.is_file() {
+        let text = std::fs::read_to_string(&jsonl)
+            .with_context(|| format!("cannot read {}", jsonl.display()))?;
+        if add(&text, &mut lines) > 0 {
+            let theirs: Option<Settings> = std::fs::read_to_string(out.join("settings.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok());
+            if theirs.as_ref() != Some(settings) {
+                bail!(other_settings(out, &out.join("settings.json"), lines.len()));
+            }
+        }
+    }
+    let workers = worker_dirs(out);
+    for (dir, plan) in &workers {
+        let Ok(text) = std::fs::read_to_string(dir.join("episodes.jsonl")) else {
             continue;
         };
-        lines.push(line);
-        episodes.insert((e.block, e.checkpoint, e.result.seed), e.result);
+        if add(&text, &mut lines) > 0 {
+            let theirs: Option<Plan> = std::fs::read_to_string(plan)
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok());
+            if theirs.as_ref().map(|p| &p.settings) != Some(settings) {
+                bail!(other_settings(out, plan, lines.len()));
+            }
+        }
     }
     if episodes.is_empty() {
         return Ok(Earlier::default());
     }
-    let theirs: Option<Settings> = std::fs::read_to_string(&saved)
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok());
-    if theirs.as_ref() != Some(settings) {
-        bail!(
-            "--out {} holds {} episodes of an evaluation with other settings (see its settings.json): \
-             pass --restart to start over there, or choose another --out",
-            out.display(),
-            episodes.len()
-        );
-    }
     crate::files::write_bytes(&jsonl, lines.join("\n") + "\n")?;
     let mut earlier = Earlier {
         episodes,
+        runs,
         ..Earlier::default()
     };
-    // Earlier failures and trajectories move aside under a fresh number: the new run writes
-    // failures.rrd and episodes.h5 again and joins them at the end.
+    // Earlier failures and trajectories move aside under a fresh number, the workers' folders
+    // with them: the new run writes failures.rrd and episodes.h5 again and joins them at the
+    // end. A kill in between leaves the folders to the next run, which reads them again.
     let n = (0..)
         .find(|k| !out.join(format!("earlier-{k}")).exists())
         .expect("a free name");
@@ -75,16 +107,76 @@ pub fn open(out: &Path, settings: &Settings, restart: bool) -> Result<Earlier> {
             std::fs::rename(out.join(name), aside.join(name))?;
         }
     }
+    for (dir, _) in &workers {
+        let name = dir.file_name().unwrap_or_default().to_string_lossy();
+        std::fs::rename(dir, aside.join(format!("worker-{name}")))
+            .with_context(|| format!("cannot move {} aside", dir.display()))?;
+    }
     for k in 0..=n {
         let dir = out.join(format!("earlier-{k}"));
-        if dir.join("failures.rrd").is_file() {
-            earlier.failures.push(dir.join("failures.rrd"));
-        }
-        if dir.join("episodes.h5").is_file() && dir.join("episodes.json").is_file() {
-            earlier.trajectories.push(dir.join("episodes.h5"));
+        let mut parts = vec![dir.clone()];
+        let mut sub: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with("worker-"))
+            .map(|e| e.path())
+            .collect();
+        sub.sort();
+        parts.extend(sub);
+        for d in parts {
+            if d.join("failures.rrd").is_file() {
+                earlier.failures.push(d.join("failures.rrd"));
+            }
+            if d.join("episodes.h5").is_file() && d.join("episodes.json").is_file() {
+                earlier.trajectories.push(d.join("episodes.h5"));
+            }
         }
     }
     Ok(earlier)
+}
+
+fn other_settings(out: &Path, saved: &Path, n: usize) -> String {
+    format!(
+        "--out {} holds {n} episodes of an evaluation with other settings (see {}): \
+         pass --restart to start over there, or choose another --out",
+        out.display(),
+        saved.display()
+    )
+}
+
+/// The `workers/{phase}-{i}` folders in `out`, each with its phase's plan (`plan-{phase}.json`).
+fn worker_dirs(out: &Path) -> Vec<(PathBuf, PathBuf)> {
+    let mut dirs: Vec<(PathBuf, PathBuf)> = std::fs::read_dir(out.join("workers"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.path().is_dir())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let (phase, _) = name.split_once('-')?;
+            Some((e.path(), out.join(format!("plan-{phase}.json"))))
+        })
+        .collect();
+    dirs.sort();
+    dirs
+}
+
+/// `--restart`: what earlier runs left for a resume (their moved-aside files, the workers'
+/// folders and plans) goes, so that no later resume joins it with the new run's.
+fn discard(out: &Path) -> Result<()> {
+    for e in std::fs::read_dir(out).into_iter().flatten().flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let path = e.path();
+        if (name.starts_with("earlier-") || name == "workers") && path.is_dir() {
+            std::fs::remove_dir_all(&path)
+                .with_context(|| format!("--restart: cannot remove {}", path.display()))?;
+        } else if name.starts_with("plan-") && name.ends_with(".json") {
+            std::fs::remove_file(&path)
+                .with_context(|| format!("--restart: cannot remove {}", path.display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// A short stable name of a block (name and checkpoint), the last part of its episodes'
@@ -118,14 +210,15 @@ impl Earlier {
         self.episodes.is_empty()
     }
 
-    /// Whether an earlier run's recording (by its id) belongs to an episode kept here: the
-    /// one of an episode killed before it was marked done is dropped, as that episode runs
-    /// again. Ids without a tag (older files) are kept.
+    /// Whether an earlier run's recording (by its id, `{env}-seed{seed}-{run}-{tag}`)
+    /// belongs to an episode kept here: the recording of the run its line names, not that
+    /// of an earlier try killed before it was marked done (which ran again). Lines that name
+    /// no run (older files) keep every recording of their episode; ids without a tag too.
     pub fn keeps_recording(&self, recording_id: &str) -> bool {
         let Some(rest) = recording_id.rsplit_once("-seed").map(|(_, r)| r) else {
             return true;
         };
-        let (Some((seed, _)), Some((_, tag))) = (rest.split_once('-'), rest.rsplit_once('-'))
+        let (Some((seed, middle)), Some((_, tag))) = (rest.split_once('-'), rest.rsplit_once('-'))
         else {
             return true;
         };
@@ -135,9 +228,11 @@ impl Earlier {
         if tag.len() != 12 || !tag.bytes().all(|b| b.is_ascii_hexdigit()) {
             return true;
         }
+        let run = middle.rsplit_once('-').map_or(middle, |(r, _)| r);
         self.episodes
             .keys()
-            .any(|(b, c, s)| *s == seed && episode_tag(b, c) == tag)
+            .filter(|(b, c, s)| *s == seed && episode_tag(b, c) == tag)
+            .any(|k| self.runs.get(k).is_none_or(|r| r == run))
     }
 
     pub fn done(&self, block: &str, checkpoint: &Path, seed: u64) -> bool {

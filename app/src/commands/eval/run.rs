@@ -99,6 +99,11 @@ impl Executor {
         })
     }
 
+    /// The id its recordings carry (its workers' too: [`Plan::run`]).
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
     pub fn interrupted(&self) -> &AtomicBool {
         &self.interrupted
     }
@@ -117,6 +122,7 @@ impl Executor {
                         block: b.block.name.clone(),
                         checkpoint: b.block.checkpoint.clone(),
                         result: e.clone(),
+                        run: (!e.success).then(|| self.run_id.clone()),
                     },
                 )?;
                 self.jsonl.write_all(b"\n")?;
@@ -298,6 +304,7 @@ impl Executor {
                         block: block.name.clone(),
                         checkpoint: block.checkpoint.clone(),
                         result: result.clone(),
+                        run: (!result.success).then(|| self.run_id.clone()),
                     },
                 )?;
                 self.jsonl.write_all(b"\n")?;
@@ -421,6 +428,9 @@ pub fn child(plan_path: &Path, args: &EvalArgs) -> Result<ExitCode> {
     let file = RrdFile::create(&args.out.join("failures.rrd"))?;
     let mut exec = Executor::new(plan.settings.clone(), &args.out, file, shard, None)?;
     exec.counterfactual = args.counterfactual;
+    if let Some(run) = &plan.run {
+        exec.run_id = run.clone();
+    }
     let (blocks, interrupted) = exec.run(&plan, &Earlier::default())?;
     exec.finish()?;
     Report::new(

@@ -43,6 +43,12 @@ pub fn run(
     out: &Path,
     exec: &mut Executor,
 ) -> Result<(Vec<BlockReport>, bool)> {
+    // A resumed phase may have fewer episodes left than workers, or none.
+    let total: usize = plan.blocks.iter().map(|b| b.seeds.len()).sum();
+    if total == 0 {
+        return exec.run(plan, &super::resume::Earlier::default());
+    }
+    let n = n.min(total);
     let phase = std::fs::read_dir(out)
         .map(|d| {
             d.flatten()
@@ -51,7 +57,11 @@ pub fn run(
         })
         .unwrap_or(0);
     let plan_path = out.join(format!("plan-{phase}.json"));
-    std::fs::write(&plan_path, serde_json::to_string_pretty(plan)?)?;
+    let shared = Plan {
+        run: Some(exec.run_id().to_owned()),
+        ..plan.clone()
+    };
+    std::fs::write(&plan_path, serde_json::to_string_pretty(&shared)?)?;
     let exe = std::env::current_exe().context("locating this binary for the workers")?;
     // Split the cores: n processes of 2 threads each on 2 cores would only fight.
     let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
@@ -73,6 +83,7 @@ pub fn run(
             .stdin(Stdio::null())
             .stdout(std::fs::File::create(&log)?)
             .stderr(std::fs::File::options().append(true).open(&log)?);
+        crate::child::dies_with_parent(&mut cmd);
         for var in [
             "RAYON_NUM_THREADS",
             "MKL_NUM_THREADS",
@@ -92,9 +103,9 @@ pub fn run(
             status: None,
         });
     }
-    let total: usize = plan.blocks.iter().map(|b| b.seeds.len()).sum();
     let bar = crate::term::bar(total as u64, "episodes");
     bar.enable_steady_tick(Duration::from_millis(200));
+    let mut seen = 0;
     loop {
         for w in workers.iter_mut().filter(|w| w.status.is_none()) {
             w.status = w.child.try_wait()?;
@@ -107,6 +118,11 @@ pub fn run(
             counted += c;
         }
         bar.set_position(done);
+        if done > seen {
+            seen = done;
+            // The parent killed while its workers have finished episodes of the phase.
+            crate::fault::point("eval:workers-progress");
+        }
         bar.set_message(format!(
             "{n} workers · success {ok}/{counted}{}",
             if counted > 0 {
@@ -143,7 +159,10 @@ pub fn run(
     for w in &workers {
         exec.file()
             .append_rrd(&w.dir.join("failures.rrd"), |_| true)?;
-        exec.worker_trajectories.push(w.dir.join("episodes.h5"));
+        // A worker whose shard had no episode wrote no trajectory file.
+        if w.dir.join("episodes.h5").is_file() && w.dir.join("episodes.json").is_file() {
+            exec.worker_trajectories.push(w.dir.join("episodes.h5"));
+        }
     }
     let merged = merge_reports(parts)?;
     exec.append_lines(&merged.blocks)?;

@@ -264,7 +264,8 @@ fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path) -> Result<()> {
         .open(&log_path)
         .with_context(|| format!("cannot write {}", log_path.display()))?;
     eprintln!("study: {}: {name} (log: {})", arm.name, log_path.display());
-    let mut child = Command::new(std::env::current_exe()?)
+    let mut cmd = Command::new(std::env::current_exe()?);
+    let mut child = crate::child::dies_with_parent(&mut cmd)
         .args(args)
         .stdout(log.try_clone()?)
         .stderr(log)
