@@ -160,6 +160,64 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         assert!(colored > 10_000, "{png}: {colored} non-white pixels");
     }
 
+    // A plan that scores this study's runs on more episodes (`trained_in`) links the run in
+    // and trains nothing; one whose training budget differs is refused before any work.
+    let more = dir.join("more.toml");
+    let bigger = two_state_arms(&demos)
+        .replace("block_episodes = 1", "block_episodes = 2")
+        .replace(
+            "[budget]",
+            &format!("trained_in = \"{}\"\n[budget]", out.display()),
+        );
+    let bigger = bigger[..bigger.find("[[arm]]\nname = \"state-2d\"").unwrap()].to_owned();
+    std::fs::write(&more, &bigger).unwrap();
+    let more_out = dir.join("more");
+    let o = run(&[
+        "study",
+        more.to_str().unwrap(),
+        "--out",
+        more_out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("state-none: features and train done in"), "{t}");
+    assert!(!t.contains("state-none: train (log:"), "{t}");
+    use std::os::unix::fs::MetadataExt;
+    let inode = |p: std::path::PathBuf| std::fs::metadata(p).unwrap().ino();
+    assert_eq!(
+        inode(more_out.join("arms/state-none/run/ckpt_0001/trainer.json")),
+        inode(out.join("arms/state-none/run/ckpt_0001/trainer.json")),
+        "the checkpoint is linked, not copied"
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(more_out.join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        r["arms"][0]["episodes"], 4,
+        "two blocks of two episodes: {r}"
+    );
+    assert!(
+        r["arms"][0]["seconds"]["train"].as_f64().unwrap() > 0.0,
+        "{r}"
+    );
+    std::fs::write(&more, bigger.replace("epochs = 1", "epochs = 2")).unwrap();
+    let o = run(&[
+        "study",
+        more.to_str().unwrap(),
+        "--out",
+        dir.join("refused").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("its training budget or weights differ"),
+        "{}",
+        text(&o)
+    );
+    assert!(
+        !dir.join("refused/arms").exists(),
+        "refused before any work"
+    );
+
     // `--join` gathers arms of studies from their report.json into one report, pooled over
     // seeds: here both arms are state tokens on one budget but differ in goal, so two lines.
     let join = dir.join("together.toml");

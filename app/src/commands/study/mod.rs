@@ -49,6 +49,9 @@ pub fn run(args: &StudyArgs) -> Result<()> {
         return join::run(&args.plan, args.out.as_deref());
     }
     let plan = Plan::load(&args.plan)?;
+    if !args.report {
+        plan.trainer(&args.plan)?;
+    }
     let out = match &args.out {
         Some(o) => o.clone(),
         None => crate::assets::path("runs/study").join(
@@ -142,10 +145,55 @@ impl ArmDirs {
 fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> Result<()> {
     let d = ArmDirs::of(arm, out);
     std::fs::create_dir_all(&d.logs)?;
-    let kind = arm.kind()?;
     let b = &plan.budget;
     let s = |p: &Path| p.to_string_lossy().into_owned();
 
+    if let Some(dir) = &plan.trained_in {
+        bar.set_message(format!("{}: linking its run", arm.name));
+        link_run(
+            arm,
+            &dir.join("arms").join(&arm.name).join("run"),
+            &d.run,
+            b.epochs,
+        )?;
+        bar.inc(2);
+    } else {
+        features_and_train(plan, arm, &d, bar)?;
+    }
+
+    bar.set_message(format!("{}: eval", arm.name));
+    if report::eval_done(&d.eval, b.blocks) {
+        skipped(arm, "eval");
+    } else {
+        let mut a: Vec<String> = ["eval", "--sweep"].map(String::from).to_vec();
+        a.push(s(&d.run));
+        for (k, v) in [
+            ("--env", arm.env.clone()),
+            ("--sweep-episodes", b.sweep_episodes.to_string()),
+            ("--runs", b.blocks.to_string()),
+            ("--episodes", b.block_episodes.to_string()),
+            ("--max-steps", b.max_steps.to_string()),
+            ("--workers", b.workers.to_string()),
+            ("--out", s(&d.eval)),
+        ] {
+            a.extend([k.to_owned(), v]);
+        }
+        stage(arm, "eval", &a, &d.logs)?;
+    }
+    bar.inc(1);
+    Ok(())
+}
+
+/// The features and train stages of an arm trained by this study.
+fn features_and_train(
+    plan: &Plan,
+    arm: &Arm,
+    d: &ArmDirs,
+    bar: &indicatif::ProgressBar,
+) -> Result<()> {
+    let kind = arm.kind()?;
+    let b = &plan.budget;
+    let s = |p: &Path| p.to_string_lossy().into_owned();
     bar.set_message(format!("{}: features", arm.name));
     if features_done(&d.features, b.demos) {
         skipped(arm, "features");
@@ -205,27 +253,56 @@ fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> 
         stage(arm, "train", &a, &d.logs)?;
     }
     bar.inc(1);
+    Ok(())
+}
 
-    bar.set_message(format!("{}: eval", arm.name));
-    if report::eval_done(&d.eval, b.blocks) {
-        skipped(arm, "eval");
-    } else {
-        let mut a: Vec<String> = ["eval", "--sweep"].map(String::from).to_vec();
-        a.push(s(&d.run));
-        for (k, v) in [
-            ("--env", arm.env.clone()),
-            ("--sweep-episodes", b.sweep_episodes.to_string()),
-            ("--runs", b.blocks.to_string()),
-            ("--episodes", b.block_episodes.to_string()),
-            ("--max-steps", b.max_steps.to_string()),
-            ("--workers", b.workers.to_string()),
-            ("--out", s(&d.eval)),
-        ] {
-            a.extend([k.to_owned(), v]);
-        }
-        stage(arm, "eval", &a, &d.logs)?;
+/// `trained_in`: the other study's finished run, hard-linked in as this arm's `run/` (copied
+/// where a link cannot be made), without its resume snapshots. A run linked earlier is kept.
+fn link_run(arm: &Arm, from: &Path, to: &Path, epochs: u32) -> Result<()> {
+    let last = format!("ckpt_{epochs:04}");
+    if to.join(&last).join("trainer.json").is_file() {
+        eprintln!(
+            "study: {}: features and train done in {}, linked in earlier",
+            arm.name,
+            from.display()
+        );
+        return Ok(());
     }
-    bar.inc(1);
+    if !from.join(&last).join("trainer.json").is_file() {
+        bail!(
+            "arm {}: {} has no finished run ({last}): finish it in its own study first (`slotscope study PLAN --arm {}`)",
+            arm.name,
+            from.display(),
+            arm.name
+        );
+    }
+    fn link_tree(from: &Path, to: &Path) -> Result<()> {
+        for e in
+            std::fs::read_dir(from).with_context(|| format!("cannot read {}", from.display()))?
+        {
+            let e = e?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') || name.starts_with(crate::session::SNAPSHOT_PREFIX) {
+                continue;
+            }
+            let (src, dst) = (e.path(), to.join(&name));
+            if e.file_type()?.is_dir() {
+                std::fs::create_dir_all(&dst)?;
+                link_tree(&src, &dst)?;
+            } else if std::fs::hard_link(&src, &dst).is_err() {
+                std::fs::copy(&src, &dst).with_context(|| {
+                    format!("cannot copy {} to {}", src.display(), dst.display())
+                })?;
+            }
+        }
+        Ok(())
+    }
+    crate::files::write_dir_atomic(to, |tmp| link_tree(from, tmp))?;
+    eprintln!(
+        "study: {}: features and train done in {}, linked in",
+        arm.name,
+        from.display()
+    );
     Ok(())
 }
 

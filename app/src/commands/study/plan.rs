@@ -24,6 +24,11 @@ pub struct Plan {
     /// Encoder weights for the pixel arms (default: the bundled spot-small, which `global`,
     /// `grid-4x4` and `dense` pool).
     pub weights: Option<PathBuf>,
+    /// Another study's folder (runs/study/<its plan>) whose finished runs of the same arm
+    /// names this plan scores instead of training again (a larger evaluation): each `run/` is
+    /// hard-linked in. Its plan (the `plan.toml` it keeps) must match this one's training
+    /// budget and arms; only the evaluation may differ.
+    pub trained_in: Option<PathBuf>,
     #[serde(rename = "arm")]
     pub arms: Vec<Arm>,
 }
@@ -101,6 +106,7 @@ impl Plan {
         plan.frames.values_mut().for_each(root);
         plan.demos.values_mut().for_each(root);
         plan.weights.iter_mut().for_each(root);
+        plan.trained_in.iter_mut().for_each(root);
         plan.check(path)?;
         Ok(plan)
     }
@@ -146,6 +152,75 @@ impl Plan {
             }
         }
         Ok(())
+    }
+}
+
+impl Plan {
+    /// `trained_in`: its plan, checked to train exactly as this one would, so that scoring
+    /// its runs is this plan's arms and budget. `None` without `trained_in`.
+    pub fn trainer(&self, path: &Path) -> Result<Option<Plan>> {
+        let Some(dir) = &self.trained_in else {
+            return Ok(None);
+        };
+        let p = path.display();
+        let theirs = dir.join("plan.toml");
+        if !theirs.is_file() {
+            bail!(
+                "{p}: trained_in {}: no plan.toml there (a study writes it when it runs): run its plan first",
+                dir.display()
+            );
+        }
+        let other = Plan::load(&theirs)?;
+        if other.trained_in.is_some() {
+            bail!(
+                "{p}: trained_in {}: that study scores runs of yet another one: name the study that trained them",
+                dir.display()
+            );
+        }
+        let (a, b) = (&self.budget, &other.budget);
+        let training = |b: &Budget| {
+            (
+                b.demos,
+                b.epochs,
+                b.save_every,
+                b.preset.clone(),
+                b.batch_size,
+                b.lr.to_bits(),
+                b.normalize_tokens.clone(),
+            )
+        };
+        if training(a) != training(b) || self.weights != other.weights {
+            bail!(
+                "{p}: trained_in {}: its training budget or weights differ from this plan's                  (demos, epochs, save_every, preset, batch_size, lr, normalize_tokens, weights must be equal)",
+                dir.display()
+            );
+        }
+        for arm in &self.arms {
+            let same = other.arms.iter().find(|o| o.name == arm.name);
+            let key = |a: &Arm| {
+                (
+                    a.encoder.clone(),
+                    a.goal.clone(),
+                    a.env.clone(),
+                    a.seed,
+                    a.batch_size,
+                )
+            };
+            match same {
+                Some(o) if key(o) == key(arm) => {}
+                Some(_) => bail!(
+                    "{p}: arm {}: trained_in {} has an arm of that name with another encoder, goal, env, seed or batch size",
+                    arm.name,
+                    dir.display()
+                ),
+                None => bail!(
+                    "{p}: arm {}: trained_in {} has no arm of that name",
+                    arm.name,
+                    dir.display()
+                ),
+            }
+        }
+        Ok(Some(other))
     }
 }
 

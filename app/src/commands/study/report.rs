@@ -106,6 +106,18 @@ fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
         paper_mean: paper.map(|p| p.0),
         paper_std: paper.and_then(|p| p.1),
     };
+    // Scored runs of another study: their features and training were timed there.
+    if let Some(dir) = &plan.trained_in {
+        let theirs: BTreeMap<String, f64> =
+            read_json(&dir.join("arms").join(&arm.name).join("logs/seconds.json"))
+                .and_then(|v| serde_json::from_value(v).ok())
+                .unwrap_or_default();
+        for stage in ["features", "train"] {
+            if let Some(&t) = theirs.get(stage) {
+                row.seconds.entry(stage.into()).or_insert(t);
+            }
+        }
+    }
     if !row.done {
         return Ok(row);
     }
