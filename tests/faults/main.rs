@@ -316,6 +316,36 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     }
 }
 
+/// An eval folder of failed episodes: each of `seeds` once in the report, in failures.rrd
+/// and in the trajectories.
+fn each_episode_once(out: &Path, seeds: &[u64]) {
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let mut reported: Vec<u64> = r["blocks"][0]["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seed"].as_u64().unwrap())
+        .collect();
+    reported.sort();
+    assert_eq!(reported, seeds, "each episode once");
+    assert_eq!(
+        recordings(&out.join("failures.rrd")).len(),
+        seeds.len(),
+        "each failed episode recorded once"
+    );
+    let traj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
+    let mut kept: Vec<u64> = traj["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["episode_seed"].as_u64().unwrap())
+        .collect();
+    kept.sort();
+    assert_eq!(kept, seeds, "each trajectory once");
+}
+
 #[test]
 fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
     let dir = scratch("faults-eval");
@@ -336,30 +366,7 @@ fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
     killed_at("eval:episode-recorded@2", &args);
     let o = ok(&args);
     assert!(text(&o).contains("resuming: 1 episodes"), "{}", text(&o));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    let seeds: Vec<u64> = r["blocks"][0]["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["seed"].as_u64().unwrap())
-        .collect();
-    assert_eq!(seeds, [10000, 10001]);
-    assert_eq!(
-        recordings(&out.join("failures.rrd")).len(),
-        2,
-        "each failed episode recorded once"
-    );
-    let traj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
-    let mut kept: Vec<u64> = traj["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["episode_seed"].as_u64().unwrap())
-        .collect();
-    kept.sort();
-    assert_eq!(kept, [10000, 10001], "each trajectory once");
+    each_episode_once(&out, &[10000, 10001]);
     // Once more, all done: the killed try's recording (still beside the files) stays out.
     let o = ok(&args);
     assert!(text(&o).contains("resuming: 2 episodes"), "{}", text(&o));
@@ -420,31 +427,7 @@ fn eval_killed_while_its_workers_run_keeps_their_episodes_and_takes_them_down() 
         "want {resumed:?}: {}",
         text(&o)
     );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    let mut seeds: Vec<u64> = r["blocks"][0]["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["seed"].as_u64().unwrap())
-        .collect();
-    seeds.sort();
-    assert_eq!(seeds, [10000, 10001, 10002, 10003], "each episode once");
-    assert_eq!(
-        recordings(&out.join("failures.rrd")).len(),
-        4,
-        "each failed episode recorded once"
-    );
-    let traj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
-    let mut kept: Vec<u64> = traj["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["episode_seed"].as_u64().unwrap())
-        .collect();
-    kept.sort();
-    assert_eq!(kept, [10000, 10001, 10002, 10003], "each trajectory once");
+    each_episode_once(&out, &[10000, 10001, 10002, 10003]);
 
     // Run again with everything done: no worker has an episode to run, and it is all kept.
     let o = ok(&args);
