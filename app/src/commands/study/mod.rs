@@ -50,7 +50,7 @@ pub fn run(args: &StudyArgs) -> Result<()> {
     }
     let plan = Plan::load(&args.plan)?;
     if !args.report {
-        plan.trainer(&args.plan)?;
+        plan.check_trained_in(&args.plan)?;
     }
     let out = match &args.out {
         Some(o) => o.clone(),

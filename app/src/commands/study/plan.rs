@@ -156,11 +156,11 @@ impl Plan {
 }
 
 impl Plan {
-    /// `trained_in`: its plan, checked to train exactly as this one would, so that scoring
-    /// its runs is this plan's arms and budget. `None` without `trained_in`.
-    pub fn trainer(&self, path: &Path) -> Result<Option<Plan>> {
+    /// `trained_in`: checks that its plan trains exactly as this one would, so that scoring
+    /// its runs is this plan's arms and budget.
+    pub fn check_trained_in(&self, path: &Path) -> Result<()> {
         let Some(dir) = &self.trained_in else {
-            return Ok(None);
+            return Ok(());
         };
         let p = path.display();
         let theirs = dir.join("plan.toml");
@@ -191,7 +191,8 @@ impl Plan {
         };
         if training(a) != training(b) || self.weights != other.weights {
             bail!(
-                "{p}: trained_in {}: its training budget or weights differ from this plan's                  (demos, epochs, save_every, preset, batch_size, lr, normalize_tokens, weights must be equal)",
+                "{p}: trained_in {}: its training budget or weights differ from this plan's \
+                 (demos, epochs, save_every, preset, batch_size, lr, normalize_tokens, weights must be equal)",
                 dir.display()
             );
         }
@@ -220,7 +221,7 @@ impl Plan {
                 ),
             }
         }
-        Ok(Some(other))
+        Ok(())
     }
 }
 
