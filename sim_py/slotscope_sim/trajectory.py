@@ -43,6 +43,9 @@ class TrajectoryWriter:
         os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
         self.h5_path, self.json_path = stem + ".h5", stem + ".json"
         self.h5 = h5py.File(self.h5_path, "w")
+        # Until its first flush the file cannot be opened: a run killed inside its first
+        # episode would leave a torn file beside its finished ones.
+        self.h5.flush()
         self.meta = {
             "env_info": {
                 "env_id": STOCK_IDS.get(env_id, env_id),
@@ -152,32 +155,76 @@ def _read(group):
     return {k: (_read(v) if isinstance(v, h5py.Group) else np.asarray(v)) for k, v in group.items()}
 
 
-def merge(parts: list, stem: str) -> int:
-    """Concatenates trajectory files (same env) into `<stem>.h5/.json`, renumbering episodes.
-    An episode (seed and policy) in more than one part keeps its last copy: a resumed eval
-    runs again an episode whose trajectory a killed run had already written."""
+def _key(ep) -> tuple:
+    """An episode's identity across trajectory files: its seed and its policy."""
+    return (int(ep.get("episode_seed", ep.get("reset_kwargs", {}).get("seed", -1))), (ep.get("slotscope") or {}).get("policy") or "")
+
+
+def _readable(h5_path: str) -> tuple:
+    """(the file's JSON, or None; the ids of its listed episodes whose every dataset reads
+    back). A file torn by a kill inside a write (HDF5 is not crash-safe) reads as far as it
+    can: nothing of it, when it cannot be opened."""
     import h5py
 
-    metas = []
-    for p in parts:
-        with open(p[: -len(".h5")] + ".json") as f:
-            metas.append(json.load(f))
+    try:
+        with open(h5_path[: -len(".h5")] + ".json") as f:
+            meta = json.load(f)
+    except (OSError, ValueError):
+        return None, set()
+    ok = set()
+    try:
+        with h5py.File(h5_path, "r") as f:
+            for ep in meta["episodes"]:
+                try:
+                    g = f[f"traj_{ep['episode_id']}"]
+                    g.visititems(lambda _, o: o[()] if isinstance(o, h5py.Dataset) else None)
+                    ok.add(ep["episode_id"])
+                except Exception:
+                    pass
+    except OSError:
+        pass
+    return meta, ok
+
+
+def readable(h5_path: str) -> list:
+    """[(seed, policy)] of the episodes of a trajectory file that read back whole."""
+    meta, ok = _readable(h5_path)
+    return [_key(ep) for ep in (meta or {}).get("episodes", []) if ep["episode_id"] in ok]
+
+
+def merge(parts: list, stem: str) -> tuple:
+    """Concatenates trajectory files (same env) into `<stem>.h5/.json`, renumbering episodes;
+    returns (episodes written, episodes left out as unreadable in every part). An episode
+    (seed and policy) in more than one part keeps its last readable copy: a resumed eval runs
+    again an episode whose trajectory a killed run had already written, or had torn."""
+    import h5py
+
+    read = [_readable(p) for p in parts]
+    metas = [m for m, _ in read if m is not None]
+    if not metas:
+        raise ValueError(f"none of the trajectory files {parts} can be read")
     if len({m["env_info"]["env_id"] for m in metas}) > 1:
         raise ValueError("trajectory files of different envs cannot be merged")
-    def key(ep):
-        return (ep.get("episode_seed"), json.dumps((ep.get("slotscope") or {}).get("policy")))
-
-    last = {key(ep): (k, ep["episode_id"]) for k, m in enumerate(metas) for ep in m["episodes"]}
+    listed = {_key(ep) for m in metas for ep in m["episodes"]}
+    last = {}
+    for k, (m, ok) in enumerate(read):
+        for ep in (m or {}).get("episodes", []):
+            if ep["episode_id"] in ok:
+                last[_key(ep)] = (k, ep["episode_id"])
     out = dict(metas[0], episodes=[])
     with h5py.File(stem + ".h5", "w") as dst:
-        for k, (p, m) in enumerate(zip(parts, metas)):
+        for k, (p, (m, ok)) in enumerate(zip(parts, read)):
+            if not any(v[0] == k for v in last.values()):
+                continue
             with h5py.File(p, "r") as src:
                 for ep in m["episodes"]:
-                    if last[key(ep)] != (k, ep["episode_id"]):
+                    if last.get(_key(ep)) != (k, ep["episode_id"]):
                         continue
                     i = len(out["episodes"])
                     src.copy(src[f"traj_{ep['episode_id']}"], dst, name=f"traj_{i}")
                     out["episodes"].append(dict(ep, episode_id=i))
-    with open(stem + ".json", "w") as f:
+    tmp = stem + ".json.tmp"
+    with open(tmp, "w") as f:
         json.dump(out, f, indent=2)
-    return len(out["episodes"])
+    os.replace(tmp, stem + ".json")
+    return len(out["episodes"]), len(listed - set(last))

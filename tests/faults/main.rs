@@ -356,7 +356,7 @@ fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
         "--policy",
         s(&ckpt),
         "--episodes",
-        "2",
+        "3",
         "--max-steps",
         "12",
         "--out",
@@ -364,13 +364,40 @@ fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
     ];
     // The second episode is in failures.rrd and episodes.h5, not yet in episodes.jsonl.
     killed_at("eval:episode-recorded@2", &args);
-    let o = ok(&args);
+    // The resumed run is killed the same way: it has finished one episode (its trajectory
+    // in its own file beside the earlier ones) and recorded the next.
+    let o = killed_at("eval:episode-recorded@2", &args);
     assert!(text(&o).contains("resuming: 1 episodes"), "{}", text(&o));
-    each_episode_once(&out, &[10000, 10001]);
-    // Once more, all done: the killed try's recording (still beside the files) stays out.
     let o = ok(&args);
     assert!(text(&o).contains("resuming: 2 episodes"), "{}", text(&o));
-    assert_eq!(recordings(&out.join("failures.rrd")).len(), 2);
+    each_episode_once(&out, &[10000, 10001, 10002]);
+    // Once more, all done: the killed tries' recordings (still beside the files) stay out.
+    let o = ok(&args);
+    assert!(text(&o).contains("resuming: 3 episodes"), "{}", text(&o));
+    assert_eq!(recordings(&out.join("failures.rrd")).len(), 3);
+
+    // Trajectory files torn as a kill inside an HDF5 write leaves them (each copy, the
+    // merged one and those kept aside): the episodes are not kept without their
+    // trajectories, they run again.
+    fn tear(dir: &Path) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                tear(&p);
+            } else if p.extension().is_some_and(|x| x == "h5") {
+                let f = std::fs::File::options().write(true).open(&p).unwrap();
+                f.set_len(96).unwrap();
+            }
+        }
+    }
+    tear(&out);
+    let o = ok(&args);
+    assert!(
+        text(&o).contains("3 finished episode(s)") && text(&o).contains("run again"),
+        "{}",
+        text(&o)
+    );
+    each_episode_once(&out, &[10000, 10001, 10002]);
 }
 
 #[test]

@@ -129,19 +129,47 @@ impl Recorded {
     }
 }
 
-/// Concatenates trajectory files into `<stem>.h5/.json` (shard merges); returns the episode count.
-pub fn merge(parts: &[std::path::PathBuf], stem: &Path) -> Result<usize> {
+/// `(seed, policy)` of every episode of a trajectory file that reads back whole: what a
+/// resumed eval may keep (a kill inside an HDF5 write can tear the file).
+pub fn readable(h5: &Path) -> Result<std::collections::HashSet<(u64, String)>> {
     python::init()?;
     with_sim(|py| {
+        let m = py.import("slotscope_sim.trajectory").py(py)?;
+        let eps: Vec<(u64, String)> = m
+            .call_method1("readable", (h5.to_string_lossy().as_ref(),))
+            .py(py)?
+            .extract()?;
+        Ok(eps.into_iter().collect())
+    })
+}
+
+/// Concatenates trajectory files into `<stem>.h5/.json` (shard merges); returns the episode
+/// count. An episode no part holds readable is left out, with a warning that names the parts.
+pub fn merge(parts: &[std::path::PathBuf], stem: &Path) -> Result<usize> {
+    python::init()?;
+    let (n, lost): (usize, usize) = with_sim(|py| {
         let m = py.import("slotscope_sim.trajectory").py(py)?;
         let parts: Vec<String> = parts
             .iter()
             .map(|p| p.to_string_lossy().into_owned())
             .collect();
-        Ok(
+        Ok::<_, anyhow::Error>(
             m.call_method1("merge", (parts, stem.to_string_lossy().as_ref()))
                 .py(py)?
                 .extract()?,
         )
-    })
+    })?;
+    if lost > 0 {
+        eprintln!(
+            "warning: {lost} episode(s) of {} have no readable trajectory (a file torn by a kill); \
+             {} holds the other {n}",
+            parts
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            stem.with_extension("h5").display()
+        );
+    }
+    Ok(n)
 }

@@ -85,10 +85,42 @@ pub fn open(out: &Path, settings: &Settings, restart: bool) -> Result<Earlier> {
             }
         }
     }
-    if episodes.is_empty() {
+    // An episode is kept only with its trajectory: one a kill tore (HDF5 is not crash-safe)
+    // runs again, and what its run left moves aside all the same.
+    let mut torn = Vec::new();
+    if !episodes.is_empty() {
+        let mut whole = std::collections::HashSet::new();
+        for h5 in trajectory_parts(out) {
+            whole.extend(crate::sim::trajectory::readable(&h5)?);
+        }
+        torn = episodes
+            .keys()
+            .filter(|(_, c, s)| !whole.contains(&(*s, c.to_string_lossy().into_owned())))
+            .cloned()
+            .collect::<Vec<Key>>();
+        if !torn.is_empty() {
+            eprintln!(
+                "resuming: {} finished episode(s) in {} have no readable trajectory and run again",
+                torn.len(),
+                out.display()
+            );
+            lines.retain(|l| {
+                serde_json::from_str::<EpisodeLine>(l)
+                    .is_ok_and(|e| !torn.contains(&(e.block, e.checkpoint, e.result.seed)))
+            });
+            for k in &torn {
+                episodes.remove(k);
+                runs.remove(k);
+            }
+        }
+    }
+    if episodes.is_empty() && torn.is_empty() {
         return Ok(Earlier::default());
     }
-    crate::files::write_bytes(&jsonl, lines.join("\n") + "\n")?;
+    crate::files::write_bytes(
+        &jsonl,
+        lines.iter().map(|l| format!("{l}\n")).collect::<String>(),
+    )?;
     let mut earlier = Earlier {
         episodes,
         runs,
@@ -102,7 +134,7 @@ pub fn open(out: &Path, settings: &Settings, restart: bool) -> Result<Earlier> {
         .expect("a free name");
     let aside = out.join(format!("earlier-{n}"));
     std::fs::create_dir_all(&aside)?;
-    for name in ["failures.rrd", "episodes.h5", "episodes.json"] {
+    for name in OWN_FILES {
         if out.join(name).is_file() {
             std::fs::rename(out.join(name), aside.join(name))?;
         }
@@ -114,26 +146,61 @@ pub fn open(out: &Path, settings: &Settings, restart: bool) -> Result<Earlier> {
     }
     for k in 0..=n {
         let dir = out.join(format!("earlier-{k}"));
-        let mut parts = vec![dir.clone()];
-        let mut sub: Vec<PathBuf> = std::fs::read_dir(&dir)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter(|e| e.file_name().to_string_lossy().starts_with("worker-"))
-            .map(|e| e.path())
-            .collect();
-        sub.sort();
-        parts.extend(sub);
-        for d in parts {
-            if d.join("failures.rrd").is_file() {
-                earlier.failures.push(d.join("failures.rrd"));
-            }
-            if d.join("episodes.h5").is_file() && d.join("episodes.json").is_file() {
-                earlier.trajectories.push(d.join("episodes.h5"));
+        if dir.join("failures.rrd").is_file() {
+            earlier.failures.push(dir.join("failures.rrd"));
+        }
+        for w in sub_dirs(&dir, "worker-") {
+            if w.join("failures.rrd").is_file() {
+                earlier.failures.push(w.join("failures.rrd"));
             }
         }
     }
+    earlier.trajectories = trajectory_parts(out);
     Ok(earlier)
+}
+
+/// What a run writes in `--out` itself and a resume moves aside: `episodes-new` is the
+/// trajectory file of a resumed run, joined with the earlier ones when it ends.
+const OWN_FILES: [&str; 5] = [
+    "failures.rrd",
+    "episodes.h5",
+    "episodes.json",
+    "episodes-new.h5",
+    "episodes-new.json",
+];
+
+/// The trajectory files (`.h5` with their `.json`) earlier runs left in `out`, oldest
+/// first: those moved aside (`earlier-N`, their workers' folders), then those not yet moved
+/// (a killed run's own and its workers').
+fn trajectory_parts(out: &Path) -> Vec<PathBuf> {
+    let mut dirs = Vec::new();
+    for k in 0.. {
+        let dir = out.join(format!("earlier-{k}"));
+        if !dir.is_dir() {
+            break;
+        }
+        dirs.push(dir.clone());
+        dirs.extend(sub_dirs(&dir, "worker-"));
+    }
+    dirs.push(out.to_owned());
+    dirs.extend(sub_dirs(&out.join("workers"), ""));
+    dirs.iter()
+        .flat_map(|d| ["episodes.h5", "episodes-new.h5"].map(|f| d.join(f)))
+        .filter(|h5| h5.is_file() && h5.with_extension("json").is_file())
+        .collect()
+}
+
+/// The folders in `dir` whose names start with `prefix`, sorted.
+fn sub_dirs(dir: &Path, prefix: &str) -> Vec<PathBuf> {
+    let mut sub: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.path().is_dir() && e.file_name().to_string_lossy().starts_with(prefix))
+        .map(|e| e.path())
+        .collect();
+    sub.sort();
+    sub
 }
 
 fn other_settings(out: &Path, saved: &Path, n: usize) -> String {

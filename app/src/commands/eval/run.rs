@@ -160,15 +160,7 @@ impl Executor {
             .chain(new.clone())
             .collect();
         let stem = self.out.join("episodes");
-        if let Err(e) = crate::sim::trajectory::merge(&all, &stem) {
-            // An earlier run killed inside a write can leave an unreadable file: keep it
-            // aside, join the rest.
-            eprintln!(
-                "warning: the earlier runs' trajectories could not be joined ({e:#}); they stay in {}",
-                self.out.display()
-            );
-            crate::sim::trajectory::merge(&new, &stem)?;
-        }
+        crate::sim::trajectory::merge(&all, &stem)?;
         for p in new.iter().filter(|p| {
             p.starts_with(&self.out) && p.file_stem().is_some_and(|s| s == "episodes-new")
         }) {
