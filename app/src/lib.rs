@@ -3,7 +3,7 @@
 //!
 //! Layers (ARCHITECTURE.md at the root has the rules): `cli` dispatches to `commands`; a
 //! command never imports another one; what two share lives beneath them (`session`,
-//! `rollout`, `tokens`, `data`, `args`, `term`, `assets`, `files`, `fault`, `child`), and only `sim` talks to
+//! `rollout`, `tokens`, `data`, `args`, `term`, `assets`, `files`, `fault`, `child`, `lock`), and only `sim` talks to
 //! Python, only `recording` to Rerun.
 
 pub mod args;
@@ -15,6 +15,7 @@ pub mod data;
 pub mod fault;
 pub mod files;
 pub mod gui;
+pub mod lock;
 pub mod recording;
 pub mod rollout;
 pub mod session;

@@ -181,8 +181,11 @@ def _readable(h5_path: str) -> tuple:
                     ok.add(ep["episode_id"])
                 except Exception:
                     pass
-    except OSError:
-        pass
+    except OSError as e:
+        # A live writer's file is not a torn one: taking it for one would run its episodes
+        # again beside it.
+        if "unable to lock file" in str(e).lower():
+            raise RuntimeError(f"{h5_path} is open for writing in another process: stop that run first") from e
     return meta, ok
 
 

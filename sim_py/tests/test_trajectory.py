@@ -8,6 +8,7 @@ import sys
 
 import h5py
 import numpy as np
+import pytest
 
 from slotscope_sim import trajectory
 
@@ -62,3 +63,23 @@ def test_merge_keeps_the_last_readable_copy_and_counts_the_lost(pick, tmp_path):
         assert sorted(f) == ["traj_0", "traj_1"]
         assert f["traj_1/actions"].shape == (3, 8)
     assert not os.path.exists(out + ".json.tmp")
+
+
+def test_a_file_another_process_writes_is_refused_not_taken_for_torn(tmp_path):
+    stem = str(tmp_path / "live")
+    code = (
+        "import sys, time\n"
+        "from slotscope_sim.trajectory import TrajectoryWriter\n"
+        f"w = TrajectoryWriter({stem!r}, 'PickCube-v1', 50, 'test')\n"
+        "print('open', flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "open"
+        with pytest.raises(RuntimeError, match="open for writing in another process"):
+            trajectory.readable(stem + ".h5")
+    finally:
+        p.kill()
+        p.wait()
+    assert trajectory.readable(stem + ".h5") == []

@@ -475,3 +475,38 @@ fn eval_killed_while_its_workers_run_keeps_their_episodes_and_takes_them_down() 
     assert!(left.is_empty(), "--restart left {left:?}");
     assert_eq!(recordings(&out.join("failures.rrd")).len(), 4);
 }
+
+#[test]
+fn eval_refuses_an_out_another_run_holds() {
+    // A second eval in the folder of a live one (a study restarted while the first runs)
+    // would take its open files for torn ones and move its workers' folders.
+    let dir = scratch("faults-eval-locked");
+    let out = dir.join("eval");
+    std::fs::create_dir_all(&out).unwrap();
+    let held = std::fs::File::create(out.join(".slotscope.lock")).unwrap();
+    held.try_lock().unwrap();
+    std::fs::write(out.join("episodes.jsonl"), "kept as it is\n").unwrap();
+    let ckpt = state_run().join("run/ckpt_0002");
+    let o = run(&[
+        "eval",
+        "--policy",
+        s(&ckpt),
+        "--episodes",
+        "1",
+        "--max-steps",
+        "5",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("is in use by another slotscope run"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("episodes.jsonl")).unwrap(),
+        "kept as it is\n"
+    );
+    drop(held);
+}

@@ -45,6 +45,7 @@ pub fn run(args: &DemosArgs) -> Result<ExitCode> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let _lock = crate::lock::lock_dir(&args.out, "demos")?;
     let interrupted = crate::term::on_interrupt()?;
     let start = Instant::now();
     {

@@ -298,6 +298,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let _lock = crate::lock::lock_dir(&args.out, "train")?;
     let latest = latest_checkpoint(&args.out)?;
     let any_checkpoint = std::fs::read_dir(&args.out)?.flatten().any(|e| {
         let name = e.file_name().to_string_lossy().into_owned();

@@ -258,6 +258,7 @@ pub fn run(args: &EvalArgs) -> Result<ExitCode> {
 
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let _lock = crate::lock::lock_dir(&args.out, "eval")?;
     let earlier = resume::open(&args.out, &settings, args.restart)?;
     if !earlier.is_empty() {
         eprintln!(

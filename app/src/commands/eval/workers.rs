@@ -106,9 +106,19 @@ pub fn run(
     let bar = crate::term::bar(total as u64, "episodes");
     bar.enable_steady_tick(Duration::from_millis(200));
     let mut seen = 0;
+    let mut forwarded = false;
     loop {
         for w in workers.iter_mut().filter(|w| w.status.is_none()) {
             w.status = w.child.try_wait()?;
+        }
+        // A SIGTERM to this process alone (a study stopping its stage, `kill`) reaches the
+        // workers too: each ends after its episode, as on a Ctrl-C to the whole group.
+        if !forwarded && exec.interrupted().load(Ordering::SeqCst) {
+            forwarded = true;
+            for w in workers.iter().filter(|w| w.status.is_none()) {
+                // SAFETY: kill(2) on our own child's pid, which try_wait has not reaped yet.
+                unsafe { libc::kill(w.child.id() as libc::pid_t, libc::SIGTERM) };
+            }
         }
         let (mut done, mut ok, mut counted) = (0, 0, 0);
         for w in &workers {

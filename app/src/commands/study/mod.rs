@@ -17,6 +17,7 @@ use plan::{Arm, Plan};
 use slotscope_core::encoders::EncoderKind;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 #[derive(Args, Debug)]
@@ -89,7 +90,7 @@ pub fn run(args: &StudyArgs) -> Result<()> {
             if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
                 bail!("interrupted: run the same command again to continue");
             }
-            run_arm(&plan, arm, &out, &bar)?;
+            run_arm(&plan, arm, &out, &bar, &interrupted)?;
             crate::fault::point("study:arm-done");
         }
         bar.finish_and_clear();
@@ -142,7 +143,13 @@ impl ArmDirs {
     }
 }
 
-fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> Result<()> {
+fn run_arm(
+    plan: &Plan,
+    arm: &Arm,
+    out: &Path,
+    bar: &indicatif::ProgressBar,
+    stop: &AtomicBool,
+) -> Result<()> {
     let d = ArmDirs::of(arm, out);
     std::fs::create_dir_all(&d.logs)?;
     let b = &plan.budget;
@@ -158,7 +165,7 @@ fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> 
         )?;
         bar.inc(2);
     } else {
-        features_and_train(plan, arm, &d, bar)?;
+        features_and_train(plan, arm, &d, bar, stop)?;
     }
 
     bar.set_message(format!("{}: eval", arm.name));
@@ -178,7 +185,7 @@ fn run_arm(plan: &Plan, arm: &Arm, out: &Path, bar: &indicatif::ProgressBar) -> 
         ] {
             a.extend([k.to_owned(), v]);
         }
-        stage(arm, "eval", &a, &d.logs)?;
+        stage(arm, "eval", &a, &d.logs, stop)?;
     }
     bar.inc(1);
     Ok(())
@@ -190,6 +197,7 @@ fn features_and_train(
     arm: &Arm,
     d: &ArmDirs,
     bar: &indicatif::ProgressBar,
+    stop: &AtomicBool,
 ) -> Result<()> {
     let kind = arm.kind()?;
     let b = &plan.budget;
@@ -217,7 +225,7 @@ fn features_and_train(
                 .with_context(|| format!("arm {}: the plan needs weights = FILE", arm.name))?;
             a.extend(["--weights".into(), s(&w)]);
         }
-        stage(arm, "features", &a, &d.logs)?;
+        stage(arm, "features", &a, &d.logs, stop)?;
     }
     bar.inc(1);
 
@@ -250,7 +258,7 @@ fn features_and_train(
         if has_checkpoint(&d.run) {
             a.push("--resume".into());
         }
-        stage(arm, "train", &a, &d.logs)?;
+        stage(arm, "train", &a, &d.logs, stop)?;
     }
     bar.inc(1);
     Ok(())
@@ -333,7 +341,11 @@ fn has_checkpoint(run: &Path) -> bool {
 /// Runs this binary with `args`, its output into `logs/<stage>.log`; the seconds it takes are
 /// added to `logs/seconds.json` each minute and at its end (so a resumed stage's time is its
 /// parts' sum, and a study killed mid-stage — a session's end — loses at most a minute of it).
-fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path) -> Result<()> {
+/// On `stop` (the study's Ctrl-C or SIGTERM, which a `kill` of the study alone does not
+/// send its stage) the stage gets SIGTERM too and ends as on its own Ctrl-C (an eval after
+/// its episode, a train at its last snapshot), and so does the study, instead of running
+/// the stage on for an hour.
+fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path, stop: &AtomicBool) -> Result<()> {
     let log_path = logs.join(format!("{name}.log"));
     let log = std::fs::OpenOptions::new()
         .create(true)
@@ -349,9 +361,15 @@ fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path) -> Result<()> {
         .spawn()
         .with_context(|| format!("cannot start slotscope {name}"))?;
     let mut counted = Instant::now();
+    let mut stopping = false;
     let status = loop {
         if let Some(status) = child.try_wait()? {
             break status;
+        }
+        if !stopping && stop.load(Ordering::SeqCst) {
+            stopping = true;
+            // SAFETY: kill(2) on our own child's pid, which try_wait has not reaped yet.
+            unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
         }
         std::thread::sleep(std::time::Duration::from_millis(200));
         if counted.elapsed().as_secs() >= 60 {
@@ -360,6 +378,12 @@ fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path) -> Result<()> {
         }
     };
     report::add_seconds(logs, name, counted.elapsed().as_secs_f64())?;
+    if stopping {
+        bail!(
+            "interrupted in arm {}'s {name}: run the same command again to continue",
+            arm.name
+        );
+    }
     if !status.success() {
         let text = std::fs::read_to_string(&log_path).unwrap_or_default();
         let tail: Vec<&str> = text.lines().rev().take(6).collect();
