@@ -328,7 +328,12 @@ fn a_stopped_study_stops_its_running_stage() {
     std::fs::write(&plan, two_state_arms(&demos)).unwrap();
     let out = dir.join("out");
     let mut child = bin()
-        .args(["study", plan.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args([
+            "study",
+            plan.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -337,7 +342,10 @@ fn a_stopped_study_stops_its_running_stage() {
     let mut seen = String::new();
     loop {
         let mut line = String::new();
-        assert!(err.read_line(&mut line).unwrap() > 0, "the study ended first: {seen}");
+        assert!(
+            err.read_line(&mut line).unwrap() > 0,
+            "the study ended first: {seen}"
+        );
         seen.push_str(&line);
         if line.contains("state-none: features (log:") {
             break;
