@@ -363,13 +363,11 @@ fn a_stopped_study_stops_its_running_stage() {
         "{seen}"
     );
     assert!(!out.join("arms/state-none/run").exists(), "{seen}");
-    let alive = std::fs::read_dir("/proc")
-        .unwrap()
-        .flatten()
-        .filter_map(|e| std::fs::read(e.path().join("cmdline")).ok())
-        .filter(|c| String::from_utf8_lossy(c).contains(out.to_str().unwrap()))
-        .count();
-    assert_eq!(alive, 0, "a stage outlived its stopped study");
+    assert_eq!(
+        processes_naming(out.to_str().unwrap()),
+        0,
+        "a stage outlived its stopped study"
+    );
 }
 
 /// docs/study/report.md is what `study docs/study/report.toml --join` builds from the

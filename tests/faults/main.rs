@@ -421,14 +421,7 @@ fn eval_killed_while_its_workers_run_keeps_their_episodes_and_takes_them_down() 
     // The parent dies once a worker has finished an episode; the workers die with it.
     killed_at("eval:workers-progress@1", &args);
     let plan = format!("{}", out.join("plan-0.json").display());
-    let orphans = || {
-        std::fs::read_dir("/proc")
-            .unwrap()
-            .flatten()
-            .filter_map(|e| std::fs::read(e.path().join("cmdline")).ok())
-            .filter(|c| String::from_utf8_lossy(c).contains(&plan))
-            .count()
-    };
+    let orphans = || processes_naming(&plan);
     let t = std::time::Instant::now();
     while orphans() > 0 && t.elapsed().as_secs() < 10 {
         std::thread::sleep(std::time::Duration::from_millis(100));

@@ -199,3 +199,13 @@ pub fn short_demo(out: &Path) {
     ]);
     assert!(o.status.success(), "{}", text(&o));
 }
+
+/// How many live processes have `needle` in their command line (a zombie's is empty).
+pub fn processes_naming(needle: &str) -> usize {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .filter_map(|e| std::fs::read(e.path().join("cmdline")).ok())
+        .filter(|c| String::from_utf8_lossy(c).contains(needle))
+        .count()
+}
