@@ -192,7 +192,8 @@ def _readable(h5_path: str) -> tuple:
 def readable(h5_path: str) -> list:
     """[(seed, policy)] of the episodes of a trajectory file that read back whole."""
     meta, ok = _readable(h5_path)
-    return [_key(ep) for ep in (meta or {}).get("episodes", []) if ep["episode_id"] in ok]
+    keys = [_key(ep) for ep in (meta or {}).get("episodes", []) if ep["episode_id"] in ok]
+    return [k for k in keys if k[0] >= 0]  # a file from elsewhere may name no seed
 
 
 def merge(parts: list, stem: str) -> tuple:
