@@ -23,3 +23,11 @@ pub fn dies_with_parent(cmd: &mut Command) -> &mut Command {
         })
     }
 }
+
+/// Passes a stop on to a running child (SIGTERM: it ends as on its own Ctrl-C). A SIGTERM
+/// sent to this process alone (`kill`, a scheduler) does not reach its children.
+pub fn terminate(child: &std::process::Child) {
+    // SAFETY: kill(2) on our own child's pid; callers have seen `try_wait` say it runs, so
+    // it is not reaped and the pid is still its.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+}

@@ -116,8 +116,7 @@ pub fn run(
         if !forwarded && exec.interrupted().load(Ordering::SeqCst) {
             forwarded = true;
             for w in workers.iter().filter(|w| w.status.is_none()) {
-                // SAFETY: kill(2) on our own child's pid, which try_wait has not reaped yet.
-                unsafe { libc::kill(w.child.id() as libc::pid_t, libc::SIGTERM) };
+                crate::child::terminate(&w.child);
             }
         }
         let (mut done, mut ok, mut counted) = (0, 0, 0);

@@ -368,8 +368,7 @@ fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path, stop: &AtomicBool)
         }
         if !stopping && stop.load(Ordering::SeqCst) {
             stopping = true;
-            // SAFETY: kill(2) on our own child's pid, which try_wait has not reaped yet.
-            unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+            crate::child::terminate(&child);
         }
         std::thread::sleep(std::time::Duration::from_millis(200));
         if counted.elapsed().as_secs() >= 60 {
