@@ -90,9 +90,11 @@ impl Report {
                 .collect::<Vec<_>>(),
         )
         .map(|i| sweep[i].block.checkpoint.clone());
+        // A run block with no counted episode (an interrupted eval's last) has no rate: 0/0
+        // is not 0 %.
         let runs: Vec<&BlockReport> = blocks
             .iter()
-            .filter(|b| b.block.name.starts_with("run "))
+            .filter(|b| b.block.name.starts_with("run ") && b.summary.counted > 0)
             .collect();
         let stability = runs.first().map(|first| {
             let rates: Vec<f64> = runs.iter().map(|b| b.summary.success_rate).collect();

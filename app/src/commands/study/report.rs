@@ -53,12 +53,15 @@ fn nan_if_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f64, D::E
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
-/// Whether an eval folder holds its finished report with `blocks` stability blocks.
+/// Whether an eval folder holds its finished report with `blocks` stability blocks. An
+/// interrupted eval (a stopped study, a session's end) writes its report too, with the seeds
+/// it did not reach counted in `missing_seeds`: that one is not done, and resumes.
 pub fn eval_done(dir: &Path, blocks: u64) -> bool {
     read_json(&dir.join("report.json")).is_some_and(|r| {
-        r["stability"]["success_rates"]
-            .as_array()
-            .is_some_and(|a| a.len() as u64 == blocks)
+        r["missing_seeds"].as_u64() == Some(0)
+            && r["stability"]["success_rates"]
+                .as_array()
+                .is_some_and(|a| a.len() as u64 == blocks)
     })
 }
 
@@ -322,4 +325,35 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
             "arms": rows,
         }))?,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn done_with(report: serde_json::Value) -> bool {
+        let d = std::env::temp_dir().join(format!("slotscope-eval-done-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("report.json"), report.to_string()).unwrap();
+        let done = eval_done(&d, 3);
+        std::fs::remove_dir_all(&d).unwrap();
+        done
+    }
+
+    #[test]
+    fn an_interrupted_eval_is_not_done() {
+        let rates = serde_json::json!({"success_rates": [0.11, 0.147, 0.0]});
+        assert!(done_with(
+            serde_json::json!({"stability": rates, "missing_seeds": 0})
+        ));
+        // What a study stopped in block 2 left: three blocks named, 125 seeds not run.
+        assert!(!done_with(
+            serde_json::json!({"stability": rates, "missing_seeds": 125})
+        ));
+        assert!(!done_with(serde_json::json!({"stability": rates})));
+        assert!(!done_with(serde_json::json!({
+            "stability": {"success_rates": [0.1, 0.2]}, "missing_seeds": 0
+        })));
+        assert!(!eval_done(Path::new("/nonexistent/eval"), 3));
+    }
 }
