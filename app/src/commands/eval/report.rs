@@ -90,11 +90,11 @@ impl Report {
                 .collect::<Vec<_>>(),
         )
         .map(|i| sweep[i].block.checkpoint.clone());
-        // A run block with no counted episode (an interrupted eval's last) has no rate: 0/0
-        // is not 0 %.
+        // A run block with no episode yet (an interrupted eval's last) has no rate: 0/0 is
+        // not 0 %.
         let runs: Vec<&BlockReport> = blocks
             .iter()
-            .filter(|b| b.block.name.starts_with("run ") && b.summary.counted > 0)
+            .filter(|b| b.block.name.starts_with("run ") && !b.episodes.is_empty())
             .collect();
         let stability = runs.first().map(|first| {
             let rates: Vec<f64> = runs.iter().map(|b| b.summary.success_rate).collect();
@@ -275,4 +275,77 @@ pub fn merge_reports(parts: Vec<Report>) -> Result<Report> {
         }
     }
     Ok(Report::new(settings, None, blocks))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use slotscope_core::taxonomy::Label;
+
+    fn block(name: &str, seeds: std::ops::Range<u64>, run: u64, wins: u64) -> BlockReport {
+        let episodes = seeds
+            .clone()
+            .take(run as usize)
+            .enumerate()
+            .map(|(i, seed)| EpisodeResult {
+                seed,
+                steps: 100,
+                success: (i as u64) < wins,
+                trivial: false,
+                label: if (i as u64) < wins {
+                    Label::Success
+                } else {
+                    Label::NoGrasp
+                },
+                deciding_step: Some(50),
+                min_tcp_to_goal: 0.1,
+                first_grasp_step: None,
+                end: "step-limit".into(),
+                renders: 0,
+                seconds: 0.0,
+            })
+            .collect();
+        BlockReport {
+            block: Block {
+                name: name.into(),
+                checkpoint: "ckpt_0010".into(),
+                seeds: seeds.collect(),
+            },
+            episodes,
+            summary: BlockSummary::of(&[]),
+        }
+    }
+
+    /// What a study stopped in its second stability block leaves: the third block not begun.
+    #[test]
+    fn an_interrupted_eval_rates_only_the_blocks_it_began() {
+        let settings = Settings {
+            env: "PickCube-v1".into(),
+            encoder: "state".into(),
+            weights: "".into(),
+            goal: GoalMode::TwoDApprox,
+            resolution: 128,
+            max_steps: 200,
+            replan_every: 1,
+            calibration: "".into(),
+            thresholds: Thresholds::default(),
+        };
+        let r = Report::new(
+            settings,
+            None,
+            vec![
+                block("sweep", 0..4, 4, 1),
+                block("run 1", 4..8, 4, 2),
+                block("run 2", 8..12, 2, 1),
+                block("run 3", 12..16, 0, 0),
+            ],
+        );
+        let st = r.stability.unwrap();
+        assert_eq!(
+            st.success_rates,
+            [0.5, 0.5],
+            "run 3 has no episode, so no rate"
+        );
+        assert_eq!(r.missing_seeds, 2 + 4);
+    }
 }
