@@ -107,7 +107,7 @@ pub fn main() -> ExitCode {
         }
         Command::Frames(args) => commands::frames::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Features(args) => commands::features::run(&args).map(|()| ExitCode::SUCCESS),
-        Command::Train(args) => commands::train::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Train(args) => commands::train::run(&args),
         Command::Bench {
             what: BenchCommand::Sim(args),
         } => commands::bench::sim::run(&args).map(|()| ExitCode::SUCCESS),

@@ -316,6 +316,64 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     }
 }
 
+/// Ctrl-C or SIGTERM (a stopped study, `timeout`, a scheduler) loses nothing: `train` saves a
+/// snapshot at the batch it reached, exits 130, and `--resume` ends where an unbroken run does.
+#[test]
+fn train_stopped_by_sigterm_saves_where_it_stopped_and_resumes_to_the_same_weights() {
+    use std::io::BufRead;
+    let dir = scratch("faults-train-sigterm");
+    let args = |out: &Path| {
+        // No timed snapshots: what the stop leaves is the stop's own.
+        let budget = ["--epochs", "15", "--save-every", "15", "--batch-size", "8"];
+        train_args(
+            out,
+            &[&budget[..], &["--snapshot-minutes", "600"][..]].concat(),
+        )
+    };
+    let (whole, cut) = (dir.join("whole"), dir.join("cut"));
+    ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
+    let cut_args = args(&cut);
+    let mut child = bin()
+        .args(&cut_args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut seen = String::new();
+    while !seen.contains("epoch 1/15") {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0, "train ended: {seen}");
+        seen.push_str(&line);
+    }
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+    std::io::Read::read_to_string(&mut err, &mut seen).unwrap();
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130), "{seen}");
+    assert!(
+        seen.contains("interrupted: saved where it stopped"),
+        "{seen}"
+    );
+    assert!(!cut.join("ckpt_0015").exists(), "{seen}");
+    assert_eq!(snapshot_dirs(&cut).len(), 1, "{seen}");
+    let mut resume: Vec<&str> = cut_args.iter().map(|a| a.as_str()).collect();
+    resume.push("--resume");
+    let o = ok(&resume);
+    assert!(text(&o).contains("resuming"), "{}", text(&o));
+    assert!(snapshot_dirs(&cut).is_empty(), "{:?}", snapshot_dirs(&cut));
+    for f in [
+        "ckpt_0015/model.safetensors",
+        "ckpt_0015/optimizer.safetensors",
+        "loss.csv",
+    ] {
+        assert!(
+            std::fs::read(cut.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f}: the run stopped and resumed differs from the uninterrupted one"
+        );
+    }
+}
+
 /// An eval folder of failed episodes: each of `seeds` once in the report, in failures.rrd
 /// and in the trajectories.
 fn each_episode_once(out: &Path, seeds: &[u64]) {

@@ -8,9 +8,11 @@
 //! AdamW; dropout only in training; a checkpoint (safetensors weights + config.json +
 //! normalization.json) every `--save-every` epochs and at the end, and between them a
 //! `snapshot_<steps>/` every `--snapshot-minutes`, from which `--resume` continues mid-epoch (an epoch
-//! of the dense arm's windows takes over an hour on two cores).
+//! of the dense arm's windows takes over half an hour on two cores). Ctrl-C or SIGTERM (a
+//! stopped `study`, `timeout`, a scheduler) saves a snapshot at the batch reached, so a stop
+//! loses nothing; only a hard kill loses the batches since the last snapshot.
 
-use crate::args::{DeviceArg, GoalArg, PolicyPreset};
+use crate::args::{DeviceArg, GoalArg, PolicyPreset, EXIT_INTERRUPTED};
 use crate::session::{save_checkpoint, SNAPSHOT_PREFIX};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
@@ -23,6 +25,8 @@ use slotscope_core::nn::optim::AdamW;
 use slotscope_core::policy::normalize::{Normalization, ZScore};
 use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 /// Whether `train` Z-scores the visual tokens.
@@ -247,7 +251,7 @@ fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64, init: Init) -> R
     })?)
 }
 
-pub fn run(args: &TrainArgs) -> Result<()> {
+pub fn run(args: &TrainArgs) -> Result<ExitCode> {
     // Checked first: a missing CUDA build must not leave a half-made run folder.
     let dev = crate::args::device(args.device)?;
     check_hyperparameters(args)?;
@@ -410,6 +414,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             args.out.display()
         );
     }
+    let interrupted = crate::term::on_interrupt()?;
     let bar = crate::term::bar((args.epochs as usize * steps_per_epoch) as u64, "steps");
     bar.set_position(((first_epoch - 1) as usize * steps_per_epoch + skip) as u64);
     let start = Instant::now();
@@ -441,7 +446,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             count += chunk.len();
             bar.inc(1);
             // The epoch's last batch is saved below, after its loss line.
-            if last_save.elapsed() >= snapshot_every && i + 1 < steps_per_epoch {
+            let stop = interrupted.load(Ordering::SeqCst);
+            if (stop || last_save.elapsed() >= snapshot_every) && i + 1 < steps_per_epoch {
                 let state = TrainerState::at(epoch - 1, &opt, args, (i + 1, sum, count));
                 save_snapshot(&args.out, &varmap, &cfg, &norm, &opt, &state)?;
                 crate::term::note(
@@ -453,6 +459,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                     ),
                 );
                 last_save = Instant::now();
+                if stop {
+                    return Ok(stopped(&bar, &args.out));
+                }
             }
         }
         let mean = sum / count as f64;
@@ -483,10 +492,13 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             // An older snapshot would only lose this checkpoint's epochs to a resume.
             remove_snapshots(&args.out, usize::MAX)?;
             last_save = Instant::now();
-        } else if last_save.elapsed() >= snapshot_every {
+        } else if last_save.elapsed() >= snapshot_every || interrupted.load(Ordering::SeqCst) {
             let state = TrainerState::at(epoch, &opt, args, (0, 0.0, 0));
             save_snapshot(&args.out, &varmap, &cfg, &norm, &opt, &state)?;
             last_save = Instant::now();
+        }
+        if interrupted.load(Ordering::SeqCst) && epoch < args.epochs {
+            return Ok(stopped(&bar, &args.out));
         }
     }
     bar.finish_and_clear();
@@ -503,7 +515,17 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         start.elapsed().as_secs_f64(),
         args.out.display()
     );
-    Ok(())
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The exit of a run stopped by Ctrl-C or SIGTERM, its snapshot or checkpoint just saved.
+fn stopped(bar: &indicatif::ProgressBar, out: &Path) -> ExitCode {
+    bar.abandon();
+    eprintln!(
+        "interrupted: saved where it stopped; continue with the same command and --resume (into {})",
+        out.display()
+    );
+    ExitCode::from(EXIT_INTERRUPTED)
 }
 
 fn batch(
