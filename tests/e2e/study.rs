@@ -320,43 +320,21 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
 /// runs, instead of leaving the stage to run to its end and the study to wait for it.
 #[test]
 fn a_stopped_study_stops_its_running_stage() {
-    use std::io::BufRead;
     let dir = scratch("study-stopped");
     let demos = dir.join("demos");
     short_demo(&demos);
     let plan = dir.join("plan.toml");
     std::fs::write(&plan, two_state_arms(&demos)).unwrap();
     let out = dir.join("out");
-    let mut child = bin()
-        .args([
+    let (status, seen) = sigterm_after(
+        &[
             "study",
             plan.to_str().unwrap(),
             "--out",
             out.to_str().unwrap(),
-        ])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
-    let mut seen = String::new();
-    loop {
-        let mut line = String::new();
-        assert!(
-            err.read_line(&mut line).unwrap() > 0,
-            "the study ended first: {seen}"
-        );
-        seen.push_str(&line);
-        if line.contains("state-none: features (log:") {
-            break;
-        }
-    }
-    // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
-    let mut rest = String::new();
-    std::io::Read::read_to_string(&mut err, &mut rest).unwrap();
-    let status = child.wait().unwrap();
-    seen.push_str(&rest);
+        ],
+        "state-none: features (log:",
+    );
     assert!(!status.success(), "{seen}");
     assert!(
         seen.contains("interrupted in arm state-none's features"),

@@ -320,7 +320,6 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
 /// snapshot at the batch it reached, exits 130, and `--resume` ends where an unbroken run does.
 #[test]
 fn train_stopped_by_sigterm_saves_where_it_stopped_and_resumes_to_the_same_weights() {
-    use std::io::BufRead;
     let dir = scratch("faults-train-sigterm");
     let args = |out: &Path| {
         // No timed snapshots: what the stop leaves is the stop's own.
@@ -332,24 +331,9 @@ fn train_stopped_by_sigterm_saves_where_it_stopped_and_resumes_to_the_same_weigh
     };
     let (whole, cut) = (dir.join("whole"), dir.join("cut"));
     ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
-    let cut_args = args(&cut);
-    let mut child = bin()
-        .args(&cut_args)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
-    let mut seen = String::new();
-    while !seen.contains("epoch 1/15") {
-        let mut line = String::new();
-        assert!(err.read_line(&mut line).unwrap() > 0, "train ended: {seen}");
-        seen.push_str(&line);
-    }
-    // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
-    std::io::Read::read_to_string(&mut err, &mut seen).unwrap();
-    let status = child.wait().unwrap();
+    let owned = args(&cut);
+    let mut cut_args: Vec<&str> = owned.iter().map(|a| a.as_str()).collect();
+    let (status, seen) = sigterm_after(&cut_args, "epoch 1/15");
     assert_eq!(status.code(), Some(130), "{seen}");
     assert!(
         seen.contains("interrupted: saved where it stopped"),
@@ -357,9 +341,8 @@ fn train_stopped_by_sigterm_saves_where_it_stopped_and_resumes_to_the_same_weigh
     );
     assert!(!cut.join("ckpt_0015").exists(), "{seen}");
     assert_eq!(snapshot_dirs(&cut).len(), 1, "{seen}");
-    let mut resume: Vec<&str> = cut_args.iter().map(|a| a.as_str()).collect();
-    resume.push("--resume");
-    let o = ok(&resume);
+    cut_args.push("--resume");
+    let o = ok(&cut_args);
     assert!(text(&o).contains("resuming"), "{}", text(&o));
     assert!(snapshot_dirs(&cut).is_empty(), "{:?}", snapshot_dirs(&cut));
     for f in [

@@ -209,3 +209,29 @@ pub fn processes_naming(needle: &str) -> usize {
         .filter(|c| String::from_utf8_lossy(c).contains(needle))
         .count()
 }
+
+/// Runs the binary with `args`, waits for a stderr line containing `after`, sends it SIGTERM and
+/// returns its exit status with everything it wrote to stderr (panics if it ends first).
+pub fn sigterm_after(args: &[&str], after: &str) -> (std::process::ExitStatus, String) {
+    use std::io::{BufRead, Read};
+    let mut child = bin()
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut seen = String::new();
+    while !seen.contains(after) {
+        let mut line = String::new();
+        assert!(
+            err.read_line(&mut line).unwrap() > 0,
+            "it ended before {after:?}: {seen}"
+        );
+        seen.push_str(&line);
+    }
+    // SAFETY: kill(2) on our own child, not yet reaped.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+    err.read_to_string(&mut seen).unwrap();
+    (child.wait().unwrap(), seen)
+}
