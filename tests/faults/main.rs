@@ -58,6 +58,21 @@ fn train_args(out: &Path, extra: &[&str]) -> Vec<String> {
     head.iter().chain(extra).map(|a| a.to_string()).collect()
 }
 
+/// A resumed run (`cut`) ends where the uninterrupted one (`whole`) does: its last checkpoint's
+/// weights and optimizer state and its `loss.csv`, byte for byte.
+fn same_run_files(cut: &Path, whole: &Path, ckpt: &str) {
+    for f in [
+        format!("{ckpt}/model.safetensors"),
+        format!("{ckpt}/optimizer.safetensors"),
+        "loss.csv".to_owned(),
+    ] {
+        assert!(
+            std::fs::read(cut.join(&f)).unwrap() == std::fs::read(whole.join(&f)).unwrap(),
+            "{f}: the resumed run differs from the uninterrupted one"
+        );
+    }
+}
+
 /// A run folder's `snapshot_*` folders, sorted.
 fn snapshot_dirs(dir: &Path) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(dir)
@@ -304,16 +319,7 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     assert!(text(&o).contains("at epoch 1, batch 4"), "{}", text(&o));
     assert!(partials(&cut).is_empty(), "{:?}", partials(&cut));
     assert!(snapshot_dirs(&cut).is_empty(), "{:?}", snapshot_dirs(&cut));
-    for f in [
-        "ckpt_0002/model.safetensors",
-        "ckpt_0002/optimizer.safetensors",
-        "loss.csv",
-    ] {
-        assert!(
-            std::fs::read(cut.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
-            "{f}: the run resumed mid-epoch differs from the uninterrupted one"
-        );
-    }
+    same_run_files(&cut, &whole, "ckpt_0002");
 }
 
 /// Ctrl-C or SIGTERM (a stopped study, `timeout`, a scheduler) loses nothing: `train` saves a
@@ -345,16 +351,7 @@ fn train_stopped_by_sigterm_saves_where_it_stopped_and_resumes_to_the_same_weigh
     let o = ok(&cut_args);
     assert!(text(&o).contains("resuming"), "{}", text(&o));
     assert!(snapshot_dirs(&cut).is_empty(), "{:?}", snapshot_dirs(&cut));
-    for f in [
-        "ckpt_0015/model.safetensors",
-        "ckpt_0015/optimizer.safetensors",
-        "loss.csv",
-    ] {
-        assert!(
-            std::fs::read(cut.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
-            "{f}: the run stopped and resumed differs from the uninterrupted one"
-        );
-    }
+    same_run_files(&cut, &whole, "ckpt_0015");
 }
 
 /// An eval folder of failed episodes: each of `seeds` once in the report, in failures.rrd
