@@ -27,6 +27,7 @@ macro_rules! simd_dispatch {
         $kernel($($a),*)
     }};
 }
+pub(crate) use simd_dispatch;
 
 /// `erf(x)` in f32: the rational minimax approximation that Eigen and XLA use for f32
 /// (odd degree-13 numerator over even degree-8 denominator, inputs clamped to ±4 where erf is

@@ -1,6 +1,7 @@
 //! The CPU beneath the layers: the BLAS products, MKL's extras (packed and bf16 weights),
-//! the thread team the passes between products run on, and the vectorised kernels of those
-//! passes. Plain `f32` slices in and out; `nn` wraps them in tensors.
+//! the thread team the passes between products run on, the vectorised kernels of those
+//! passes, and the long-window training attention's own products (`tiles`). Plain `f32`
+//! slices in and out; `nn` wraps them in tensors.
 
 #[cfg(any(feature = "mkl", feature = "openblas"))]
 pub(crate) mod blas;
@@ -8,6 +9,8 @@ pub(crate) mod kernels;
 #[cfg(feature = "mkl")]
 pub(crate) mod mkl;
 pub(crate) mod team;
+#[cfg(any(feature = "mkl", feature = "openblas"))]
+pub(crate) mod tiles;
 
 use candle_core::{Result, Tensor};
 

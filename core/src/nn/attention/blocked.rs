@@ -9,22 +9,20 @@
 //! probabilities from it while they are in cache. The dropout multipliers come from a
 //! counter-based hash of (seed, pair, row, column) ([`dropout_row`]), drawn again in the
 //! backward pass. Under the causal mask a block reads only the keys up to its last row, half
-//! the products of the full square.
+//! the products of the full square. The products are [`tiles`]' (a pair's keys and values
+//! transposed once, the head width and window padded to whole 16s), not a general sgemm's,
+//! which spends as long packing such thin operands as multiplying them.
 
 use super::Dims;
-use crate::cpu::blas::{sgemm, sgemm_t, Mat};
 use crate::cpu::kernels::{
     dropout_row, exp_rows_shifted, mul_into, scratch, softmax_dropout_backward_rows,
     softmax_rows_lse,
 };
 use crate::cpu::team::{par_rows, Disjoint};
+use crate::cpu::tiles::{self, ROWS};
 use crate::cpu::with_f32;
 use crate::nn::ops::values;
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
-
-/// Query rows per block: three `[ROWS, T]` buffers of a block stay in a core's L2 (384 KB at
-/// T = 2,000).
-const ROWS: usize = 16;
 
 /// `softmax(scale · q·kᵀ [+ causal mask]) · v` per head of `q, k, v [B, T, C]`, dropout `p`
 /// on the probabilities with multipliers drawn from `seed` (`None`: no dropout).
@@ -140,48 +138,31 @@ impl CustomOp3 for BlockedOp {
     ) -> Result<(CpuStorage, Shape)> {
         let (q, k, v) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
         let d = self.dims(l1)?;
-        let t = d.t;
+        let (t, pad) = (d.t, Pad::of(d));
         let mut lse = scratch(q.len() / d.c * d.heads);
         let mut y = scratch(q.len());
         let out = Disjoint::new(&mut y);
         par_rows(&mut lse, t, |units, lse| {
-            let (mut s, mut m, mut o) =
-                (scratch(ROWS * t), scratch(ROWS * t), scratch(ROWS * d.hd));
+            let (mut kt, mut vt) = (pad.keys(), pad.keys());
+            let (mut s, mut m) = (pad.block(), pad.block());
+            let (mut qb, mut o, mut rows_out) = (pad.rows(), pad.rows(), pad.rows());
             for (u, lse) in units.zip(lse.chunks_exact_mut(t)) {
+                pad.transpose(d, k, u, &mut kt);
+                pad.transpose(d, v, u, &mut vt);
                 for (r0, rows, n) in self.blocks(t) {
-                    let s = &mut s[..rows * n];
-                    let (kh, vh) = (d.head(k, u, 0), d.head(v, u, 0));
-                    sgemm(
-                        rows,
-                        n,
-                        d.hd,
-                        self.scale,
-                        d.head(q, u, r0),
-                        kh,
-                        true,
-                        0.0,
-                        s,
-                        n,
-                    );
-                    softmax_rows_lse(s, n, self.live(r0, n), &mut lse[r0..r0 + rows]);
+                    let n16 = n.next_multiple_of(16);
+                    pad.rows_of(d, q, u, r0, rows, self.scale, &mut qb);
+                    let s = &mut s[..ROWS * n16];
+                    tiles::scores(&qb, pad.w, &kt, pad.t, n16, s);
+                    let live = &mut s[..rows * n16];
+                    softmax_rows_lse(live, n16, self.live(r0, n), &mut lse[r0..r0 + rows]);
                     if let Some(dr) = &self.dropout {
-                        let m = &mut m[..rows * n];
-                        dr.block(u, r0, n, m);
-                        s.iter_mut().zip(m.iter()).for_each(|(p, m)| *p *= m);
+                        let m = &mut m[..rows * n16];
+                        dr.block(u, r0, n16, m);
+                        live.iter_mut().zip(m.iter()).for_each(|(p, m)| *p *= m);
                     }
-                    let o = &mut o[..rows * d.hd];
-                    sgemm(
-                        rows,
-                        d.hd,
-                        n,
-                        1.0,
-                        Mat { data: s, ld: n },
-                        vh,
-                        false,
-                        0.0,
-                        o,
-                        d.hd,
-                    );
+                    tiles::mix(s, n16, &vt, pad.t, pad.w, &mut o);
+                    let o = pad.narrow(d, &o, rows, 1.0, &mut rows_out);
                     // SAFETY: y holds [B, T, C]; pair u is this thread's alone.
                     unsafe { d.put(&out, u, r0, o) };
                 }
@@ -206,11 +187,13 @@ impl CustomOp3 for BlockedOp {
             bail!("attention: backward pass before the forward pass");
         };
         let d = self.dims(q.layout())?;
-        let (t, hd) = (d.t, d.hd);
+        let (t, pad) = (d.t, Pad::of(d));
         let n_all = g.elem_count();
         let mut dq = scratch(n_all);
-        // Per pair, its dK and dV ([T, hd] each), summed over the blocks, then put in place.
-        let mut dkv = vec![0f32; lse.len() * 2 * hd];
+        // Per pair, its dK and dV (`[T, w]` each, padded), summed over the blocks, then put in
+        // place.
+        let pair = 2 * pad.t * pad.w;
+        let mut dkv = vec![0f32; lse.len() / t * pair];
         let (mut dk, mut dv) = (scratch(n_all), scratch(n_all));
         let outs = [&mut dq, &mut dk, &mut dv].map(|o| Disjoint::new(o));
         with_f32(&g, |g| {
@@ -218,18 +201,22 @@ impl CustomOp3 for BlockedOp {
                 with_f32(q, |q| {
                     with_f32(k, |k| {
                         with_f32(v, |v| {
-                            par_rows(&mut dkv, 2 * t * hd, |units, dkv| {
-                                let mut bufs = [0; 3].map(|_| scratch(ROWS * t));
-                                let (mut o, mut dd) = (scratch(ROWS * hd), scratch(ROWS));
-                                for (u, dkv) in units.zip(dkv.chunks_exact_mut(2 * t * hd)) {
+                            par_rows(&mut dkv, pair, |units, dkv| {
+                                let mut bufs = Bufs::new(pad);
+                                for (u, dkv) in units.zip(dkv.chunks_exact_mut(pair)) {
                                     let lse = &lse[u * t..][..t];
-                                    let xs = [g, y, q, k, v];
-                                    let (dk_u, dv_u) = dkv.split_at_mut(t * hd);
+                                    let (dk_u, dv_u) = dkv.split_at_mut(pad.t * pad.w);
                                     // SAFETY: dq, dk, dv hold [B, T, C]; pair u is this
                                     // thread's alone.
                                     unsafe {
                                         self.pair_backward(
-                                            d, u, lse, xs, &mut bufs, &mut o, &mut dd, dk_u, dv_u,
+                                            d,
+                                            pad,
+                                            u,
+                                            lse,
+                                            [g, y, q, k, v],
+                                            &mut bufs,
+                                            [dk_u, dv_u],
                                             &outs,
                                         )
                                     };
@@ -247,10 +234,128 @@ impl CustomOp3 for BlockedOp {
     }
 }
 
+/// The extents the tile products take: the head width `w` and the window `t`, each padded
+/// with zeros to whole 16s (the padded keys score 0 and the softmax masks them; the padded
+/// rows of a last, short block are 0 and add nothing).
+#[derive(Clone, Copy)]
+struct Pad {
+    w: usize,
+    t: usize,
+}
+
+impl Pad {
+    fn of(d: Dims) -> Pad {
+        Pad {
+            w: d.hd.next_multiple_of(16),
+            t: d.t.next_multiple_of(16),
+        }
+    }
+
+    /// A pair's keys or values transposed, `[w, t]`.
+    fn keys(&self) -> Vec<f32> {
+        vec![0f32; self.w * self.t]
+    }
+
+    /// A block's scores, probabilities or multipliers, `[ROWS, ≤ t]`.
+    fn block(&self) -> Vec<f32> {
+        vec![0f32; ROWS * self.t]
+    }
+
+    /// A block's rows of one head, `[ROWS, w]`.
+    fn rows(&self) -> Vec<f32> {
+        vec![0f32; ROWS * self.w]
+    }
+
+    /// Pair `u`'s `[T, hd]` head of `x` (`[B, T, C]`) into `out` transposed (`[w, t]`; the
+    /// padding stays 0).
+    fn transpose(&self, d: Dims, x: &[f32], u: usize, out: &mut [f32]) {
+        let xh = d.head(x, u, 0);
+        for j in 0..d.t {
+            for (l, x) in xh.data[j * xh.ld..][..d.hd].iter().enumerate() {
+                out[l * self.t + j] = *x;
+            }
+        }
+    }
+
+    /// Rows `r0..r0 + rows` of pair `u`'s head of `x`, times `scale`, into `out` (`[ROWS, w]`,
+    /// zero past them).
+    #[allow(clippy::too_many_arguments)]
+    fn rows_of(
+        &self,
+        d: Dims,
+        x: &[f32],
+        u: usize,
+        r0: usize,
+        rows: usize,
+        scale: f32,
+        out: &mut [f32],
+    ) {
+        out.fill(0.0);
+        let xh = d.head(x, u, r0);
+        for (i, o) in out.chunks_exact_mut(self.w).take(rows).enumerate() {
+            for (o, x) in o.iter_mut().zip(&xh.data[i * xh.ld..][..d.hd]) {
+                *o = scale * x;
+            }
+        }
+    }
+
+    /// The first `rows` rows of `x` (`[_, w]`), their first `hd` columns times `scale`, as
+    /// `[rows, hd]` in `out`.
+    fn narrow<'a>(
+        &self,
+        d: Dims,
+        x: &[f32],
+        rows: usize,
+        scale: f32,
+        out: &'a mut [f32],
+    ) -> &'a [f32] {
+        let out = &mut out[..rows * d.hd];
+        for (o, x) in out.chunks_exact_mut(d.hd).zip(x.chunks_exact(self.w)) {
+            for (o, x) in o.iter_mut().zip(x) {
+                *o = scale * x;
+            }
+        }
+        out
+    }
+}
+
+/// One thread's scratch for the backward pass.
+struct Bufs {
+    kt: Vec<f32>,
+    vt: Vec<f32>,
+    /// The block's probabilities, dropout multipliers and score gradients.
+    p: Vec<f32>,
+    m: Vec<f32>,
+    ds: Vec<f32>,
+    /// The block's query rows (times the scale), output-gradient rows and dQ rows.
+    qb: Vec<f32>,
+    gb: Vec<f32>,
+    o: Vec<f32>,
+    rows_out: Vec<f32>,
+    dd: [f32; ROWS],
+}
+
+impl Bufs {
+    fn new(pad: Pad) -> Bufs {
+        Bufs {
+            kt: pad.keys(),
+            vt: pad.keys(),
+            p: pad.block(),
+            m: pad.block(),
+            ds: pad.block(),
+            qb: pad.rows(),
+            gb: pad.rows(),
+            o: pad.rows(),
+            rows_out: pad.rows(),
+            dd: [0.0; ROWS],
+        }
+    }
+}
+
 impl BlockedOp {
     /// Pair `u`'s backward pass from its log-sum-exps, `[dY, Y, q, k, v]` (`[B, T, C]` each):
-    /// dQ block by block into `outs[0]`, dK and dV summed in `dk`, `dv` (`[T, hd]`, zeroed)
-    /// and then put into `outs[1]`, `outs[2]`. `bufs`, `o` and `dd` are scratch.
+    /// dQ block by block into `outs[0]`, dK and dV summed in `dkv` (`[t, w]` each, padded,
+    /// zeroed) and then put into `outs[1]`, `outs[2]`.
     ///
     /// # Safety
     /// `outs` hold `[B, T, C]` values each, and only this thread writes pair `u`'s columns.
@@ -258,73 +363,64 @@ impl BlockedOp {
     unsafe fn pair_backward(
         &self,
         d: Dims,
+        pad: Pad,
         u: usize,
         lse: &[f32],
         [g, y, q, k, v]: [&[f32]; 5],
-        [p, m, ds]: &mut [Vec<f32>; 3],
-        o: &mut [f32],
-        dd: &mut [f32],
-        dk: &mut [f32],
-        dv: &mut [f32],
+        b: &mut Bufs,
+        [dk, dv]: [&mut [f32]; 2],
         outs: &[Disjoint<f32>; 3],
     ) {
         let hd = d.hd;
-        let (kh, vh) = (d.head(k, u, 0), d.head(v, u, 0));
+        pad.transpose(d, k, u, &mut b.kt);
+        pad.transpose(d, v, u, &mut b.vt);
         for (r0, rows, n) in self.blocks(d.t) {
-            let (p, m, ds) = (&mut p[..rows * n], &mut m[..rows * n], &mut ds[..rows * n]);
-            let (qb, gb, yb) = (d.head(q, u, r0), d.head(g, u, r0), d.head(y, u, r0));
-            // The block's probabilities again: exp(scale · q·kᵀ − lse).
-            sgemm(rows, n, hd, self.scale, qb, kh, true, 0.0, p, n);
-            exp_rows_shifted(p, n, self.live(r0, n), &lse[r0..r0 + rows]);
+            let n16 = n.next_multiple_of(16);
+            let (p, m, ds) = (
+                &mut b.p[..ROWS * n16],
+                &mut b.m[..ROWS * n16],
+                &mut b.ds[..ROWS * n16],
+            );
+            pad.rows_of(d, q, u, r0, rows, self.scale, &mut b.qb);
+            pad.rows_of(d, g, u, r0, rows, 1.0, &mut b.gb);
+            // The block's probabilities again: exp(scale · q·kᵀ − lse); its padded rows are 0.
+            tiles::scores(&b.qb, pad.w, &b.kt, pad.t, n16, p);
+            let live = rows * n16;
+            exp_rows_shifted(&mut p[..live], n16, self.live(r0, n), &lse[r0..r0 + rows]);
             // D = rowsum(dY ⊙ Y).
-            for (i, dd) in dd[..rows].iter_mut().enumerate() {
+            let (gb, yb) = (d.head(g, u, r0), d.head(y, u, r0));
+            for (i, dd) in b.dd[..rows].iter_mut().enumerate() {
                 let (gr, yr) = (&gb.data[i * d.c..][..hd], &yb.data[i * d.c..][..hd]);
                 *dd = gr.iter().zip(yr).map(|(a, b)| a * b).sum();
             }
             // dV += (P ⊙ M)ᵀ · dY, with M the dropout multipliers (1 without dropout).
-            let pm: &[f32] = match &self.dropout {
+            match &self.dropout {
                 Some(dr) => {
-                    dr.block(u, r0, n, m);
+                    m[live..].fill(0.0);
+                    dr.block(u, r0, n16, &mut m[..live]);
                     mul_into(p, m, ds);
-                    ds
+                    tiles::gather(ds, n16, &b.gb, pad.w, dv);
                 }
                 None => {
                     m.fill(1.0);
-                    p
+                    tiles::gather(p, n16, &b.gb, pad.w, dv);
                 }
-            };
-            sgemm_t(
-                n,
-                hd,
-                rows,
-                1.0,
-                (Mat { data: pm, ld: n }, true),
-                (gb, false),
-                1.0,
-                dv,
-                hd,
-            );
+            }
             // dS = P ⊙ ((dY·Vᵀ) ⊙ M − D); dQ = scale · dS·K, dK += scale · dSᵀ·Q.
-            sgemm(rows, n, hd, 1.0, gb, vh, true, 0.0, ds, n);
-            softmax_dropout_backward_rows(p, m, ds, &dd[..rows]);
-            let dsm = Mat { data: &*ds, ld: n };
-            let o = &mut o[..rows * hd];
-            sgemm(rows, hd, n, self.scale, dsm, kh, false, 0.0, o, hd);
-            d.put(&outs[0], u, r0, o);
-            sgemm_t(
-                n,
-                hd,
-                rows,
-                self.scale,
-                (dsm, true),
-                (qb, false),
-                1.0,
-                dk,
-                hd,
+            tiles::scores(&b.gb, pad.w, &b.vt, pad.t, n16, ds);
+            softmax_dropout_backward_rows(&p[..live], &m[..live], &mut ds[..live], &b.dd[..rows]);
+            tiles::mix(ds, n16, &b.kt, pad.t, pad.w, &mut b.o);
+            d.put(
+                &outs[0],
+                u,
+                r0,
+                pad.narrow(d, &b.o, rows, self.scale, &mut b.rows_out),
             );
+            tiles::gather(ds, n16, &b.qb, pad.w, dk);
         }
-        d.put(&outs[1], u, 0, dk);
-        d.put(&outs[2], u, 0, dv);
+        let mut whole = vec![0f32; d.t * hd];
+        d.put(&outs[1], u, 0, pad.narrow(d, dk, d.t, 1.0, &mut whole));
+        d.put(&outs[2], u, 0, pad.narrow(d, dv, d.t, 1.0, &mut whole));
     }
 }
 
@@ -346,30 +442,41 @@ mod tests {
     }
 
     /// Several blocks and a ragged last one (t = 2·ROWS + 5), causal or not, with and without
-    /// dropout: values to 1e-5 and gradients to 1e-4 of candle's composed ops.
+    /// dropout, at three head widths: values to 1e-5 and gradients to 1e-4 of candle's
+    /// composed ops.
     #[test]
     fn blocked_attention_matches_composed_ops_in_values_and_gradients() {
         let dev = Device::Cpu;
-        let (b, t, c, h) = (2, 2 * ROWS + 5, 32, 2);
-        for (causal, p) in [
-            (true, None),
-            (false, None),
-            (true, Some(0.3)),
-            (false, Some(0.2)),
-        ] {
+        let (b, t) = (2, 2 * ROWS + 5);
+        // Head widths 16 (the `small` policy's), 12 (padded to 16) and 32 (two 16-lane chunks).
+        for ((c, h), (causal, p)) in [(32, 2), (24, 2), (64, 2)].into_iter().flat_map(|ch| {
+            [
+                (true, None),
+                (false, None),
+                (true, Some(0.3)),
+                (false, Some(0.2)),
+            ]
+            .map(|cp| (ch, cp))
+        }) {
             let [q, k, v] = [0, 1, 2].map(|_| Var::randn(0f32, 1.0, (b, t, c), &dev).unwrap());
             let dropout = p.map(|p| (p, 17));
             let ours = attention(&q, &k, &v, h, causal, dropout).unwrap();
             let mask = full_mask(dropout.map(|(p, s)| Dropout::new(p, s)), b, h, t);
             let theirs = composed_attention(&q, &k, &v, h, causal, Some(&mask));
             let dy = max_diff(&ours, &theirs);
-            assert!(dy < 1e-5, "causal {causal}, dropout {p:?}: values Δ {dy}");
+            assert!(
+                dy < 1e-5,
+                "c {c}, causal {causal}, dropout {p:?}: values Δ {dy}"
+            );
             let w = Tensor::randn(0f32, 1.0, (b, t, c), &dev).unwrap();
             let [go, gt] =
                 [&ours, &theirs].map(|y| (y * &w).unwrap().sum_all().unwrap().backward().unwrap());
             for x in [&q, &k, &v] {
                 let dg = max_diff(go.get(x).unwrap(), gt.get(x).unwrap());
-                assert!(dg < 1e-4, "causal {causal}, dropout {p:?}: gradient Δ {dg}");
+                assert!(
+                    dg < 1e-4,
+                    "c {c}, causal {causal}, dropout {p:?}: gradient Δ {dg}"
+                );
             }
         }
     }

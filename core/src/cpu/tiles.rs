@@ -1,0 +1,183 @@
+//! The blocked training attention's products, for blocks of [`ROWS`] query rows against a
+//! (batch, head) pair's keys, with the head width padded to whole 16-lane chunks.
+//!
+//! At 16 rows and a 16-wide reduction a general sgemm spends about as long packing its
+//! operands as multiplying them (MKL: 26–39 GFLOP/s a core on `[16, 16]·[16, 1975]`). These
+//! loops keep one operand in vector registers and broadcast the other, without packing:
+//! 55–73 GFLOP/s on one Zen 4 core with AVX-512 (a standalone copy of them, n = 1,984), 22–37
+//! compiled for AVX2. Plain loops that the compiler vectorises, through [`simd_dispatch`] like
+//! the other kernels.
+
+use super::kernels::simd_dispatch;
+
+/// Query rows per block: three `[ROWS, T]` buffers of a block stay in a core's L2 (384 KB at
+/// T = 2,000).
+pub const ROWS: usize = 16;
+/// Lanes of one 512-bit vector; every width and column count here is a multiple of it.
+const L: usize = 16;
+
+fn check(x: &[f32], rows: usize, cols: usize, ld: usize, name: &str) {
+    assert!(
+        cols.is_multiple_of(L) && ld >= cols && x.len() >= (rows - 1) * ld + cols,
+        "{name}: {} values for {rows}×{cols} (ld {ld}; columns in whole 16s)",
+        x.len()
+    );
+}
+
+/// `c[i][j] = Σ_d x[i][d] · yt[d][j]`, `j < n`: the block's scores from its rows `x`
+/// (`[ROWS, w]`) and the keys transposed, `yt` (`[w, ≥ n]`, leading dimension `ldy`);
+/// `c` is `[ROWS, n]`.
+pub fn scores(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]) {
+    check(x, ROWS, w, w, "scores x");
+    check(yt, w, n, ldy, "scores yt");
+    check(c, ROWS, n, n, "scores c");
+    simd_dispatch!(scores_loop(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]))
+}
+
+/// The first 16 values of `x`, as one vector.
+#[inline(always)]
+fn lanes(x: &[f32]) -> [f32; L] {
+    x[..L].try_into().expect("16 values")
+}
+
+#[inline(always)]
+fn scores_loop(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]) {
+    for j in (0..n).step_by(L) {
+        for d0 in (0..w).step_by(L) {
+            // 16 key vectors stay in registers; each row broadcasts its 16 values over them.
+            let ys: [[f32; L]; L] = std::array::from_fn(|d| lanes(&yt[(d0 + d) * ldy + j..]));
+            for i in 0..ROWS {
+                let xi = &x[i * w + d0..][..L];
+                let ci = &mut c[i * n + j..][..L];
+                let mut acc = [0f32; L];
+                if d0 > 0 {
+                    acc.copy_from_slice(ci);
+                }
+                for d in 0..L {
+                    for l in 0..L {
+                        acc[l] = xi[d].mul_add(ys[d][l], acc[l]);
+                    }
+                }
+                ci.copy_from_slice(&acc);
+            }
+        }
+    }
+}
+
+/// `o[i][l] = Σ_j p[i][j] · yt[l][j]`, `j < n`: the block's rows of `p` (`[ROWS, n]`, values
+/// or gradients over keys) times the pair's values or keys, given transposed (`yt`,
+/// `[w, ≥ n]`, leading dimension `ldy`): dot products along the keys, 4 rows by 4 columns at a
+/// time. `o` is `[ROWS, w]`.
+pub fn mix(p: &[f32], n: usize, yt: &[f32], ldy: usize, w: usize, o: &mut [f32]) {
+    check(p, ROWS, n, n, "mix p");
+    check(yt, w, n, ldy, "mix yt");
+    check(o, ROWS, w, w, "mix o");
+    simd_dispatch!(mix_loop(p: &[f32], n: usize, yt: &[f32], ldy: usize, w: usize, o: &mut [f32]))
+}
+
+#[inline(always)]
+fn mix_loop(p: &[f32], n: usize, yt: &[f32], ldy: usize, w: usize, o: &mut [f32]) {
+    for i0 in (0..ROWS).step_by(4) {
+        for l0 in (0..w).step_by(4) {
+            let pr: [&[f32]; 4] = std::array::from_fn(|i| &p[(i0 + i) * n..][..n]);
+            let yr: [&[f32]; 4] = std::array::from_fn(|l| &yt[(l0 + l) * ldy..][..n]);
+            let mut acc = [[[0f32; L]; 4]; 4];
+            for j in (0..n).step_by(L) {
+                let pv: [[f32; L]; 4] = std::array::from_fn(|i| lanes(&pr[i][j..]));
+                let yv: [[f32; L]; 4] = std::array::from_fn(|l| lanes(&yr[l][j..]));
+                for i in 0..4 {
+                    for l in 0..4 {
+                        for k in 0..L {
+                            acc[i][l][k] = pv[i][k].mul_add(yv[l][k], acc[i][l][k]);
+                        }
+                    }
+                }
+            }
+            for i in 0..4 {
+                for l in 0..4 {
+                    o[(i0 + i) * w + l0 + l] = acc[i][l].iter().sum();
+                }
+            }
+        }
+    }
+}
+
+/// `acc[j][l] += Σ_i p[i][j] · x[i][l]`, `j < n`: the pair's key or value gradients (`acc`,
+/// `[≥ n, w]`) from a block's `p` (`[ROWS, n]`) and its rows `x` (`[ROWS, w]`), which stay in
+/// registers while each key's column of `p` is broadcast over them.
+pub fn gather(p: &[f32], n: usize, x: &[f32], w: usize, acc: &mut [f32]) {
+    check(p, ROWS, n, n, "gather p");
+    check(x, ROWS, w, w, "gather x");
+    check(acc, n, w, w, "gather acc");
+    simd_dispatch!(gather_loop(p: &[f32], n: usize, x: &[f32], w: usize, acc: &mut [f32]))
+}
+
+#[inline(always)]
+fn gather_loop(p: &[f32], n: usize, x: &[f32], w: usize, acc: &mut [f32]) {
+    for l0 in (0..w).step_by(L) {
+        let xs: [[f32; L]; ROWS] = std::array::from_fn(|i| lanes(&x[i * w + l0..]));
+        for j in 0..n {
+            let mut s = [0f32; L];
+            for (i, xi) in xs.iter().enumerate() {
+                let pij = p[i * n + j];
+                for l in 0..L {
+                    s[l] = pij.mul_add(xi[l], s[l]);
+                }
+            }
+            let a = &mut acc[j * w + l0..][..L];
+            for l in 0..L {
+                a[l] += s[l];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, k: f32) -> Vec<f32> {
+        (0..n).map(|i| (i as f32 * k).sin()).collect()
+    }
+
+    /// Each product against its sum written out in f64, at two head widths (16 and 32) and a
+    /// leading dimension past the columns used.
+    #[test]
+    fn the_products_equal_their_sums() {
+        for w in [16, 32] {
+            let (n, ldy) = (48, 64);
+            let (x, yt) = (values(ROWS * w, 0.37), values(w * ldy, 0.11));
+            let mut c = vec![0f32; ROWS * n];
+            scores(&x, w, &yt, ldy, n, &mut c);
+            let mut o = vec![0f32; ROWS * w];
+            mix(&c, n, &yt, ldy, w, &mut o);
+            let mut acc = values(n * w, 0.05);
+            let before = acc.clone();
+            gather(&c, n, &x, w, &mut acc);
+            let mut worst = 0f64;
+            for i in 0..ROWS {
+                for j in 0..n {
+                    let s: f64 = (0..w)
+                        .map(|d| x[i * w + d] as f64 * yt[d * ldy + j] as f64)
+                        .sum();
+                    worst = worst.max((s - c[i * n + j] as f64).abs());
+                }
+                for l in 0..w {
+                    let s: f64 = (0..n)
+                        .map(|j| c[i * n + j] as f64 * yt[l * ldy + j] as f64)
+                        .sum();
+                    worst = worst.max((s - o[i * w + l] as f64).abs() / n as f64);
+                }
+            }
+            for j in 0..n {
+                for l in 0..w {
+                    let s: f64 = (0..ROWS)
+                        .map(|i| c[i * n + j] as f64 * x[i * w + l] as f64)
+                        .sum();
+                    worst = worst.max((before[j * w + l] as f64 + s - acc[j * w + l] as f64).abs());
+                }
+            }
+            assert!(worst < 1e-5, "width {w}: Δ {worst}");
+        }
+    }
+}
