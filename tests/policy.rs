@@ -377,6 +377,25 @@ fn train_learns_a_synthetic_task_and_checkpoints_load() {
         "{}",
         text(&o)
     );
+    // A resume with another --lr would be another run: refused, the run's records untouched.
+    let records = || ["run.json", "seeds.json"].map(|f| std::fs::read(out.join(f)).unwrap());
+    let before = records();
+    let mut other = args.clone();
+    let lr = other.iter().position(|a| *a == "--lr").unwrap() + 1;
+    other[lr] = "1e-3";
+    other.push("--resume");
+    let o = run(&other);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--lr 0.003"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        records(),
+        before,
+        "a refused resume rewrote run.json or seeds.json"
+    );
     // --resume continues from epoch 40's weights and AdamW moments up to 44.
     args.push("--resume");
     let o = run(&args);

@@ -12,18 +12,26 @@
 //! stopped `study`, `timeout`, a scheduler) saves a snapshot at the batch reached, so a stop
 //! loses nothing; only a hard kill loses the batches since the last snapshot.
 
+mod data;
+mod resume;
+
 use crate::args::{DeviceArg, GoalArg, PolicyPreset, EXIT_INTERRUPTED};
-use crate::session::{save_checkpoint, SNAPSHOT_PREFIX};
+use crate::session::{save_checkpoint, RunInfo, SNAPSHOT_PREFIX};
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::DType;
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use clap::{Args, ValueEnum};
+use data::{batch, fit_visual, load_features, read_manifest};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use resume::{
+    latest_checkpoint, read_loss_curve, remove_snapshots, resume, save_snapshot,
+    save_trainer_state, TrainerState,
+};
 use slotscope_core::nn::init::{seeded, Fill};
 use slotscope_core::nn::optim::AdamW;
 use slotscope_core::policy::normalize::{Normalization, ZScore};
-use slotscope_core::policy::{GoalMode, Policy, PolicyConfig, PolicyInputs};
+use slotscope_core::policy::{Policy, PolicyConfig};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::Ordering;
@@ -106,72 +114,6 @@ pub struct TrainArgs {
     pub device: DeviceArg,
 }
 
-struct Demo {
-    tokens: Tensor, // [T, V, D]
-    proprio: Vec<[f32; 7]>,
-    goal: Option<Tensor>, // [T, G]
-    actions: Vec<[f32; 8]>,
-}
-
-fn goal_key(mode: GoalMode) -> Option<&'static str> {
-    match mode {
-        GoalMode::None => None,
-        GoalMode::TwoDApprox => Some("goal_2d_approx"),
-        GoalMode::TwoDExact => Some("goal_2d_exact"),
-        GoalMode::ThreeDOracle => Some("goal_3d"),
-    }
-}
-
-fn rows<const N: usize>(t: &Tensor) -> Result<Vec<[f32; N]>> {
-    Ok(t.to_vec2::<f32>()?
-        .into_iter()
-        .map(|r| std::array::from_fn(|i| r[i]))
-        .collect())
-}
-
-fn load_features(dir: &Path, goal: GoalMode) -> Result<Vec<Demo>> {
-    let mut paths: Vec<_> = std::fs::read_dir(dir)
-        .with_context(|| {
-            format!(
-                "cannot read --features {} (make it with `slotscope features`)",
-                dir.display()
-            )
-        })?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
-        .collect();
-    paths.sort();
-    if paths.is_empty() {
-        bail!(
-            "no demo_*.safetensors in {} (make them with `slotscope features`)",
-            dir.display()
-        );
-    }
-    paths
-        .iter()
-        .map(|p| {
-            let t = candle_core::safetensors::load(p, &Device::Cpu).with_context(|| {
-                format!(
-                    "cannot read the feature shard {} (delete it and run `slotscope features` again to redo it)",
-                    p.display()
-                )
-            })?;
-            let get = |k: &str| {
-                t.get(k)
-                    .cloned()
-                    .with_context(|| format!("{}: no tensor {k}", p.display()))
-            };
-            Ok(Demo {
-                tokens: get("tokens")?,
-                proprio: rows(&get("proprio")?)?,
-                goal: goal_key(goal).map(get).transpose()?,
-                actions: rows(&get("actions")?)?,
-            })
-        })
-        .collect()
-}
-
 /// Refuses values that would panic or train nothing before anything is read or written.
 fn check_hyperparameters(args: &TrainArgs) -> Result<()> {
     for (flag, v) in [
@@ -198,38 +140,6 @@ fn check_hyperparameters(args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// A features folder's `features.json` (its encoder, env, weights and demo seeds).
-fn read_manifest(dir: &Path) -> Result<serde_json::Value> {
-    let path = dir.join("features.json");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "cannot read {} (written by `slotscope features`; re-run it on the demos)",
-            path.display()
-        )
-    })?;
-    serde_json::from_str(&text).with_context(|| format!("bad {}", path.display()))
-}
-
-/// Per token and component statistics of every frame's visual tokens (the `state`
-/// tokenizer's metres and quaternions; the reference learner Z-scores them the same way).
-fn fit_visual(demos: &[Demo]) -> Result<ZScore> {
-    let rows: Vec<Vec<f32>> = demos
-        .iter()
-        .map(|d| Ok(d.tokens.flatten_from(1)?.to_vec2::<f32>()?))
-        .collect::<Result<Vec<_>>>()?
-        .into_iter()
-        .flatten()
-        .collect();
-    let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
-    Ok(ZScore::fit(&refs))
-}
-
-/// LeRobot's GPT initialisation (N(0, 0.02) weights, zero biases, unit LayerNorms,
-/// `attn.c_proj.weight` at 0.02/√(2·n_layer)), the action token N(0, 1), from a seeded RNG.
-/// The layers outside the GPT (token projectors, proprio and goal MLPs, action head) get
-/// LeRobot's N(0, 0.02) too with `Init::All`, or PyTorch's `nn.Linear` default with
-/// `Init::GptOnly` (U(±1/√fan_in) for weights and biases: what VQ-BeT and the reference
-/// learner leave them at, since `GPT._init_weights` only reaches the GPT's own modules).
 fn init_weights(varmap: &VarMap, cfg: &PolicyConfig, seed: u64, init: Init) -> Result<()> {
     Ok(seeded(varmap, seed, |name, _, dims_of| {
         let outside_gpt = !name.starts_with("gpt.") && !name.ends_with("action_token");
@@ -335,10 +245,9 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
             manifest.display()
         );
     }
-    std::fs::write(args.out.join("seeds.json"), serde_json::to_string(&seeds)?)?;
     // Where the tokens came from, so rollouts use the same encoder and env.
     let text = |k: &str| manifest_json[k].as_str().unwrap_or_default().to_owned();
-    let run_info = crate::session::RunInfo {
+    let run_info = RunInfo {
         env: text("env"),
         encoder: text("encoder"),
         encoder_weights: match text("weights") {
@@ -348,10 +257,6 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         features: std::path::absolute(&args.features)?,
         goal,
     };
-    std::fs::write(
-        args.out.join("run.json"),
-        serde_json::to_string_pretty(&run_info)?,
-    )?;
 
     let varmap = VarMap::new();
     let policy = Policy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
@@ -390,6 +295,19 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
                 state.seed
             );
         }
+        // Kept as decimals in trainer.json: equal up to the parse's last ulp.
+        let same = |saved: Option<f64>, now: f64| {
+            saved.is_none_or(|s| (s - now).abs() <= 1e-12 * now.abs().max(f64::MIN_POSITIVE))
+        };
+        if !same(state.lr, args.lr) || !same(state.weight_decay, args.weight_decay) {
+            bail!(
+                "{} was trained with --lr {} --weight-decay {}: resume with the same",
+                args.out.display(),
+                state.lr.unwrap_or(args.lr),
+                state.weight_decay.unwrap_or(args.weight_decay)
+            );
+        }
+        check_same_source(&args.out, &run_info)?;
         history = read_loss_curve(&args.out.join("loss.csv"))?
             .into_iter()
             .filter(|(e, _)| *e <= epoch)
@@ -402,6 +320,13 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
             opt.steps()
         );
     }
+    // Written once the run is accepted: a refused --resume leaves the run's records as
+    // they were (eval's overlap check reads seeds.json).
+    crate::files::write_bytes(&args.out.join("seeds.json"), serde_json::to_string(&seeds)?)?;
+    crate::files::write_bytes(
+        &args.out.join("run.json"),
+        serde_json::to_string_pretty(&run_info)?,
+    )?;
     let samples: Vec<(usize, usize)> = demos
         .iter()
         .enumerate()
@@ -518,6 +443,37 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Refuses to resume a run on tokens of another encoder, env or goal mode than its
+/// `run.json` names (a features folder may move; what made the tokens may not change).
+fn check_same_source(out: &Path, now: &RunInfo) -> Result<()> {
+    let path = out.join("run.json");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(());
+    };
+    let was: RunInfo =
+        serde_json::from_str(&text).with_context(|| format!("bad {}", path.display()))?;
+    let key = |r: &RunInfo| {
+        (
+            r.env.clone(),
+            r.encoder.clone(),
+            r.encoder_weights.clone(),
+            r.goal,
+        )
+    };
+    if key(&was) != key(now) {
+        bail!(
+            "{} was trained on {} tokens of {} ({}, goal {:?}): resume with --features of the same \
+             encoder and weights and the same --goal, or start a new run in another --out",
+            out.display(),
+            was.encoder,
+            was.env,
+            was.encoder_weights.display(),
+            was.goal
+        );
+    }
+    Ok(())
+}
+
 /// The exit of a run stopped by Ctrl-C or SIGTERM, its snapshot or checkpoint just saved.
 fn stopped(bar: &indicatif::ProgressBar, out: &Path) -> ExitCode {
     bar.abandon();
@@ -526,217 +482,4 @@ fn stopped(bar: &indicatif::ProgressBar, out: &Path) -> ExitCode {
         out.display()
     );
     ExitCode::from(EXIT_INTERRUPTED)
-}
-
-fn batch(
-    demos: &[Demo],
-    chunk: &[(usize, usize)],
-    cfg: &PolicyConfig,
-    norm: &Normalization,
-    dev: &Device,
-) -> Result<(PolicyInputs, Tensor)> {
-    let (mut visual, mut proprio, mut goal, mut target) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for &(i, t) in chunk {
-        let dm = &demos[i];
-        let frames: Vec<u32> = (0..cfg.frames)
-            .map(|k| (t + k).saturating_sub(cfg.frames - 1) as u32)
-            .collect();
-        let idx = Tensor::new(frames.as_slice(), dev)?;
-        visual.push(dm.tokens.index_select(&idx, 0)?);
-        let p: Vec<f32> = frames
-            .iter()
-            .flat_map(|&f| norm.proprio.normalize(&dm.proprio[f as usize]))
-            .collect();
-        proprio.push(Tensor::from_vec(p, (cfg.frames, cfg.proprio_dim), dev)?);
-        if let Some(g) = &dm.goal {
-            goal.push(g.index_select(&idx, 0)?);
-        }
-        let last = dm.actions.len() - 1;
-        let mut y = Vec::with_capacity(cfg.chunk * 8);
-        for h in 0..cfg.chunk {
-            let a = dm.actions[(t + h).min(last)];
-            y.extend(norm.action_joints.normalize(&a[..7]));
-            y.push(if a[7] > 0.0 { 1.0 } else { 0.0 }); // gripper open = 1
-        }
-        target.push(Tensor::from_vec(y, (cfg.chunk, 8), dev)?);
-    }
-    let inputs = PolicyInputs {
-        visual: Tensor::stack(&visual, 0)?,
-        proprio: Tensor::stack(&proprio, 0)?,
-        goal: if goal.is_empty() {
-            None
-        } else {
-            Some(Tensor::stack(&goal, 0)?)
-        },
-    };
-    Ok((inputs, Tensor::stack(&target, 0)?))
-}
-
-/// What a checkpoint needs besides the weights to continue training (`trainer.json`).
-#[derive(serde::Serialize, serde::Deserialize)]
-struct TrainerState {
-    /// Epochs completed.
-    epoch: u32,
-    optimizer_steps: usize,
-    batch_size: usize,
-    seed: u64,
-    /// Batches of the next epoch done (a snapshot's; 0 at a checkpoint) and their summed
-    /// loss over `loss_count` samples, so the epoch's mean loss is the uninterrupted one. The
-    /// sum is kept as its f64 bits: serde_json's decimal parse may round it by an ulp.
-    #[serde(default)]
-    step: usize,
-    #[serde(default)]
-    loss_sum_bits: u64,
-    #[serde(default)]
-    loss_count: usize,
-}
-
-impl TrainerState {
-    /// After `epoch` epochs and `step` batches of the next, whose loss sums to `sum` over
-    /// `count` samples.
-    fn at(
-        epoch: u32,
-        opt: &AdamW,
-        args: &TrainArgs,
-        (step, sum, count): (usize, f64, usize),
-    ) -> Self {
-        TrainerState {
-            epoch,
-            optimizer_steps: opt.steps(),
-            batch_size: args.batch_size,
-            seed: args.seed,
-            step,
-            loss_sum_bits: sum.to_bits(),
-            loss_count: count,
-        }
-    }
-}
-
-/// Writes `snapshot_<optimizer steps>/` (complete before it appears under its name), then
-/// removes the older ones: at any kill at least one complete snapshot is left.
-fn save_snapshot(
-    out: &Path,
-    varmap: &VarMap,
-    cfg: &PolicyConfig,
-    norm: &Normalization,
-    opt: &AdamW,
-    state: &TrainerState,
-) -> Result<()> {
-    let dir = out.join(format!("{SNAPSHOT_PREFIX}{:09}", state.optimizer_steps));
-    crate::files::write_dir_atomic(&dir, |tmp| {
-        save_checkpoint(tmp, varmap, cfg, norm)?;
-        save_trainer_state(tmp, opt, state)
-    })?;
-    crate::fault::point("train:snapshot-saved");
-    remove_snapshots(out, state.optimizer_steps)
-}
-
-/// The `snapshot_<steps>` folders of a run (complete ones: with trainer.json), by steps.
-fn snapshots(run: &Path) -> Result<Vec<(usize, PathBuf)>> {
-    let mut found: Vec<(usize, PathBuf)> = std::fs::read_dir(run)?
-        .flatten()
-        .filter_map(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let steps = name.strip_prefix(SNAPSHOT_PREFIX)?.parse().ok()?;
-            e.path()
-                .join("trainer.json")
-                .is_file()
-                .then(|| (steps, e.path()))
-        })
-        .collect();
-    found.sort();
-    Ok(found)
-}
-
-/// Removes the snapshots of fewer optimizer steps than `keep` (all: `usize::MAX`).
-fn remove_snapshots(run: &Path, keep: usize) -> Result<()> {
-    for (steps, dir) in snapshots(run)? {
-        if steps < keep {
-            std::fs::remove_dir_all(&dir)
-                .with_context(|| format!("cannot remove {}", dir.display()))?;
-        }
-    }
-    Ok(())
-}
-
-fn save_trainer_state(dir: &Path, opt: &AdamW, state: &TrainerState) -> Result<()> {
-    let (moments, _) = opt.state();
-    crate::data::save_atomic(&moments, &dir.join("optimizer.safetensors"))?;
-    crate::files::write_bytes(
-        &dir.join("trainer.json"),
-        serde_json::to_string_pretty(state)?,
-    )?;
-    Ok(())
-}
-
-/// The newest `ckpt_<epoch>` of a run folder with its trainer state, or its newest snapshot
-/// where that is further on (its epoch: the epochs it completed).
-fn latest_checkpoint(run: &Path) -> Result<Option<(u32, PathBuf)>> {
-    let mut best = None;
-    for e in std::fs::read_dir(run)?.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Some(epoch) = name
-            .strip_prefix("ckpt_")
-            .and_then(|n| n.parse::<u32>().ok())
-        else {
-            continue;
-        };
-        if e.path().join("trainer.json").is_file() && best.as_ref().is_none_or(|(b, _)| epoch > *b)
-        {
-            best = Some((epoch, e.path()));
-        }
-    }
-    if let Some((_, snapshot)) = snapshots(run)?.pop() {
-        let file = snapshot.join("trainer.json");
-        let state: TrainerState = serde_json::from_str(&std::fs::read_to_string(&file)?)
-            .with_context(|| format!("{} is not a trainer state", file.display()))?;
-        // A snapshot of epoch E (done) with batches of E + 1 is ahead of ckpt_E.
-        if best.as_ref().is_none_or(|(b, _)| state.epoch >= *b) {
-            best = Some((state.epoch, snapshot));
-        }
-    }
-    Ok(best)
-}
-
-/// Loads a checkpoint's weights and optimizer state into this run (same config and
-/// normalisation required).
-fn resume(
-    dir: &Path,
-    varmap: &VarMap,
-    opt: &mut AdamW,
-    cfg: &PolicyConfig,
-    norm: &Normalization,
-) -> Result<TrainerState> {
-    let saved_cfg: PolicyConfig =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json"))?)?;
-    let saved_norm: Normalization =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("normalization.json"))?)?;
-    if &saved_cfg != cfg || &saved_norm != norm {
-        bail!("it was trained with another --config, --goal or features folder");
-    }
-    let state: TrainerState =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("trainer.json"))?)?;
-    let weights = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)?;
-    for (name, var) in varmap.data().lock().unwrap().iter() {
-        let w = weights
-            .get(name)
-            .with_context(|| format!("model.safetensors has no {name}"))?;
-        var.set(&w.to_device(var.device())?)?;
-    }
-    let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), &Device::Cpu)?;
-    opt.load_state(&moments, state.optimizer_steps)?;
-    Ok(state)
-}
-
-fn read_loss_curve(path: &Path) -> Result<Vec<(u32, f64)>> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    Ok(text
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let (e, v) = l.split_once(',')?;
-            Some((e.parse().ok()?, v.parse().ok()?))
-        })
-        .collect())
 }
