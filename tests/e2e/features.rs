@@ -282,6 +282,30 @@ fn frames_feed_train_encoder_and_features() {
         assert!(d <= 1e-5, "{k}: max |Δ| = {d}");
     }
     assert_eq!(live["tokens"].dims(), &[t, 14, 64]);
+    // Another tokenization into the same --out would keep these shards as its own: refused,
+    // the shards untouched.
+    let shard = dir.join("feat_cached/demo_00002.safetensors");
+    let before = std::fs::read(&shard).unwrap();
+    let o = run(&[
+        "features",
+        "--frames",
+        frames.to_str().unwrap(),
+        "--encoder",
+        "global",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        dir.join("feat_cached").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains(
+            "holds tokens of encoder \"spot-small\" (now \"global\"): give another --out"
+        ),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(std::fs::read(&shard).unwrap(), before);
 }
 
 #[test]

@@ -3,8 +3,9 @@
 //! demo: `tokens [T, V, D]` (both cameras' visual tokens), `proprio [T, 7]`,
 //! `goal_2d_exact [T, 4]`, `goal_2d_approx [T, 4]`, `goal_3d [T, 3]`, `actions [T, 8]`.
 //! Frame t is the observation the action at t was taken from. Existing shards are kept, so
-//! an interrupted run continues. `--encoder state` renders nothing: it sets each recorded
-//! env state and reads the object poses (`tokens [T, 3, 7]`, see `state_tokens`).
+//! an interrupted run continues (`source.json` keeps another encoder's tokens out).
+//! `--encoder state` renders nothing: it sets each recorded env state and reads the object
+//! poses (`tokens [T, 3, 7]`, see `state_tokens`).
 
 use crate::args::{DeviceArg, EncoderArg};
 use crate::data::StepColumns;
@@ -93,11 +94,10 @@ pub fn run(args: &FeaturesArgs) -> Result<()> {
         return run_on_states(args);
     }
     let calibration = crate::session::calibration(args.calibration.as_deref())?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::tokens::load_encoder(args.encoder.into(), weights(args)?, &dev)?;
     let demos_dir = args.demos.as_deref().expect("checked above");
     crate::sim::demos::check_demos_env(demos_dir, args.env)?;
+    prepare_out(args)?;
     let mut demos = load_demos(demos_dir)?;
     demos.truncate(args.limit.unwrap_or(usize::MAX));
     if demos.is_empty() {
@@ -156,8 +156,7 @@ fn run_on_states(args: &FeaturesArgs) -> Result<()> {
     let calibration = crate::session::calibration(args.calibration.as_deref())?;
     let demos_dir = args.demos.as_deref().expect("checked by run");
     crate::sim::demos::check_demos_env(demos_dir, args.env)?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    prepare_out(args)?;
     let encoder = slotscope_core::encoders::Encoder::state(&Device::Cpu);
     let mut sim = Sim::new(SimConfig {
         max_episode_steps: 10_000,
@@ -220,6 +219,53 @@ fn run_on_states(args: &FeaturesArgs) -> Result<()> {
     Ok(())
 }
 
+/// What makes an --out folder's tokens (`source.json`): a rerun keeps the shards there, so
+/// one made by another encoder, weights or env is refused rather than mixed in.
+fn source(args: &FeaturesArgs) -> Result<serde_json::Value> {
+    let w = weights(args)?;
+    Ok(serde_json::json!({
+        "env": args.env.as_str(),
+        "encoder": slotscope_core::encoders::EncoderKind::from(args.encoder).id(),
+        "weights": if w.as_os_str().is_empty() { PathBuf::new() } else { std::path::absolute(w)? },
+    }))
+}
+
+/// Creates --out, or checks that the tokens already there come from this encoder, weights
+/// and env (`source.json`; `features.json` for folders made before it), then stamps it.
+fn prepare_out(args: &FeaturesArgs) -> Result<()> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let now = source(args)?;
+    let stamp = args.out.join("source.json");
+    let earlier = [stamp.clone(), args.out.join("features.json")]
+        .into_iter()
+        .find_map(|p| Some((std::fs::read_to_string(&p).ok()?, p)));
+    if let Some((text, path)) = earlier {
+        let was: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("bad {}", path.display()))?;
+        let absolute = |v: &serde_json::Value| match v.as_str().unwrap_or_default() {
+            "" => Ok(PathBuf::new()),
+            w => std::path::absolute(w),
+        };
+        for key in ["env", "encoder", "weights"] {
+            let same = if key == "weights" {
+                absolute(&was[key])? == absolute(&now[key])?
+            } else {
+                was[key] == now[key]
+            };
+            if !same {
+                bail!(
+                    "{} holds tokens of {key} {} (now {}): give another --out, or delete it to encode again",
+                    args.out.display(),
+                    was[key],
+                    now[key]
+                );
+            }
+        }
+    }
+    crate::files::write_bytes(&stamp, serde_json::to_string_pretty(&now)?)
+}
+
 fn write_manifest(
     args: &FeaturesArgs,
     encoder: &slotscope_core::encoders::Encoder,
@@ -233,11 +279,10 @@ fn write_manifest(
         "demos": demos.iter().map(|d| serde_json::json!({"seed": d.0, "frames": d.1})).collect::<Vec<_>>(),
         "replay_failures": replay_failures,
     });
-    std::fs::write(
-        args.out.join("features.json"),
+    crate::files::write_bytes(
+        &args.out.join("features.json"),
         serde_json::to_string_pretty(&manifest)?,
-    )?;
-    Ok(())
+    )
 }
 
 fn summary(
@@ -285,8 +330,6 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path, dev: &Device) -> Result<()>
         let (i, n) = crate::args::parse_shard(s)?;
         shards = slotscope_core::evaluation::shard(&shards, i, n);
     }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let encoder = crate::tokens::load_encoder(args.encoder.into(), weights(args)?, dev)?;
     let manifest: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(frames.join("frames.json")).with_context(|| {
@@ -306,6 +349,7 @@ fn run_on_frames(args: &FeaturesArgs, frames: &Path, dev: &Device) -> Result<()>
         );
     }
     let replay_failures: Vec<u64> = serde_json::from_value(manifest["replay_failures"].clone())?;
+    prepare_out(args)?;
     let bar = crate::term::bar(shards.len() as u64, "demos");
     let start = Instant::now();
     let (mut written, mut skipped, mut total, mut seeds) = (0usize, 0usize, 0u64, Vec::new());
