@@ -169,6 +169,19 @@ impl PolicyPreset {
 /// Exit code for an interrupted run (128 + SIGINT), as shells expect.
 pub const EXIT_INTERRUPTED: u8 = 130;
 
+/// The error of a run stopped by Ctrl-C or SIGTERM once it kept what it reached: `main`
+/// exits with [`EXIT_INTERRUPTED`] for it, so a scheduler tells a stop from a failure.
+#[derive(Debug)]
+pub struct Interrupted(pub String);
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
 /// `I/N` → `(I, N)`.
 pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
     let parsed = s

@@ -301,6 +301,20 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         text(&o)
     );
 
+    // The same --out with an edited budget would keep results made under the old one:
+    // refused, its plan.toml as it was.
+    let kept = std::fs::read(out.join("plan.toml")).unwrap();
+    edit(&plan, "block_episodes = 1", "block_episodes = 3");
+    let o = run(&args);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("the budget's values differ from the plan"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(std::fs::read(out.join("plan.toml")).unwrap(), kept);
+    edit(&plan, "block_episodes = 3", "block_episodes = 1");
+
     // A bad plan is refused in one line before any job.
     edit(
         &plan,
@@ -335,7 +349,7 @@ fn a_stopped_study_stops_its_running_stage() {
         ],
         "state-none: features (log:",
     );
-    assert!(!status.success(), "{seen}");
+    assert_eq!(status.code(), Some(130), "a stop, not a failure: {seen}");
     assert!(
         seen.contains("interrupted in arm state-none's features"),
         "{seen}"

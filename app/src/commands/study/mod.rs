@@ -11,6 +11,7 @@ mod join;
 mod plan;
 mod report;
 
+use crate::args::Interrupted;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use plan::{Arm, Plan};
@@ -62,7 +63,11 @@ pub fn run(args: &StudyArgs) -> Result<()> {
         ),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    crate::files::write_bytes(&out.join("plan.toml"), toml::to_string(&plan)?)?;
+    let kept = out.join("plan.toml");
+    if kept.is_file() {
+        plan.check_same_study(&args.plan, &Plan::load(&kept)?, &out)?;
+    }
+    crate::files::write_bytes(&kept, toml::to_string(&plan)?)?;
     if !args.report {
         let mut arms: Vec<&Arm> = plan.arms.iter().collect();
         if !args.arms.is_empty() {
@@ -88,7 +93,10 @@ pub fn run(args: &StudyArgs) -> Result<()> {
         let bar = crate::term::bar(3 * arms.len() as u64, "stages");
         for arm in &arms {
             if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
-                bail!("interrupted: run the same command again to continue");
+                return Err(Interrupted(
+                    "interrupted: run the same command again to continue".into(),
+                )
+                .into());
             }
             run_arm(&plan, arm, &out, &bar, &interrupted)?;
             crate::fault::point("study:arm-done");
@@ -378,10 +386,11 @@ fn stage(arm: &Arm, name: &str, args: &[String], logs: &Path, stop: &AtomicBool)
     };
     report::add_seconds(logs, name, counted.elapsed().as_secs_f64())?;
     if stopping {
-        bail!(
+        return Err(Interrupted(format!(
             "interrupted in arm {}'s {name}: run the same command again to continue",
             arm.name
-        );
+        ))
+        .into());
     }
     if !status.success() {
         let text = std::fs::read_to_string(&log_path).unwrap_or_default();

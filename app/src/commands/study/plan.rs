@@ -177,19 +177,7 @@ impl Plan {
                 dir.display()
             );
         }
-        let (a, b) = (&self.budget, &other.budget);
-        let training = |b: &Budget| {
-            (
-                b.demos,
-                b.epochs,
-                b.save_every,
-                b.preset.clone(),
-                b.batch_size,
-                b.lr.to_bits(),
-                b.normalize_tokens.clone(),
-            )
-        };
-        if training(a) != training(b) || self.weights != other.weights {
+        if self.budget.training() != other.budget.training() || self.weights != other.weights {
             bail!(
                 "{p}: trained_in {}: its training budget or weights differ from this plan's \
                  (demos, epochs, save_every, preset, batch_size, lr, normalize_tokens, weights must be equal)",
@@ -197,18 +185,8 @@ impl Plan {
             );
         }
         for arm in &self.arms {
-            let same = other.arms.iter().find(|o| o.name == arm.name);
-            let key = |a: &Arm| {
-                (
-                    a.encoder.clone(),
-                    a.goal.clone(),
-                    a.env.clone(),
-                    a.seed,
-                    a.batch_size,
-                )
-            };
-            match same {
-                Some(o) if key(o) == key(arm) => {}
+            match other.arms.iter().find(|o| o.name == arm.name) {
+                Some(o) if o.key() == arm.key() => {}
                 Some(_) => bail!(
                     "{p}: arm {}: trained_in {} has an arm of that name with another encoder, goal, env, seed or batch size",
                     arm.name,
@@ -223,9 +201,77 @@ impl Plan {
         }
         Ok(())
     }
+
+    /// A rerun into a study folder that holds results: its stages are skipped where their
+    /// files exist, so the budget (but `workers`), the weights and every arm kept from the
+    /// earlier plan (`OUT/plan.toml`) must be as they were; arms may be added.
+    pub fn check_same_study(&self, path: &Path, earlier: &Plan, out: &Path) -> Result<()> {
+        let refuse = |what: String| {
+            bail!(
+                "{}: {what} differ from the plan {} ran with ({}): give another --out, or put the plan back",
+                path.display(),
+                out.display(),
+                out.join("plan.toml").display()
+            )
+        };
+        let (a, b) = (&self.budget, &earlier.budget);
+        if a.training() != b.training() || a.evaluation() != b.evaluation() {
+            return refuse("the budget's values".into());
+        }
+        if self.weights != earlier.weights {
+            return refuse("the weights".into());
+        }
+        for arm in &self.arms {
+            if let Some(o) = earlier.arms.iter().find(|o| o.name == arm.name) {
+                if o.key() != arm.key() {
+                    return refuse(format!(
+                        "arm {}'s encoder, goal, env, seed or batch size",
+                        arm.name
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Budget {
+    /// What decides a trained run.
+    fn training(&self) -> (usize, u32, u32, &str, usize, u64, &str) {
+        (
+            self.demos,
+            self.epochs,
+            self.save_every,
+            &self.preset,
+            self.batch_size,
+            self.lr.to_bits(),
+            &self.normalize_tokens,
+        )
+    }
+
+    /// What decides the scores of a run (`workers` only splits the work).
+    fn evaluation(&self) -> (u64, u64, u64, u32) {
+        (
+            self.sweep_episodes,
+            self.blocks,
+            self.block_episodes,
+            self.max_steps,
+        )
+    }
 }
 
 impl Arm {
+    /// What decides an arm's run besides the budget.
+    fn key(&self) -> (&str, &str, &str, u64, Option<usize>) {
+        (
+            &self.encoder,
+            &self.goal,
+            &self.env,
+            self.seed,
+            self.batch_size,
+        )
+    }
+
     pub fn kind(&self) -> Result<EncoderKind> {
         EncoderKind::parse(&self.encoder).with_context(|| {
             let ids: Vec<&str> = EncoderKind::ALL.iter().map(|k| k.id()).collect();
