@@ -90,11 +90,11 @@ impl Report {
                 .collect::<Vec<_>>(),
         )
         .map(|i| sweep[i].block.checkpoint.clone());
-        // A run block with no episode yet (an interrupted eval's last) has no rate: 0/0 is
-        // not 0 %.
+        // A run block with no counted episode (an interrupted eval's last, not begun, or one
+        // of trivial successes only) has no rate: 0/0 is not 0 %.
         let runs: Vec<&BlockReport> = blocks
             .iter()
-            .filter(|b| b.block.name.starts_with("run ") && !b.episodes.is_empty())
+            .filter(|b| b.block.name.starts_with("run ") && b.summary.counted > 0)
             .collect();
         let stability = runs.first().map(|first| {
             let rates: Vec<f64> = runs.iter().map(|b| b.summary.success_rate).collect();
@@ -340,12 +340,19 @@ mod tests {
                 block("run 3", 12..16, 0, 0),
             ],
         );
-        let st = r.stability.unwrap();
+        let st = r.stability.as_ref().unwrap();
         assert_eq!(
             st.success_rates,
             [0.5, 0.5],
             "run 3 has no episode, so no rate"
         );
         assert_eq!(r.missing_seeds, 2 + 4);
+        // A block of trivial successes only (under 10 steps) counts no episode either.
+        let mut trivial = block("run 3", 12..16, 2, 2);
+        trivial.episodes.iter_mut().for_each(|e| e.trivial = true);
+        let mut blocks = r.blocks.clone();
+        blocks[3] = trivial;
+        let st = Report::new(r.settings.clone(), None, blocks).stability.unwrap();
+        assert_eq!(st.success_rates, [0.5, 0.5], "0 of 0 counted is no rate");
     }
 }
