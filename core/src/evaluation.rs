@@ -145,6 +145,20 @@ pub fn mean_std(rates: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
+/// Mean and sample standard deviation (n − 1; NaN for fewer than two values) of per-seed
+/// means: the spread between training seeds, where a few seeds estimate the spread of all
+/// (the population std of [`mean_std`], right for a checkpoint's fixed blocks, would
+/// understate it by √((n − 1)/n)).
+pub fn mean_sample_std(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, f64::NAN);
+    }
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, var.sqrt())
+}
+
 /// The median of `v`: the mean of the middle two for an even count, NaN when empty or when
 /// any value is NaN.
 pub fn median(mut v: Vec<f64>) -> f64 {
@@ -254,6 +268,15 @@ mod tests {
     fn stability_is_mean_and_population_std() {
         let (m, s) = mean_std(&[0.3, 0.32, 0.34]);
         assert!((m - 0.32).abs() < 1e-12 && (s - (0.0008f64 / 3.0).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn between_seeds_is_mean_and_sample_std() {
+        let (m, s) = mean_sample_std(&[13.7, 6.7, 45.7]);
+        assert!((m - 22.033_333_333_333_33).abs() < 1e-9, "{m}");
+        assert!((s - 20.792_626_898_334_26).abs() < 1e-9, "{s}");
+        let (m, s) = mean_sample_std(&[5.0]);
+        assert!(m == 5.0 && s.is_nan());
     }
 
     #[test]

@@ -381,6 +381,13 @@ fn the_committed_study_report_is_its_join_file_rebuilt() {
         built == committed,
         "docs/study/report.md is stale: run `scripts/slotscope study docs/study/report.toml --join`"
     );
+    let json = |p: std::path::PathBuf| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    assert!(
+        json(dir.join("report.json")) == json(root.join("docs/study/report.json")),
+        "docs/study/report.json is stale: run `scripts/slotscope study docs/study/report.toml --join`"
+    );
     for s in ["a", "b", "c"] {
         assert!(
             built.contains(&format!("(report/{s}-success.png)")),

@@ -352,7 +352,9 @@ mod tests {
         trivial.episodes.iter_mut().for_each(|e| e.trivial = true);
         let mut blocks = r.blocks.clone();
         blocks[3] = trivial;
-        let st = Report::new(r.settings.clone(), None, blocks).stability.unwrap();
+        let st = Report::new(r.settings.clone(), None, blocks)
+            .stability
+            .unwrap();
         assert_eq!(st.success_rates, [0.5, 0.5], "0 of 0 counted is no rate");
     }
 }

@@ -9,6 +9,7 @@ use super::plan::Arm;
 use super::report::{self, Row};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use slotscope_core::evaluation::{mean_sample_std, FIRST_EVAL_SEED};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -219,11 +220,11 @@ fn budget(plan: &serde_json::Value, arm: &str, row: &Row) -> String {
         b["lr"],
         b["normalize_tokens"].as_str().unwrap_or("?"),
         weights,
-        10000 + sweep.max(1) - 1,
+        FIRST_EVAL_SEED + sweep.max(1) - 1,
         blocks,
         n,
-        10000 + sweep,
-        10000 + sweep + blocks * n - 1,
+        FIRST_EVAL_SEED + sweep,
+        FIRST_EVAL_SEED + sweep + blocks * n - 1,
         b["max_steps"],
     )
 }
@@ -273,18 +274,7 @@ fn pool(picked: &[Picked]) -> Vec<Pooled> {
         c.grasped += r.grasped;
     }
     for c in &mut out {
-        let n = c.seed_means.len() as f64;
-        c.mean = c.seed_means.iter().sum::<f64>() / n;
-        c.std_over_seeds = if c.seed_means.len() > 1 {
-            (c.seed_means
-                .iter()
-                .map(|m| (m - c.mean).powi(2))
-                .sum::<f64>()
-                / (n - 1.0))
-                .sqrt()
-        } else {
-            f64::NAN
-        };
+        (c.mean, c.std_over_seeds) = mean_sample_std(&c.seed_means);
     }
     out
 }
@@ -354,7 +344,7 @@ fn section_md(md: &mut String, s: &Section, picked: &[Picked], pooled: &[Pooled]
     }
     let _ = writeln!(
         md,
-        "\nOver training seeds (one line per encoder, goal, env and budget; the mean of the seeds' means, the std between seeds):\n"
+        "\nOver training seeds (one line per encoder, goal, env and budget; the mean of the seeds' means, the sample std between seeds, n − 1):\n"
     );
     let _ = writeln!(
         md,

@@ -4,6 +4,7 @@ use super::plan::{Arm, Plan};
 use super::ArmDirs;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Deserializer, Serialize};
+use slotscope_core::evaluation::FIRST_EVAL_SEED;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -21,7 +22,7 @@ pub struct Row {
     pub tokens_per_frame: usize,
     /// False while the arm's evaluation is not finished (a shard still running).
     pub done: bool,
-    /// Percent per stability block, their mean and sample std.
+    /// Percent per stability block, their mean and population std (`mean_std`, as eval's).
     pub success_rates: Vec<f64>,
     #[serde(deserialize_with = "nan_if_null")]
     pub mean: f64,
@@ -277,7 +278,7 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
         b.batch_size,
         b.lr,
         b.normalize_tokens,
-        10000 + b.sweep_episodes - 1,
+        FIRST_EVAL_SEED + b.sweep_episodes - 1,
         b.blocks,
         b.block_episodes,
         b.max_steps
