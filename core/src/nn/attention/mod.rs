@@ -104,7 +104,7 @@ pub(crate) struct Attention {
 #[cfg(feature = "mkl")]
 pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out: &mut [f32]) {
     use crate::cpu::kernels::scratch;
-    use crate::cpu::team::rows_in_parallel;
+    use crate::cpu::team::{rows_in_parallel, Disjoint};
     let Attention { n, c, h, q0, .. } = at;
     let (hd, m, c3) = (c / h, n - q0, 3 * c);
     assert!(seq.len() == n * c3 && probs.len() == h * m * n && out.len() == m * c);
@@ -120,34 +120,6 @@ pub(crate) fn attention_into(at: Attention, seq: &[f32], probs: &mut [f32], out:
             unsafe { columns.put(hi * hd, c, o, hd) };
         }
     });
-}
-
-/// A buffer that several threads write in disjoint column blocks (one per attention head),
-/// through a pointer: each would otherwise need a `&mut` to rows the others write too.
-#[cfg(any(feature = "mkl", feature = "openblas"))]
-pub(crate) struct Disjoint(*mut f32, usize);
-
-// SAFETY: writes go through `put`, whose callers keep the threads' blocks disjoint.
-#[cfg(any(feature = "mkl", feature = "openblas"))]
-unsafe impl Sync for Disjoint {}
-
-#[cfg(any(feature = "mkl", feature = "openblas"))]
-impl Disjoint {
-    pub(crate) fn new(out: &mut [f32]) -> Disjoint {
-        Disjoint(out.as_mut_ptr(), out.len())
-    }
-
-    /// `src`'s rows of `width` values at `at`, `at + ld`, `at + 2·ld`, ….
-    ///
-    /// # Safety
-    /// No other thread writes those values during the call, and the buffer outlives it.
-    pub(crate) unsafe fn put(&self, at: usize, ld: usize, src: &[f32], width: usize) {
-        let rows = src.len() / width;
-        assert!(rows == 0 || at + (rows - 1) * ld + width <= self.1);
-        for (i, row) in src.chunks_exact(width).enumerate() {
-            std::ptr::copy_nonoverlapping(row.as_ptr(), self.0.add(at + i * ld), width);
-        }
-    }
 }
 
 /// One head of [`attention_into`]: its queries, keys and values at columns `qkv` of `seq`
