@@ -142,6 +142,26 @@ impl From<GoalArg> for slotscope_core::policy::GoalMode {
     }
 }
 
+/// Whether `train` Z-scores the visual tokens (`--normalize-tokens`, a study's budget).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TokenNorm {
+    Auto,
+    On,
+    Off,
+}
+
+/// `value` as one of `E`'s names (what clap accepts for its flag), or the one-line cause
+/// with the names it could be: for the same values read from a file (a study plan).
+pub fn parse_value<E: ValueEnum>(what: &str, value: &str) -> anyhow::Result<E> {
+    E::from_str(value, false).map_err(|_| {
+        let names: Vec<String> = E::value_variants()
+            .iter()
+            .filter_map(|v| v.to_possible_value().map(|p| p.get_name().to_owned()))
+            .collect();
+        anyhow::anyhow!("{what} {value:?} ({})", names.join(", "))
+    })
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum PolicyPreset {
     /// 8 layers, 8 heads, 256 wide (the paper's).

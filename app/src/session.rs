@@ -205,6 +205,28 @@ pub fn check_run_matches(
 /// never reads them.
 pub const SNAPSHOT_PREFIX: &str = "snapshot_";
 
+/// A run's checkpoint after `epoch` epochs.
+pub fn checkpoint_dir(run: &Path, epoch: u32) -> PathBuf {
+    run.join(format!("ckpt_{epoch:04}"))
+}
+
+/// Whether the run reached `epochs` and saved its checkpoint there, trainer state included
+/// (written last): nothing left to train.
+pub fn run_finished(run: &Path, epochs: u32) -> bool {
+    checkpoint_dir(run, epochs).join("trainer.json").is_file()
+}
+
+/// Whether a run folder holds any checkpoint or snapshot: a new `train` there must be a
+/// `--resume` (which then refuses saves without a trainer state).
+pub fn run_started(run: &Path) -> bool {
+    std::fs::read_dir(run).is_ok_and(|r| {
+        r.flatten().any(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with("ckpt_") || name.starts_with(SNAPSHOT_PREFIX)
+        })
+    })
+}
+
 pub fn save_checkpoint(
     dir: &Path,
     varmap: &VarMap,

@@ -328,6 +328,16 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         "{}",
         text(&o)
     );
+    // So is a value `train` would refuse only after the features stage.
+    edit(&plan, "\"slots\"\ngoal", "\"state\"\ngoal");
+    edit(&plan, "preset = \"tiny\"", "preset = \"smal\"");
+    let o = run(&args);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("budget.preset \"smal\" (paper, small, tiny)"),
+        "{}",
+        text(&o)
+    );
 }
 
 /// A SIGTERM to the study alone (`kill`, not a Ctrl-C to the whole group) stops the stage it

@@ -12,6 +12,7 @@ mod plan;
 mod report;
 
 use crate::args::Interrupted;
+use crate::session::{run_finished, run_started};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use plan::{Arm, Plan};
@@ -62,6 +63,27 @@ pub fn run(args: &StudyArgs) -> Result<()> {
                 .context("the plan needs a file name")?,
         ),
     };
+    // The arms to run, checked before anything is written.
+    let mut arms: Vec<&Arm> = plan.arms.iter().collect();
+    if !args.arms.is_empty() {
+        if let Some(bad) = args
+            .arms
+            .iter()
+            .find(|n| !arms.iter().any(|a| &a.name == *n))
+        {
+            let names: Vec<&str> = arms.iter().map(|a| a.name.as_str()).collect();
+            bail!(
+                "--arm {bad}: {} has no such arm (its arms: {})",
+                args.plan.display(),
+                names.join(", ")
+            );
+        }
+        arms.retain(|a| args.arms.contains(&a.name));
+    }
+    if let Some(s) = &args.shard {
+        let (i, n) = crate::args::parse_shard(s)?;
+        arms = arms.into_iter().skip(i).step_by(n).collect();
+    }
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let kept = out.join("plan.toml");
     if kept.is_file() {
@@ -69,26 +91,6 @@ pub fn run(args: &StudyArgs) -> Result<()> {
     }
     crate::files::write_bytes(&kept, toml::to_string(&plan)?)?;
     if !args.report {
-        let mut arms: Vec<&Arm> = plan.arms.iter().collect();
-        if !args.arms.is_empty() {
-            if let Some(bad) = args
-                .arms
-                .iter()
-                .find(|n| !arms.iter().any(|a| &a.name == *n))
-            {
-                let names: Vec<&str> = arms.iter().map(|a| a.name.as_str()).collect();
-                bail!(
-                    "--arm {bad}: {} has no such arm (its arms: {})",
-                    args.plan.display(),
-                    names.join(", ")
-                );
-            }
-            arms.retain(|a| args.arms.contains(&a.name));
-        }
-        if let Some(s) = &args.shard {
-            let (i, n) = crate::args::parse_shard(s)?;
-            arms = arms.into_iter().skip(i).step_by(n).collect();
-        }
         let interrupted = crate::term::on_interrupt()?;
         let bar = crate::term::bar(3 * arms.len() as u64, "stages");
         for arm in &arms {
@@ -238,11 +240,7 @@ fn features_and_train(
     bar.inc(1);
 
     bar.set_message(format!("{}: train", arm.name));
-    let last = d
-        .run
-        .join(format!("ckpt_{:04}", b.epochs))
-        .join("trainer.json");
-    if last.is_file() {
+    if run_finished(&d.run, b.epochs) {
         skipped(arm, "train");
     } else {
         let mut a: Vec<String> = ["train", "--features"].map(String::from).to_vec();
@@ -263,7 +261,7 @@ fn features_and_train(
         ] {
             a.extend([k.to_owned(), v]);
         }
-        if has_checkpoint(&d.run) {
+        if run_started(&d.run) {
             a.push("--resume".into());
         }
         stage(arm, "train", &a, &d.logs, stop)?;
@@ -275,8 +273,7 @@ fn features_and_train(
 /// `trained_in`: the other study's finished run, hard-linked in as this arm's `run/` (copied
 /// where a link cannot be made), without its resume snapshots. A run linked earlier is kept.
 fn link_run(arm: &Arm, from: &Path, to: &Path, epochs: u32) -> Result<()> {
-    let last = format!("ckpt_{epochs:04}");
-    if to.join(&last).join("trainer.json").is_file() {
+    if run_finished(to, epochs) {
         eprintln!(
             "study: {}: features and train done in {}, linked in earlier",
             arm.name,
@@ -284,9 +281,9 @@ fn link_run(arm: &Arm, from: &Path, to: &Path, epochs: u32) -> Result<()> {
         );
         return Ok(());
     }
-    if !from.join(&last).join("trainer.json").is_file() {
+    if !run_finished(from, epochs) {
         bail!(
-            "arm {}: {} has no finished run ({last}): finish it in its own study first (`slotscope study PLAN --arm {}`)",
+            "arm {}: {} has no finished run (ckpt_{epochs:04}): finish it in its own study first (`slotscope study PLAN --arm {}`)",
             arm.name,
             from.display(),
             arm.name
@@ -333,17 +330,6 @@ fn features_done(dir: &Path, demos: usize) -> bool {
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .and_then(|m| m["demos"].as_array().map(|a| a.len() == demos))
         .unwrap_or(false)
-}
-
-/// Whether `train --resume` has something to continue from: a checkpoint or a snapshot.
-fn has_checkpoint(run: &Path) -> bool {
-    std::fs::read_dir(run).is_ok_and(|r| {
-        r.flatten().any(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            (name.starts_with("ckpt_") || name.starts_with(crate::session::SNAPSHOT_PREFIX))
-                && e.path().join("trainer.json").is_file()
-        })
-    })
 }
 
 /// Runs this binary with `args`, its output into `logs/<stage>.log`; the seconds it takes are

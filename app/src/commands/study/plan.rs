@@ -2,6 +2,8 @@
 //! budget. Only the tokenization, the goal or the env differs between arms; the demos, the
 //! policy preset, the epochs and the evaluation seeds are the same for all.
 
+use crate::args::{parse_value, GoalArg, PolicyPreset, TokenNorm};
+use crate::sim::EnvId;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use slotscope_core::encoders::EncoderKind;
@@ -124,6 +126,9 @@ impl Plan {
         if !(b.lr.is_finite() && b.lr > 0.0) {
             bail!("{p}: budget.lr must be a positive finite number");
         }
+        parse_value::<PolicyPreset>("budget.preset", &b.preset).with_context(|| p.to_string())?;
+        parse_value::<TokenNorm>("budget.normalize_tokens", &b.normalize_tokens)
+            .with_context(|| p.to_string())?;
         if self.arms.is_empty() {
             bail!("{p}: no [[arm]]");
         }
@@ -136,12 +141,11 @@ impl Plan {
                 );
             }
             let kind = a.kind().with_context(|| format!("{p}: arm {}", a.name))?;
-            if !["none", "2d-approx", "2d-exact", "3d-oracle"].contains(&a.goal.as_str()) {
-                bail!(
-                    "{p}: arm {}: goal {:?} (none, 2d-approx, 2d-exact, 3d-oracle)",
-                    a.name,
-                    a.goal
-                );
+            let arm = || format!("{p}: arm {}", a.name);
+            parse_value::<GoalArg>("goal", &a.goal).with_context(arm)?;
+            parse_value::<EnvId>("env", &a.env).with_context(arm)?;
+            if a.batch_size == Some(0) {
+                bail!("{}: batch_size must be ≥ 1", arm());
             }
             let (table, what) = match kind {
                 EncoderKind::State => (&self.demos, "demos"),

@@ -15,8 +15,8 @@
 mod data;
 mod resume;
 
-use crate::args::{DeviceArg, GoalArg, PolicyPreset, EXIT_INTERRUPTED};
-use crate::session::{save_checkpoint, RunInfo, SNAPSHOT_PREFIX};
+use crate::args::{DeviceArg, GoalArg, PolicyPreset, TokenNorm, EXIT_INTERRUPTED};
+use crate::session::{save_checkpoint, RunInfo};
 use anyhow::{bail, Context, Result};
 use candle_core::DType;
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -36,14 +36,6 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::Ordering;
 use std::time::Instant;
-
-/// Whether `train` Z-scores the visual tokens.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum TokenNorm {
-    Auto,
-    On,
-    Off,
-}
 
 /// The initialisation of the policy's layers outside the GPT.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -214,10 +206,7 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let _lock = crate::lock::lock_dir(&args.out, "train")?;
     let latest = latest_checkpoint(&args.out)?;
-    let any_checkpoint = std::fs::read_dir(&args.out)?.flatten().any(|e| {
-        let name = e.file_name().to_string_lossy().into_owned();
-        name.starts_with("ckpt_") || name.starts_with(SNAPSHOT_PREFIX)
-    });
+    let any_checkpoint = crate::session::run_started(&args.out);
     if any_checkpoint && !args.resume {
         bail!(
             "{} already holds checkpoints: pass --resume to continue that run, or choose another --out",
@@ -407,7 +396,7 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         if epoch % args.save_every == 0 || epoch == args.epochs {
             // The checkpoint folder appears only complete: a kill inside the save leaves
             // the previous checkpoint the newest, and --resume redoes this epoch.
-            let dir = args.out.join(format!("ckpt_{epoch:04}"));
+            let dir = crate::session::checkpoint_dir(&args.out, epoch);
             crate::files::write_dir_atomic(&dir, |tmp| {
                 save_checkpoint(tmp, &varmap, &cfg, &norm)?;
                 crate::fault::point("train:checkpoint-half-saved");
