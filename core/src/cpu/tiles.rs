@@ -2,11 +2,11 @@
 //! (batch, head) pair's keys, with the head width padded to whole 16-lane chunks.
 //!
 //! At 16 rows and a 16-wide reduction a general sgemm spends about as long packing its
-//! operands as multiplying them (MKL: 26–39 GFLOP/s a core on `[16, 16]·[16, 1975]`). These
-//! loops keep one operand in vector registers and broadcast the other, without packing:
-//! 55–73 GFLOP/s on one Zen 4 core with AVX-512 (a standalone copy of them, n = 1,984), 22–37
-//! compiled for AVX2. Plain loops that the compiler vectorises, through [`simd_dispatch`] like
-//! the other kernels.
+//! operands as multiplying them (a perf profile of the dense arm's training: 38 % of its time
+//! in MKL's sgemm kernel, 17 % more in its copy routines). These loops keep one operand in
+//! vector registers and broadcast the other, without packing; a training step of the dense
+//! arm is 8–14 % faster for it (README, "The blocked attention's own products"). Plain loops
+//! that the compiler vectorises, through [`simd_dispatch`] like the other kernels.
 
 use super::kernels::simd_dispatch;
 
