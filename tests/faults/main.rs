@@ -193,8 +193,9 @@ fn features_killed_before_a_shard_is_renamed_redo_only_that_shard() {
     ]
     .map(String::from);
     let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
-    // The first shard is saved, the second written under its temporary name only.
-    killed_at("files:before-rename@2", &args);
+    // source.json and the first shard are saved, the second shard written under its
+    // temporary name only.
+    killed_at("files:before-rename@3", &args);
     assert_eq!(partials(&out).len(), 1, "{:?}", partials(&out));
     let o = ok(&args);
     assert!(text(&o).contains("│ 2     ┆ 1       ┆ 1"), "{}", text(&o));
@@ -459,9 +460,10 @@ fn eval_killed_while_its_workers_run_keeps_their_episodes_and_takes_them_down() 
     // The parent dies once a worker has finished an episode; the workers die with it.
     killed_at("eval:workers-progress@1", &args);
     let plan = format!("{}", out.join("plan-0.json").display());
-    let orphans = || processes_naming(&plan);
+    let workers = out.join("workers");
+    let orphans = || processes_naming(&plan) + processes_holding(&workers);
     let t = std::time::Instant::now();
-    while orphans() > 0 && t.elapsed().as_secs() < 10 {
+    while orphans() > 0 && t.elapsed().as_secs() < 30 {
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     assert_eq!(orphans(), 0, "the workers outlived their killed parent");

@@ -210,6 +210,22 @@ pub fn processes_naming(needle: &str) -> usize {
         .count()
 }
 
+/// Processes with a file under `dir` open: a dying process closes its files only after its
+/// command line is gone (the kernel drops its memory first), so [`processes_naming`] alone
+/// can miss one still holding a lock.
+pub fn processes_holding(dir: &std::path::Path) -> usize {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .filter(|p| {
+            std::fs::read_dir(p.path().join("fd")).is_ok_and(|fds| {
+                fds.flatten()
+                    .any(|fd| std::fs::read_link(fd.path()).is_ok_and(|t| t.starts_with(dir)))
+            })
+        })
+        .count()
+}
+
 /// Runs the binary with `args`, waits for a stderr line containing `after`, sends it SIGTERM and
 /// returns its exit status with everything it wrote to stderr (panics if it ends first).
 pub fn sigterm_after(args: &[&str], after: &str) -> (std::process::ExitStatus, String) {
