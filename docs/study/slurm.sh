@@ -7,6 +7,10 @@
 set -euo pipefail
 PLAN="$1"; OUT="$2"; N="${3:-1}"
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+# The jobs run in $ROOT: paths given from here are made absolute, and $OUT made before sbatch
+# opens the logs in it (Slurm does not create a missing --output folder).
+PLAN="$(cd "$(dirname "$PLAN")" && pwd)/$(basename "$PLAN")"
+mkdir -p "$OUT"; OUT="$(cd "$OUT" && pwd)"
 jid=$(sbatch --parsable --job-name=slotscope-study --array="0-$((N - 1))" --cpus-per-task=2 \
   --output="$OUT/slurm-%A_%a.log" --chdir="$ROOT" \
   --wrap="scripts/slotscope study '$PLAN' --out '$OUT' --shard \$SLURM_ARRAY_TASK_ID/$N")

@@ -151,6 +151,7 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| state-2d | state | 2d-approx |"), "{md}");
     assert!(md.contains("| grasped | closest cm | train loss |"), "{md}");
+    assert!(md.contains("| Near-Miss | Unknown | Idle |"), "{md}");
     for png in ["success.png", "taxonomy.png"] {
         let img = image::open(out.join(png)).unwrap_or_else(|e| panic!("{png}: {e}"));
         assert_eq!((img.width(), img.height()), (960, 540), "{png}");
@@ -285,6 +286,89 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         "{}",
         text(&o)
     );
+
+    // `--report --merge`: a folder that ran nothing takes the finished arms of a report.json
+    // this plan wrote elsewhere; a report of another budget is refused.
+    let merged = dir.join("merged");
+    let merge_args = |from: &std::path::Path| {
+        run(&[
+            "study",
+            plan.to_str().unwrap(),
+            "--out",
+            merged.to_str().unwrap(),
+            "--report",
+            "--merge",
+            from.to_str().unwrap(),
+        ])
+    };
+    let o = merge_args(&out.join("report.json"));
+    assert!(o.status.success(), "{}", text(&o));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(merged.join("report.json")).unwrap())
+            .unwrap();
+    for (mine, theirs) in m["arms"].as_array().unwrap().iter().zip(arms) {
+        for k in [
+            "arm",
+            "done",
+            "episodes",
+            "successes",
+            "failures",
+            "checkpoint",
+        ] {
+            assert_eq!(
+                mine[k], theirs[k],
+                "{k}: the merged rows are the other report's"
+            );
+        }
+        let mean = |a: &serde_json::Value| a["mean"].as_f64().unwrap();
+        assert!(
+            (mean(mine) - mean(theirs)).abs() < 1e-9,
+            "{mine} vs {theirs}"
+        );
+    }
+    assert_eq!(m["merged"].as_object().unwrap().len(), 2, "{m}");
+    let md = std::fs::read_to_string(merged.join("report.md")).unwrap();
+    assert!(
+        md.contains("Arms scored in another checkout (`--merge`): state-none from"),
+        "{md}"
+    );
+    let o = merge_args(&more_out.join("report.json"));
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("the budget's values differ from"),
+        "{}",
+        text(&o)
+    );
+    let o = run(&[&args[..], &["--workers", "0"]].concat());
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--workers 0: give at least 1"),
+        "{}",
+        text(&o)
+    );
+
+    // A budget of more demos than the folder holds stops after the features stage, before
+    // any arm trains on fewer.
+    let short = dir.join("short");
+    let short_plan = dir.join("short.toml");
+    std::fs::write(
+        &short_plan,
+        two_state_arms(&demos).replace("demos = 1", "demos = 2"),
+    )
+    .unwrap();
+    let o = run(&[
+        "study",
+        short_plan.to_str().unwrap(),
+        "--out",
+        short.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("holds fewer than the budget's 2 demos"),
+        "{}",
+        text(&o)
+    );
+    assert!(!short.join("arms/state-none/run").exists());
 
     // `--arm` runs only the named arms (here: nothing left to do) and refuses an unknown one.
     let one = [&args[..], &["--arm", "state-2d"]].concat();
@@ -511,8 +595,8 @@ fn the_slurm_recipe_runs_a_study_as_a_job_array_and_a_report_job() {
     short_demo(&demos);
     let plan = dir.join("plan.toml");
     std::fs::write(&plan, two_state_arms(&demos)).unwrap();
+    // Not made here: the recipe makes it before sbatch opens its logs there.
     let out = dir.join("out");
-    std::fs::create_dir_all(&out).unwrap();
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let o = std::process::Command::new("bash")
         .arg(root.join("docs/study/slurm.sh"))

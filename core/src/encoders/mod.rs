@@ -7,6 +7,9 @@
 //! | `dino-4x4` | 16 × 768 (final-normed 14×14 patches, adaptive average pool to 4×4) |
 //! | `dino-dense` | 196 × 768 (all final-normed patches) |
 //! | `spot-small` | 7 slots × 64 (the bundled small model: SPOT's structure on a 3-block, 96-wide ViT) |
+//! | `global` | 1 × 96 (spot-small's ViT, the mean of its last block's patch tokens) |
+//! | `grid-4x4` | 16 × 96 (the same tokens, adaptive average pool to 4×4) |
+//! | `dense` | 196 × 96 (the same tokens, all of them) |
 //! | `state` | 3 × 7 per frame, no camera: the simulator's object poses ([`crate::state_tokens`]) |
 //!
 //! The policy and the debugger only see [`EncoderOutput`], never the kind.
@@ -91,7 +94,8 @@ impl EncoderKind {
     /// ViT with the slot attention replaced by a pooling of the very tokens it reads (the last
     /// block's patch tokens, before the unused final norm), so only the tokenization differs
     /// from `spot-small`. `global` is their mean rather than the CLS token: spot-small's CLS
-    /// is never trained (its mask loss reads the patches only), while DINO's CLS is the
+    /// output is never supervised (its mask loss reads the patches only; the CLS token only
+    /// mixes into them through attention), while DINO's CLS is the
     /// model's learned summary of the image — the mean of the same patch features is the fair
     /// analogue here. Their side of a grid of pooled cells: 1, 4 or 14.
     pub fn pools_small_vit(self) -> Option<usize> {

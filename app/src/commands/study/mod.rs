@@ -40,10 +40,19 @@ pub struct StudyArgs {
     /// Only join what the arms' folders hold into the report and figures (after the shards).
     #[arg(long)]
     pub report: bool,
+    /// With --report: a report.json this plan wrote in another checkout (another machine's,
+    /// or a folder since lost); each arm not finished here is taken from it where it is
+    /// finished there, and named under the table. Repeatable.
+    #[arg(long, value_name = "REPORT_JSON", requires = "report")]
+    pub merge: Vec<PathBuf>,
+    /// `eval --workers` for this run (default: the plan's `workers`): episodes in parallel
+    /// processes; the scores do not depend on it.
+    #[arg(long, value_name = "N")]
+    pub workers: Option<usize>,
     /// PLAN is a join file (docs/study/report.toml): gather arms of several studies from their
     /// report.json files into `<stem>.md`, `<stem>.json` and `<stem>/*.png` beside it (or in
     /// --out), pooled over training seeds.
-    #[arg(long, conflicts_with_all = ["shard", "arms", "report"])]
+    #[arg(long, conflicts_with_all = ["shard", "arms", "report", "workers"])]
     pub join: bool,
 }
 
@@ -51,7 +60,13 @@ pub fn run(args: &StudyArgs) -> Result<()> {
     if args.join {
         return join::run(&args.plan, args.out.as_deref());
     }
-    let plan = Plan::load(&args.plan)?;
+    let mut plan = Plan::load(&args.plan)?;
+    if let Some(w) = args.workers {
+        if w == 0 {
+            bail!("--workers {w}: give at least 1 (episodes in parallel processes)");
+        }
+        plan.budget.workers = w;
+    }
     if !args.report {
         plan.check_trained_in(&args.plan)?;
     }
@@ -84,6 +99,11 @@ pub fn run(args: &StudyArgs) -> Result<()> {
         let (i, n) = crate::args::parse_shard(s)?;
         arms = arms.into_iter().skip(i).step_by(n).collect();
     }
+    let others = args
+        .merge
+        .iter()
+        .map(|f| Ok((f, report::read_other(&plan, &args.plan, f)?)))
+        .collect::<Result<Vec<_>>>()?;
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let kept = out.join("plan.toml");
     if kept.is_file() {
@@ -116,8 +136,12 @@ pub fn run(args: &StudyArgs) -> Result<()> {
             return Ok(());
         }
     }
-    let rows = report::collect(&plan, &out)?;
-    report::write(&plan, &rows, &out)?;
+    let mut rows = report::collect(&plan, &out)?;
+    let mut merged = Vec::new();
+    for (from, theirs) in &others {
+        merged.extend(report::take_finished(&mut rows, theirs, from));
+    }
+    report::write(&plan, &rows, &merged, &out)?;
     figures::write(
         &plan.name,
         &rows,
@@ -236,6 +260,18 @@ fn features_and_train(
             a.extend(["--weights".into(), s(&w)]);
         }
         stage(arm, "features", &a, &d.logs, stop)?;
+        // `features --limit N` takes what there is: an arm on fewer demos breaks the budget.
+        if !features_done(&d.features, b.demos) {
+            let source = match kind {
+                EncoderKind::State => plan.demos[&arm.env].display().to_string(),
+                _ => plan.frames[&arm.env].display().to_string(),
+            };
+            bail!(
+                "arm {}: {source} holds fewer than the budget's {} demos: make more (`slotscope demos`, then `slotscope frames` for pixel arms) or lower the budget's `demos`",
+                arm.name,
+                b.demos
+            );
+        }
     }
     bar.inc(1);
 

@@ -218,24 +218,54 @@ impl Plan {
                 out.join("plan.toml").display()
             )
         };
-        let (a, b) = (&self.budget, &earlier.budget);
+        match self.differs_from(earlier, self.weights == earlier.weights) {
+            Some(what) => refuse(what),
+            None => Ok(()),
+        }
+    }
+
+    /// `study --report --merge`: a report.json this plan wrote in another checkout (another
+    /// machine's, or a folder since lost) must have been run under this budget (but
+    /// `workers`), these weights (the same file inside its checkout) and these arms.
+    pub fn check_mergeable(&self, path: &Path, theirs: &Plan, from: &Path) -> Result<()> {
+        let in_checkout = |w: &Path| {
+            w.strip_prefix(crate::assets::root())
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|_| w.to_path_buf())
+        };
+        let same_weights = match (&self.weights, &theirs.weights) {
+            (Some(a), Some(b)) => b.ends_with(in_checkout(a)),
+            (a, b) => a == b,
+        };
+        let differs = match theirs.name == self.name {
+            false => Some(format!("the plan names ({:?} there)", theirs.name)),
+            true => self.differs_from(theirs, same_weights),
+        };
+        match differs {
+            Some(what) => bail!(
+                "--merge {}: {what} differ from {}'s: merge only reports this plan wrote",
+                from.display(),
+                path.display()
+            ),
+            None => Ok(()),
+        }
+    }
+
+    /// What differs from `other` in the budget (but `workers`), the weights and the arms of
+    /// one name in both; `None` when their results can stand for each other.
+    fn differs_from(&self, other: &Plan, same_weights: bool) -> Option<String> {
+        let (a, b) = (&self.budget, &other.budget);
         if a.training() != b.training() || a.evaluation() != b.evaluation() {
-            return refuse("the budget's values".into());
+            return Some("the budget's values".into());
         }
-        if self.weights != earlier.weights {
-            return refuse("the weights".into());
+        if !same_weights {
+            return Some("the weights".into());
         }
-        for arm in &self.arms {
-            if let Some(o) = earlier.arms.iter().find(|o| o.name == arm.name) {
-                if o.key() != arm.key() {
-                    return refuse(format!(
-                        "arm {}'s encoder, goal, env, seed or batch size",
-                        arm.name
-                    ));
-                }
-            }
-        }
-        Ok(())
+        self.arms.iter().find_map(|arm| {
+            let o = other.arms.iter().find(|o| o.name == arm.name)?;
+            (o.key() != arm.key())
+                .then(|| format!("arm {}'s encoder, goal, env, seed or batch size", arm.name))
+        })
     }
 }
 

@@ -7,7 +7,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 use slotscope_core::evaluation::FIRST_EVAL_SEED;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The taxonomy's classes, in the report's order.
 pub const CLASSES: [&str; 5] = ["Idle", "No-Grasp", "Drop", "Near-Miss", "Unknown"];
@@ -81,6 +81,39 @@ pub fn add_seconds(logs: &Path, stage: &str, s: f64) -> Result<()> {
 
 pub fn collect(plan: &Plan, out: &Path) -> Result<Vec<Row>> {
     plan.arms.iter().map(|a| row(plan, a, out)).collect()
+}
+
+/// `--merge FROM`: the rows of `from`, a report.json this plan wrote in another checkout
+/// (checked before the study writes anything).
+pub fn read_other(plan: &Plan, path: &Path, from: &Path) -> Result<Vec<Row>> {
+    let bad = || {
+        format!(
+            "--merge {}: not a study's report.json (one `slotscope study PLAN --report` wrote)",
+            from.display()
+        )
+    };
+    let r = read_json(from).with_context(bad)?;
+    let theirs: Plan = serde_json::from_value(r["plan"].clone()).with_context(bad)?;
+    plan.check_mergeable(path, &theirs, from)?;
+    serde_json::from_value(r["arms"].clone()).with_context(bad)
+}
+
+/// Each arm of `rows` not finished here is taken from `theirs` (read from `from`) where it is
+/// finished there. Returns the arms taken.
+pub fn take_finished(rows: &mut [Row], theirs: &[Row], from: &Path) -> Vec<(String, PathBuf)> {
+    let mut taken = Vec::new();
+    for row in rows.iter_mut().filter(|r| !r.done) {
+        if let Some(t) = theirs.iter().find(|t| t.arm == row.arm && t.done) {
+            // The paper's number from this binary's table, as for the arms run here.
+            *row = Row {
+                paper_mean: row.paper_mean,
+                paper_std: row.paper_std,
+                ..t.clone()
+            };
+            taken.push((row.arm.clone(), from.to_path_buf()));
+        }
+    }
+    taken
 }
 
 fn row(plan: &Plan, arm: &Arm, out: &Path) -> Result<Row> {
@@ -208,6 +241,7 @@ pub fn table(rows: &[Row]) -> comfy_table::Table {
         "No-Grasp",
         "Drop",
         "Near-Miss",
+        "Unknown",
         "Idle",
         "grasped",
         "closest cm",
@@ -237,6 +271,7 @@ fn cells(r: &Row) -> Vec<String> {
         r.failures["No-Grasp"].to_string(),
         r.failures["Drop"].to_string(),
         r.failures["Near-Miss"].to_string(),
+        r.failures["Unknown"].to_string(),
         r.failures["Idle"].to_string(),
         if r.done {
             format!("{} / {}", r.grasped, r.episodes)
@@ -258,7 +293,8 @@ fn cells(r: &Row) -> Vec<String> {
     ]
 }
 
-pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
+/// `merged`: the arms `--merge` took from another report.json, named under the table.
+pub fn write(plan: &Plan, rows: &[Row], merged: &[(String, PathBuf)], out: &Path) -> Result<()> {
     let b = &plan.budget;
     let mut md = String::new();
     let _ = writeln!(md, "# slotscope study: {}\n", plan.name);
@@ -297,9 +333,9 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
     }
     let _ = writeln!(
         md,
-        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | grasped | closest cm | train loss | train min | eval min |"
+        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Unknown | Idle | grasped | closest cm | train loss | train min | eval min |"
     );
-    let _ = writeln!(md, "|{}", "---|".repeat(16));
+    let _ = writeln!(md, "|{}", "---|".repeat(17));
     for r in rows {
         let _ = writeln!(md, "| {} |", cells(r).join(" | "));
     }
@@ -318,12 +354,28 @@ pub fn write(plan: &Plan, rows: &[Row], out: &Path) -> Result<()> {
             .collect::<Vec<_>>()
             .join("; ")
     );
+    if !merged.is_empty() {
+        let _ = writeln!(
+            md,
+            "\nArms scored in another checkout (`--merge`): {}.",
+            merged
+                .iter()
+                .map(|(a, f)| format!("{a} from `{}`", crate::assets::shown(f)))
+                .collect::<Vec<_>>()
+                .join("; ")
+        );
+    }
+    let merged: BTreeMap<&str, String> = merged
+        .iter()
+        .map(|(a, f)| (a.as_str(), crate::assets::shown(f)))
+        .collect();
     crate::files::write_bytes(&out.join("report.md"), md)?;
     crate::files::write_bytes(
         &out.join("report.json"),
         serde_json::to_string_pretty(&serde_json::json!({
             "plan": plan,
             "arms": rows,
+            "merged": merged,
         }))?,
     )
 }
