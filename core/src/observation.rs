@@ -116,8 +116,8 @@ pub struct EpisodeInfo {
     pub segmentation: SegmentationMap,
     /// Camera names in observation order.
     pub cameras: Vec<String>,
-    /// Whether an encoder's slots are logged with the episode.
-    pub with_slots: bool,
+    /// The encoder whose outputs are logged with the episode (its slots, heat maps), if any.
+    pub encoder: Option<crate::encoders::EncoderKind>,
     /// Encoders logged side by side under `compare/{id}/…` (`--compare`).
     pub compare: Vec<String>,
     /// A policy acts: its attention and chunk paths are logged.

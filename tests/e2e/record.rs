@@ -533,11 +533,16 @@ fn record_with_no_model_flags_runs_the_bundled_models() {
         }
         assert!(have.contains(&format!("{root}/bars")), "{have:?}");
     }
+    let views = blueprint_views(&out);
     for cam in ["base", "side"] {
         assert!(
             have.contains(&format!("world/cameras/{cam}/attention")),
             "{have:?}"
         );
+        // Where the policy looked, per patch, in a view of its own; slots have no token norm.
+        let view = |leaf: &str| ("Tensor".to_owned(), format!("world/cameras/{cam}/{leaf}"));
+        assert!(views.contains(&view("attention")), "{views:?}");
+        assert!(!views.contains(&view("token_norm")), "{views:?}");
     }
 }
 
@@ -575,6 +580,19 @@ fn record_with_a_pooled_tokenization_logs_its_token_norm_map() {
             "{e:?}"
         );
     }
+    // The viewer opens on them: a tensor view per camera (a 2D view does not draw tensors).
+    let views = blueprint_views(&out);
+    for cam in ["base", "side"] {
+        let want = (
+            "Tensor".to_owned(),
+            format!("world/cameras/{cam}/token_norm"),
+        );
+        assert!(views.contains(&want), "{views:?}");
+    }
+    assert!(
+        views.contains(&("2D".to_owned(), "world/cameras/base".to_owned())),
+        "{views:?}"
+    );
     // 16 cells painted over the 14×14 patches: at most 16 distinct values per frame, more than one.
     let t = rows::<rerun::components::TensorData>(
         &stores[0],

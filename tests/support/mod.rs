@@ -4,7 +4,7 @@
 
 use rerun::external::re_log_types::StoreKind;
 use rerun::{ChunkStore, ChunkStoreConfig, Component, ComponentIdentifier};
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -41,6 +41,38 @@ pub fn recordings(path: &Path) -> Vec<ChunkStore> {
         .into_iter()
         .filter(|(id, _)| id.kind() == StoreKind::Recording)
         .map(|(_, s)| s)
+        .collect()
+}
+
+/// The views of an `.rrd` file's blueprint, as (view class, origin without the leading `/`):
+/// what the viewer shows when it opens the file.
+pub fn blueprint_views(path: &Path) -> BTreeSet<(String, String)> {
+    use rerun::blueprint::components::{ViewClass, ViewOrigin};
+    let mut f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let stores = ChunkStore::from_rrd_reader(&ChunkStoreConfig::ALL_DISABLED, &mut f)
+        .expect("decoding the .rrd");
+    let (mut class, mut origin) = (BTreeMap::new(), BTreeMap::new());
+    for (_, store) in stores
+        .into_iter()
+        .filter(|(id, _)| id.kind() == StoreKind::Blueprint)
+    {
+        for chunk in store.iter_physical_chunks() {
+            let e = chunk.entity_path().to_string();
+            for v in chunk.iter_component::<ViewClass>("ViewBlueprint:class_identifier".into()) {
+                if let Some(c) = v.first() {
+                    class.insert(e.clone(), c.0.as_str().to_owned());
+                }
+            }
+            for v in chunk.iter_component::<ViewOrigin>("ViewBlueprint:space_origin".into()) {
+                if let Some(o) = v.first() {
+                    origin.insert(e.clone(), o.0.as_str().trim_start_matches('/').to_owned());
+                }
+            }
+        }
+    }
+    class
+        .into_iter()
+        .filter_map(|(e, c)| Some((c, origin.get(&e)?.clone())))
         .collect()
 }
 

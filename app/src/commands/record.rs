@@ -382,7 +382,7 @@ fn record_episode(
         policy: policy_name.clone(),
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
-        with_slots: encoder.is_some_and(|e| e.kind().has_slots()),
+        encoder: encoder.map(|e| e.kind()),
         compare: ctx
             .compare
             .iter()

@@ -154,7 +154,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             policy: format!("replay of {} traj_{}", args.file.display(), ep.id),
             segmentation: sim.segmentation().clone(),
             cameras: sim.camera_names().to_vec(),
-            with_slots: encoder.as_ref().is_some_and(|e| e.kind().has_slots()),
+            encoder: encoder.as_ref().map(|e| e.kind()),
             compare: compare.iter().map(|e| e.kind().id().to_owned()).collect(),
             with_policy: false,
             counterfactual: args.counterfactual,

@@ -214,7 +214,7 @@ impl State {
                 policy: "gui".into(),
                 segmentation: seg.clone(),
                 cameras: sim.camera_names().to_vec(),
-                with_slots: encoder.is_some_and(|e| e.kind().has_slots()),
+                encoder: encoder.map(|e| e.kind()),
                 compare: Vec::new(),
                 with_policy: matches!(actor, Actor::Policy(_)),
                 counterfactual: s.counterfactual && matches!(actor, Actor::Policy(_)),

@@ -3,7 +3,7 @@
 
 use rerun::blueprint::{
     BarChartView, Blueprint, BlueprintActivation, Horizontal, Spatial2DView, Spatial3DView,
-    TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
+    TensorView, TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 use rerun::RecordingStream;
 
@@ -11,7 +11,8 @@ pub fn send(
     rec: &RecordingStream,
     info: &slotscope_core::EpisodeInfo,
 ) -> rerun::RecordingStreamResult<()> {
-    let (with_slots, compare) = (info.with_slots, &info.compare);
+    let compare = &info.compare;
+    let with_slots = info.encoder.is_some_and(|k| k.has_slots());
     let top = Horizontal::new([
         Spatial2DView::new("base camera")
             .with_origin("world/cameras/base")
@@ -77,6 +78,27 @@ pub fn send(
     let plots = Horizontal::new(plots);
     let mut rows: Vec<rerun::blueprint::ContainerLike> = vec![top.into()];
     let mut shares = vec![3.0];
+    // The per-patch heat maps are tensors, which a 2D view does not draw: a tensor view each.
+    let heat = heat_maps(info);
+    if !heat.is_empty() {
+        rows.push(
+            Horizontal::new(
+                info.cameras
+                    .iter()
+                    .map(|c| super::episode::camera_entity(c))
+                    .flat_map(|cam| {
+                        heat.iter().map(move |(leaf, what)| {
+                            TensorView::new(format!("{cam}: {what}"))
+                                .with_origin(format!("world/cameras/{cam}/{leaf}"))
+                                .into()
+                        })
+                    })
+                    .collect::<Vec<rerun::blueprint::ContainerLike>>(),
+            )
+            .into(),
+        );
+        shares.push(2.0);
+    }
     // `--compare`: one row per encoder, both cameras, the same frames side by side.
     for enc in compare {
         rows.push(
@@ -100,4 +122,23 @@ pub fn send(
                 make_default: true,
             },
         )
+}
+
+/// The 14×14 heat maps an episode logs per camera (`world/cameras/{cam}/{leaf}`), with their
+/// titles: the pooled tokens' norms, DINO's CLS attention, and where the policy looked.
+fn heat_maps(info: &slotscope_core::EpisodeInfo) -> Vec<(&'static str, &'static str)> {
+    let Some(kind) = info.encoder.filter(|k| k.needs_pixels()) else {
+        return Vec::new();
+    };
+    let mut heat = Vec::new();
+    if kind.pools_small_vit().is_some() {
+        heat.push(("token_norm", "token norm"));
+    }
+    if kind.has_cls_attention() {
+        heat.push(("cls_attention", "CLS attention"));
+    }
+    if info.with_policy {
+        heat.push(("attention", "policy attention"));
+    }
+    heat
 }

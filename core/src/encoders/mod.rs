@@ -120,6 +120,15 @@ impl EncoderKind {
         }
     }
 
+    /// DINO's last-block CLS→patch attention comes with the tokens (spot-small's CLS is
+    /// unsupervised: its attention would mislead).
+    pub fn has_cls_attention(self) -> bool {
+        matches!(
+            self,
+            EncoderKind::DinoCls | EncoderKind::Dino4x4 | EncoderKind::DinoDense
+        )
+    }
+
     /// Slot attention on top of the ViT (SPOT and the small model).
     pub fn has_slots(self) -> bool {
         matches!(self, EncoderKind::Spot | EncoderKind::SpotSmall)
@@ -318,7 +327,7 @@ impl Encoder {
         let Some(vit) = &self.vit else {
             bail!("the state tokenizer reads observations, not pixels (state_tokens::tokens)");
         };
-        let keep_attention = self.slots.is_none();
+        let keep_attention = self.kind.has_cls_attention();
         let out = vit.forward(pixels, keep_attention)?;
         match &self.slots {
             Some(sa) => {
@@ -342,8 +351,7 @@ impl Encoder {
                     tokens: tokens.contiguous()?,
                     masks: None,
                     patch_counts: None,
-                    // spot-small's CLS is untrained: its attention would mislead.
-                    attention: None,
+                    attention: None, // not `has_cls_attention`
                 })
             }
             None => {

@@ -53,7 +53,7 @@ fn episode(
         policy: "expert".into(),
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
-        with_slots: encoder.is_some(),
+        encoder: encoder.map(|e| e.kind()),
         compare: Vec::new(),
         with_policy: false,
         counterfactual: false,

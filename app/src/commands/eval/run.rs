@@ -339,7 +339,7 @@ impl Executor {
             policy: format!("policy {}", agent.name),
             segmentation: sim.segmentation().clone(),
             cameras: sim.camera_names().to_vec(),
-            with_slots: encoder.kind().has_slots(),
+            encoder: Some(encoder.kind()),
             compare: Vec::new(),
             with_policy: true,
             counterfactual: self.counterfactual,
