@@ -385,6 +385,21 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         text(&o)
     );
 
+    // `--shard 1/2` takes every second arm from the second (here: state-2d, done already),
+    // as each Slurm array task does; a shard out of range is refused.
+    let o = run(&[&args[..], &["--shard", "1/2"]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("state-2d: eval done earlier"), "{t}");
+    assert!(!t.contains("state-none:"), "only the second arm: {t}");
+    let o = run(&[&args[..], &["--shard", "2/2"]].concat());
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--shard 2/2: expected I/N"),
+        "{}",
+        text(&o)
+    );
+
     // The same --out with an edited budget would keep results made under the old one:
     // refused, its plan.toml as it was.
     let kept = std::fs::read(out.join("plan.toml")).unwrap();
