@@ -116,8 +116,9 @@ pub struct EpisodeInfo {
     pub segmentation: SegmentationMap,
     /// Camera names in observation order.
     pub cameras: Vec<String>,
-    /// The encoder whose outputs are logged with the episode (its slots, heat maps), if any.
-    pub encoder: Option<crate::encoders::EncoderKind>,
+    /// The id (`EncoderKind::id`) of the encoder whose outputs are logged with the episode
+    /// (its slots, heat maps), if any: an id, as observations sit beneath the encoders.
+    pub encoder: Option<String>,
     /// Encoders logged side by side under `compare/{id}/…` (`--compare`).
     pub compare: Vec<String>,
     /// A policy acts: its attention and chunk paths are logged.

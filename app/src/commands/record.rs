@@ -382,7 +382,7 @@ fn record_episode(
         policy: policy_name.clone(),
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
-        encoder: encoder.map(|e| e.kind()),
+        encoder: encoder.map(|e| e.kind().id().to_owned()),
         compare: ctx
             .compare
             .iter()

@@ -154,7 +154,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             policy: format!("replay of {} traj_{}", args.file.display(), ep.id),
             segmentation: sim.segmentation().clone(),
             cameras: sim.camera_names().to_vec(),
-            encoder: encoder.as_ref().map(|e| e.kind()),
+            encoder: encoder.as_ref().map(|e| e.kind().id().to_owned()),
             compare: compare.iter().map(|e| e.kind().id().to_owned()).collect(),
             with_policy: false,
             counterfactual: args.counterfactual,

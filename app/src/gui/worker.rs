@@ -214,7 +214,7 @@ impl State {
                 policy: "gui".into(),
                 segmentation: seg.clone(),
                 cameras: sim.camera_names().to_vec(),
-                encoder: encoder.map(|e| e.kind()),
+                encoder: encoder.map(|e| e.kind().id().to_owned()),
                 compare: Vec::new(),
                 with_policy: matches!(actor, Actor::Policy(_)),
                 counterfactual: s.counterfactual && matches!(actor, Actor::Policy(_)),

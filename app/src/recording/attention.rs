@@ -3,7 +3,8 @@
 //! blocks), and each camera's slots (or pooled cells) painted with their weight
 //! (`world/cameras/{cam}/attention`, a 14×14 tensor).
 
-use super::episode::{camera_entity, CameraEncoding, EpisodeLog};
+use super::camera_entity;
+use super::episode::{CameraEncoding, EpisodeLog};
 use anyhow::Result;
 use rerun::{BarChart, Scalars};
 use slotscope_core::policy::attention::Shares;

@@ -6,13 +6,14 @@ use rerun::blueprint::{
     TensorView, TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 use rerun::RecordingStream;
+use slotscope_core::encoders::EncoderKind;
 
 pub fn send(
     rec: &RecordingStream,
     info: &slotscope_core::EpisodeInfo,
 ) -> rerun::RecordingStreamResult<()> {
     let compare = &info.compare;
-    let with_slots = info.encoder.is_some_and(|k| k.has_slots());
+    let with_slots = encoder_kind(info).is_some_and(|k| k.has_slots());
     let top = Horizontal::new([
         Spatial2DView::new("base camera")
             .with_origin("world/cameras/base")
@@ -85,7 +86,7 @@ pub fn send(
             Horizontal::new(
                 info.cameras
                     .iter()
-                    .map(|c| super::episode::camera_entity(c))
+                    .map(|c| super::camera_entity(c))
                     .flat_map(|cam| {
                         heat.iter().map(move |(leaf, what)| {
                             TensorView::new(format!("{cam}: {what}"))
@@ -127,7 +128,7 @@ pub fn send(
 /// The 14×14 heat maps an episode logs per camera (`world/cameras/{cam}/{leaf}`), with their
 /// titles: the pooled tokens' norms, DINO's CLS attention, and where the policy looked.
 fn heat_maps(info: &slotscope_core::EpisodeInfo) -> Vec<(&'static str, &'static str)> {
-    let Some(kind) = info.encoder.filter(|k| k.needs_pixels()) else {
+    let Some(kind) = encoder_kind(info).filter(|k| k.needs_pixels()) else {
         return Vec::new();
     };
     let mut heat = Vec::new();
@@ -141,4 +142,8 @@ fn heat_maps(info: &slotscope_core::EpisodeInfo) -> Vec<(&'static str, &'static 
         heat.push(("attention", "policy attention"));
     }
     heat
+}
+
+fn encoder_kind(info: &slotscope_core::EpisodeInfo) -> Option<EncoderKind> {
+    info.encoder.as_deref().and_then(EncoderKind::parse)
 }

@@ -4,7 +4,8 @@
 //! both TCP paths in 3D (`world/counterfactual/…`) and in each camera; and, for every
 //! prediction, the path its chunk's joint targets trace (`world/chunk_tcp`).
 
-use super::episode::{camera_entity, EpisodeLog, JOINTS};
+use super::camera_entity;
+use super::episode::{EpisodeLog, JOINTS};
 use anyhow::Result;
 use rerun::{LineStrips2D, LineStrips3D, Rgba32, Scalars};
 use slotscope_core::{Action, Observation};

@@ -1,6 +1,6 @@
 //! What one episode logs: the layout in the README's "Recording layout" table.
 
-use super::APP_ID;
+use super::{camera_entity, APP_ID};
 use anyhow::Result;
 use image::codecs::jpeg::JpegEncoder;
 use rerun::{
@@ -28,11 +28,6 @@ pub const FILE_BATCHING: rerun::log::ChunkBatcherConfig = rerun::log::ChunkBatch
 };
 use slotscope_core::slots::SLOT_COLORS;
 pub(super) const JOINTS: [&str; 8] = ["j1", "j2", "j3", "j4", "j5", "j6", "j7", "gripper"];
-
-/// Camera entity names: ManiSkill's `base_camera` → `base`, `side_camera` → `side`.
-pub fn camera_entity(name: &str) -> &str {
-    name.strip_suffix("_camera").unwrap_or(name)
-}
 
 /// What an encoder said about one camera image.
 pub struct CameraEncoding {

@@ -16,5 +16,10 @@ pub use counterfactual::divergence;
 pub use episode::{CameraEncoding, EpisodeLog, Outcome, FILE_BATCHING};
 pub use sink::{file_and_live, spawn_viewer, Deferred, RrdFile, ServedViewer, Target, WebViewer};
 
+/// Camera entity names: ManiSkill's `base_camera` → `base`, `side_camera` → `side`.
+pub fn camera_entity(name: &str) -> &str {
+    name.strip_suffix("_camera").unwrap_or(name)
+}
+
 /// The Rerun application id of every slotscope recording.
 pub const APP_ID: &str = "slotscope";

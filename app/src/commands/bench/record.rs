@@ -53,7 +53,7 @@ fn episode(
         policy: "expert".into(),
         segmentation: sim.segmentation().clone(),
         cameras: sim.camera_names().to_vec(),
-        encoder: encoder.map(|e| e.kind()),
+        encoder: encoder.map(|e| e.kind().id().to_owned()),
         compare: Vec::new(),
         with_policy: false,
         counterfactual: false,

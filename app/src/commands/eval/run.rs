@@ -339,7 +339,7 @@ impl Executor {
             policy: format!("policy {}", agent.name),
             segmentation: sim.segmentation().clone(),
             cameras: sim.camera_names().to_vec(),
-            encoder: Some(encoder.kind()),
+            encoder: Some(encoder.kind().id().to_owned()),
             compare: Vec::new(),
             with_policy: true,
             counterfactual: self.counterfactual,
