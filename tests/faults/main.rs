@@ -467,6 +467,16 @@ fn eval_killed_while_its_workers_run_keeps_their_episodes_and_takes_them_down() 
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     assert_eq!(orphans(), 0, "the workers outlived their killed parent");
+    // A dying worker's HDF5 lock (flock) goes with its last file, which the kernel may close
+    // after /proc stops listing its files: wait for the locks themselves.
+    for e in std::fs::read_dir(&workers).unwrap().flatten() {
+        let h5 = e.path().join("episodes.h5");
+        let free = || std::fs::File::open(&h5).map_or(true, |f| f.try_lock().is_ok());
+        while !free() && t.elapsed().as_secs() < 60 {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        assert!(free(), "{} is still locked", h5.display());
+    }
     let finished: usize = std::fs::read_dir(out.join("workers"))
         .unwrap()
         .flatten()
