@@ -151,7 +151,7 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| state-2d | state | 2d-approx |"), "{md}");
     assert!(md.contains("| grasped | closest cm | train loss |"), "{md}");
-    assert!(md.contains("| Near-Miss | Unknown | Idle |"), "{md}");
+    assert!(md.contains("| Near-Miss | Idle | Unknown |"), "{md}");
     for png in ["success.png", "taxonomy.png"] {
         let img = image::open(out.join(png)).unwrap_or_else(|e| panic!("{png}: {e}"));
         assert_eq!((img.width(), img.height()), (960, 540), "{png}");

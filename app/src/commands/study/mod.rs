@@ -42,7 +42,8 @@ pub struct StudyArgs {
     pub report: bool,
     /// With --report: a report.json this plan wrote in another checkout (another machine's,
     /// or a folder since lost); each arm not finished here is taken from it where it is
-    /// finished there, and named under the table. Repeatable.
+    /// finished there, and named under the table. Repeatable; each `--report` merges anew
+    /// (the folder keeps no merged arm), so give it again on every later `--report`.
     #[arg(long, value_name = "REPORT_JSON", requires = "report")]
     pub merge: Vec<PathBuf>,
     /// `eval --workers` for this run (default: the plan's `workers`): episodes in parallel

@@ -110,6 +110,10 @@ pub fn take_finished(rows: &mut [Row], theirs: &[Row], from: &Path) -> Vec<(Stri
                 paper_std: row.paper_std,
                 ..t.clone()
             };
+            // A class the other file does not name counted none there.
+            for c in CLASSES {
+                row.failures.entry(c.to_owned()).or_insert(0);
+            }
             taken.push((row.arm.clone(), from.to_path_buf()));
         }
     }
@@ -241,8 +245,8 @@ pub fn table(rows: &[Row]) -> comfy_table::Table {
         "No-Grasp",
         "Drop",
         "Near-Miss",
-        "Unknown",
         "Idle",
+        "Unknown",
         "grasped",
         "closest cm",
         "train loss",
@@ -271,8 +275,8 @@ fn cells(r: &Row) -> Vec<String> {
         r.failures["No-Grasp"].to_string(),
         r.failures["Drop"].to_string(),
         r.failures["Near-Miss"].to_string(),
-        r.failures["Unknown"].to_string(),
         r.failures["Idle"].to_string(),
+        r.failures["Unknown"].to_string(),
         if r.done {
             format!("{} / {}", r.grasped, r.episodes)
         } else {
@@ -333,7 +337,7 @@ pub fn write(plan: &Plan, rows: &[Row], merged: &[(String, PathBuf)], out: &Path
     }
     let _ = writeln!(
         md,
-        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Unknown | Idle | grasped | closest cm | train loss | train min | eval min |"
+        "| arm | encoder | goal | env | tokens/frame | success % | paper % | No-Grasp | Drop | Near-Miss | Idle | Unknown | grasped | closest cm | train loss | train min | eval min |"
     );
     let _ = writeln!(md, "|{}", "---|".repeat(17));
     for r in rows {
