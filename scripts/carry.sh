@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Carries one study arm's training state from a machine that is going away to the next one,
+# through the checkout (the only thing that outlives a replaced VM here):
+#   bash scripts/carry.sh save    runs/study/representation-pos dense-pos
+#   bash scripts/carry.sh restore runs/study/representation-pos dense-pos
+# `save` copies the arm's run folder — its ckpt_* and newest snapshot_* (weights, AdamW moments,
+# trainer.json: kilobytes to a few MB for the `small` policy), loss curve and seeds — and its
+# stage seconds into assets/carry/<study>/<arm>/; `restore` puts them back where the study
+# looks, never over a run that is already there. Demos, frames and features are not carried:
+# they are made again from their seeds, and `train --resume` refuses to continue on features
+# whose normalisation differs from the run's. Remove the carried folder once the arm is scored.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+usage() { echo "usage: bash scripts/carry.sh save|restore STUDY_OUT ARM  (e.g. runs/study/representation-pos dense-pos)" >&2; exit 2; }
+[ $# -eq 3 ] || usage
+what="$1"; out="${2%/}"; arm="$3"
+arm_dir="$out/arms/$arm"
+carry="${SLOTSCOPE_CARRY:-$ROOT/assets/carry}/$(basename "$out")/$arm"
+case "$what" in
+  save)
+    [ -d "$arm_dir/run" ] || { echo "carry: $arm_dir/run does not exist: nothing to save (is the study folder right?)" >&2; exit 1; }
+    mkdir -p "$(dirname "$carry")"
+    tmp="$(mktemp -d "$(dirname "$carry")/.$arm.XXXXXX")"
+    mkdir -p "$tmp/run" "$tmp/logs"
+    # The run's own files, every finished checkpoint, and only the newest snapshot.
+    find "$arm_dir/run" -maxdepth 1 -type f -exec cp -p {} "$tmp/run/" \;
+    for d in "$arm_dir"/run/ckpt_*/; do [ -f "$d/trainer.json" ] && cp -rp "$d" "$tmp/run/"; done
+    snap="$(ls -d "$arm_dir"/run/snapshot_*/ 2>/dev/null | sort | tail -1 || true)"
+    [ -n "$snap" ] && [ -f "$snap/trainer.json" ] && cp -rp "$snap" "$tmp/run/"
+    [ -f "$arm_dir/logs/seconds.json" ] && cp -p "$arm_dir/logs/seconds.json" "$tmp/logs/"
+    rm -rf "$carry"; mv "$tmp" "$carry"
+    echo "carry: saved $arm_dir → $carry ($(du -sh "$carry" | cut -f1))"
+    ;;
+  restore)
+    [ -d "$carry/run" ] || { echo "carry: nothing carried at $carry" >&2; exit 1; }
+    if [ -e "$arm_dir/run" ]; then
+      echo "carry: $arm_dir/run already exists: left as it is (remove it to take the carried state)" >&2
+      exit 1
+    fi
+    mkdir -p "$arm_dir/logs"
+    cp -rp "$carry/run" "$arm_dir/run"
+    [ -f "$carry/logs/seconds.json" ] && [ ! -e "$arm_dir/logs/seconds.json" ] && cp -p "$carry/logs/seconds.json" "$arm_dir/logs/"
+    echo "carry: restored $carry → $arm_dir (the study resumes it: scripts/slotscope study PLAN --arm $arm)"
+    ;;
+  *) usage ;;
+esac
