@@ -323,6 +323,70 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     same_run_files(&cut, &whole, "ckpt_0002");
 }
 
+/// A machine replaced mid-run: `scripts/carry.sh save` keeps the arm's finished checkpoint and
+/// newest snapshot (not the older one a kill left), the folder goes, `restore` puts them back,
+/// and `--resume` ends where an unbroken run does.
+#[test]
+fn train_carried_to_a_new_machine_resumes_to_the_same_weights() {
+    let dir = scratch("faults-train-carry");
+    let args = |out: &Path| {
+        let budget = ["--epochs", "2", "--save-every", "1", "--batch-size", "8"];
+        train_args(
+            out,
+            &[&budget[..], &["--snapshot-minutes", "1e-9"][..]].concat(),
+        )
+    };
+    let whole = dir.join("whole");
+    ok(&args(&whole).iter().map(|a| a.as_str()).collect::<Vec<_>>());
+    // The batches of an epoch: the optimizer steps at the first checkpoint.
+    let first: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(whole.join("ckpt_0001/trainer.json")).unwrap(),
+    )
+    .unwrap();
+    let batches = first["optimizer_steps"].as_u64().unwrap();
+    let study = dir.join("study");
+    let cut = study.join("arms/arm/run");
+    let owned = args(&cut);
+    let mut cut_args: Vec<&str> = owned.iter().map(|a| a.as_str()).collect();
+    // Past the first epoch's checkpoint, three batches into the second.
+    let at = batches + 3;
+    killed_at(&format!("train:snapshot-saved@{at}"), &cut_args);
+    assert!(cut.join("ckpt_0001/trainer.json").is_file());
+    assert!(!cut.join("ckpt_0002").exists());
+    assert_eq!(snapshot_dirs(&cut).len(), 2, "{:?}", snapshot_dirs(&cut));
+    let newest = snapshot_dirs(&cut).pop().unwrap();
+    let carry = dir.join("carry");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/carry.sh");
+    let carry_sh = |what: &str| {
+        std::process::Command::new("bash")
+            .arg(&script)
+            .args([what, s(&study), "arm"])
+            .env("SLOTSCOPE_CARRY", &carry)
+            .output()
+            .unwrap()
+    };
+    let o = carry_sh("save");
+    assert!(o.status.success(), "{}", text(&o));
+    let kept = carry.join("study/arm/run");
+    assert_eq!(snapshot_dirs(&kept), [newest.clone()]);
+    assert!(kept.join("ckpt_0001/model.safetensors").is_file());
+    // The machine goes with its runs; a restore over a run that is there is refused.
+    let o = carry_sh("restore");
+    assert!(
+        !o.status.success() && text(&o).contains("already exists"),
+        "{}",
+        text(&o)
+    );
+    std::fs::remove_dir_all(&study).unwrap();
+    let o = carry_sh("restore");
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(snapshot_dirs(&cut), [newest]);
+    cut_args.push("--resume");
+    let o = ok(&cut_args);
+    assert!(text(&o).contains("resuming"), "{}", text(&o));
+    same_run_files(&cut, &whole, "ckpt_0002");
+}
+
 /// Ctrl-C or SIGTERM (a stopped study, `timeout`, a scheduler) loses nothing: `train` saves a
 /// snapshot at the batch it reached, exits 130, and `--resume` ends where an unbroken run does.
 #[test]
