@@ -8,7 +8,8 @@
 # stage seconds into assets/carry/<study>/<arm>/; `restore` puts them back where the study
 # looks, never over a run that is already there. Demos, frames and features are not carried:
 # they are made again from their seeds, and `train --resume` refuses to continue on features
-# whose normalisation differs from the run's. Remove the carried folder once the arm is scored.
+# whose normalisation differs from the run's. Save after the study has stopped (a SIGTERM to it
+# saves a snapshot where training was); remove the carried folder once the arm is scored.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 usage() { echo "usage: bash scripts/carry.sh save|restore STUDY_OUT ARM  (e.g. runs/study/representation-pos dense-pos)" >&2; exit 2; }
@@ -21,14 +22,16 @@ case "$what" in
     [ -d "$arm_dir/run" ] || { echo "carry: $arm_dir/run does not exist: nothing to save (is the study folder right?)" >&2; exit 1; }
     mkdir -p "$(dirname "$carry")"
     tmp="$(mktemp -d "$(dirname "$carry")/.$arm.XXXXXX")"
+    trap 'rm -rf "$tmp"' EXIT
     mkdir -p "$tmp/run" "$tmp/logs"
     # The run's own files, every finished checkpoint, and only the newest snapshot.
-    find "$arm_dir/run" -maxdepth 1 -type f -exec cp -p {} "$tmp/run/" \;
+    # (not the lock file or a killed save's `.NAME.partial-PID`)
+    find "$arm_dir/run" -maxdepth 1 -type f ! -name '.*' -exec cp -p {} "$tmp/run/" \;
     for d in "$arm_dir"/run/ckpt_*/; do [ -f "$d/trainer.json" ] && cp -rp "$d" "$tmp/run/"; done
     snap="$(ls -d "$arm_dir"/run/snapshot_*/ 2>/dev/null | sort | tail -1 || true)"
     [ -n "$snap" ] && [ -f "$snap/trainer.json" ] && cp -rp "$snap" "$tmp/run/"
     [ -f "$arm_dir/logs/seconds.json" ] && cp -p "$arm_dir/logs/seconds.json" "$tmp/logs/"
-    rm -rf "$carry"; mv "$tmp" "$carry"
+    rm -rf "$carry"; mv "$tmp" "$carry"; trap - EXIT
     echo "carry: saved $arm_dir → $carry ($(du -sh "$carry" | cut -f1))"
     ;;
   restore)
