@@ -42,7 +42,13 @@ case "$what" in
     fi
     mkdir -p "$arm_dir/logs"
     cp -rp "$carry/run" "$arm_dir/run"
-    [ -f "$carry/logs/seconds.json" ] && [ ! -e "$arm_dir/logs/seconds.json" ] && cp -p "$carry/logs/seconds.json" "$arm_dir/logs/"
+    if [ -f "$carry/logs/seconds.json" ]; then
+      if [ -e "$arm_dir/logs/seconds.json" ]; then
+        echo "carry: kept $arm_dir/logs/seconds.json (the study ran here before the restore): the carried stage seconds are not added" >&2
+      else
+        cp -p "$carry/logs/seconds.json" "$arm_dir/logs/"
+      fi
+    fi
     echo "carry: restored $carry → $arm_dir (the study resumes it: scripts/slotscope study PLAN --arm $arm)"
     ;;
   *) usage ;;
