@@ -234,10 +234,22 @@ fn exp_shifted<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &[
         let len = len(i).clamp(1, row);
         let (live, masked) = r.split_at_mut(len.next_multiple_of(16).min(row));
         masked.fill(0.0);
-        for (c, start) in live.chunks_mut(16).zip((0..).step_by(16)) {
-            for (k, v) in c.iter_mut().enumerate() {
-                *v = if start + k < len { exp(*v - l) } else { 0.0 };
+        // The whole 16-value chunks in one plain loop, and the last, part-live chunk through a
+        // fixed 16-lane copy: both vectorise (a loop over a slice chunk of unknown length, as
+        // this was, ran scalar and took a quarter of the dense arm's training time).
+        let (full, tail) = live.split_at_mut(len / 16 * 16);
+        full.iter_mut().for_each(|v| *v = exp(*v - l));
+        if !tail.is_empty() {
+            let n = len - full.len();
+            let mut t = [0f32; 16];
+            t[..tail.len()].copy_from_slice(tail);
+            for (k, v) in t.iter_mut().enumerate() {
+                // Masked lanes go through exp(0), never through whatever the scores left there.
+                let e = exp(if k < n { *v - l } else { 0.0 });
+                *v = if k < n { e } else { 0.0 };
             }
+            let m = tail.len();
+            tail.copy_from_slice(&t[..m]);
         }
     }
 }
@@ -489,6 +501,34 @@ mod tests {
                 if j >= len(i) {
                     assert_eq!(got[j], 0.0);
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn exp_rows_shifted_is_exp_of_each_live_entry_and_0_after() {
+        // Rows of 37 (a part-live tail chunk cut at the row's end) and 48 (whole chunks), live
+        // prefixes on and off chunk edges, and NaN where the mask is, which must not leak.
+        for row in [37, 48] {
+            let lens = [1, 15, 16, 17, 33, row];
+            let lse: Vec<f32> = (0..lens.len()).map(|i| i as f32 * 0.3 - 0.5).collect();
+            let x: Vec<f32> = (0..lens.len() * row)
+                .map(|i| {
+                    let (r, j) = (i / row, i % row);
+                    if j < lens[r] {
+                        ((i * 29) % 23) as f32 * 0.4 - 6.0
+                    } else {
+                        f32::NAN
+                    }
+                })
+                .collect();
+            let mut y = x.clone();
+            exp_rows_shifted(&mut y, row, |i| lens[i], &lse);
+            for (i, (got, want)) in y.iter().zip(&x).enumerate() {
+                let (r, j) = (i / row, i % row);
+                let want = if j < lens[r] { exp(want - lse[r]) } else { 0.0 };
+                // Bit for bit: the vector path runs the same operations as the scalar `exp`.
+                assert_eq!(got.to_bits(), want.to_bits(), "row {row}, {r}, key {j}");
             }
         }
     }
