@@ -198,19 +198,47 @@ pub fn softmax_rows_lse<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F
 #[inline(always)]
 fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &mut [f32]) {
     assert!(row > 0 && x.len().is_multiple_of(row));
+    const NEG: f32 = f32::NEG_INFINITY;
+    let larger = |a: f32, b: f32| if b > a { b } else { a };
     for (i, r) in x.chunks_exact_mut(row).enumerate() {
         let len = len(i).clamp(1, row);
-        let max = prefix_lanes(r, len, f32::NEG_INFINITY, |a, b| if b > a { b } else { a });
         // Whole 16-value chunks up to the one holding the last live entry; the rest is 0.
         let (live, masked) = r.split_at_mut(len.next_multiple_of(16).min(row));
         masked.fill(0.0);
-        let mut acc = [0f32; 16];
-        for (c, start) in live.chunks_mut(16).zip((0..).step_by(16)) {
-            for (k, (a, v)) in acc.iter_mut().zip(c).enumerate() {
-                let e = if start + k < len { exp(*v - max) } else { 0.0 };
-                *v = e;
-                *a += e;
+        // The whole live chunks as 16-lane arrays and the part-live last one through a
+        // 16-lane copy `t` (its first `n` live), so that every pass vectorises; the lanes
+        // (max, then Σ eˣ⁻ᵐᵃˣ) are those of the one loop over slice chunks this replaces.
+        let (full, tail) = live.split_at_mut(len / 16 * 16);
+        let n = len - full.len();
+        let mut t = [0f32; 16];
+        t[..tail.len()].copy_from_slice(tail);
+        let mut m = [NEG; 16];
+        for c in full.chunks_exact(16) {
+            let c: &[f32; 16] = c.try_into().expect("16 values");
+            for k in 0..16 {
+                m[k] = larger(m[k], c[k]);
             }
+        }
+        for k in 0..16 {
+            m[k] = larger(m[k], if k < n { t[k] } else { NEG });
+        }
+        let max = m.iter().copied().fold(NEG, larger);
+        let mut acc = [0f32; 16];
+        for c in full.chunks_exact_mut(16) {
+            let c: &mut [f32; 16] = c.try_into().expect("16 values");
+            for k in 0..16 {
+                c[k] = exp(c[k] - max);
+                acc[k] += c[k];
+            }
+        }
+        if !tail.is_empty() {
+            for k in 0..16 {
+                let e = exp(if k < n { t[k] - max } else { 0.0 });
+                t[k] = if k < n { e } else { 0.0 };
+                acc[k] += t[k];
+            }
+            let m = tail.len();
+            tail.copy_from_slice(&t[..m]);
         }
         let sum = acc.iter().sum::<f32>();
         if let Some(l) = lse.get_mut(i) {
@@ -389,25 +417,6 @@ fn sum_lanes(r: &[f32], g: impl Fn(f32) -> f32) -> f32 {
         }
     }
     tail.iter().map(|v| g(*v)).chain(acc).sum()
-}
-
-/// The fold `f` over the first `len` values of `r`, in 16 lanes as [`sum_lanes`] (`neutral` for `f` standing in for the rest
-/// of the last 16-value chunk): whole chunks only, with no scalar tail, which at a causal
-/// row's few dozen values costs more than the chunks.
-#[inline(always)]
-fn prefix_lanes(r: &[f32], len: usize, neutral: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
-    let mut acc = [neutral; 16];
-    let mut start = 0;
-    for c in r.chunks(16) {
-        if start >= len {
-            break;
-        }
-        for (k, (a, v)) in acc.iter_mut().zip(c).enumerate() {
-            *a = f(*a, if start + k < len { *v } else { neutral });
-        }
-        start += 16;
-    }
-    acc.iter().copied().fold(neutral, f)
 }
 
 /// A buffer of `n` values that the next pass or BLAS call (`beta = 0`) overwrites whole: no
