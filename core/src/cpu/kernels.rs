@@ -206,8 +206,8 @@ fn softmax_rows<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &
         let (live, masked) = r.split_at_mut(len.next_multiple_of(16).min(row));
         masked.fill(0.0);
         // The whole live chunks as 16-lane arrays and the part-live last one through a
-        // 16-lane copy `t` (its first `n` live), so that every pass vectorises; the lanes
-        // (max, then Σ eˣ⁻ᵐᵃˣ) are those of the one loop over slice chunks this replaces.
+        // 16-lane copy `t` (its first `n` live), so that every pass vectorises; each lane's
+        // max and Σ eˣ⁻ᵐᵃˣ run in key order, so the result does not depend on the ISA.
         let (full, tail) = live.split_at_mut(len / 16 * 16);
         let n = len - full.len();
         let mut t = [0f32; 16];
@@ -263,8 +263,8 @@ fn exp_shifted<F: Fn(usize) -> usize>(x: &mut [f32], row: usize, len: F, lse: &[
         let (live, masked) = r.split_at_mut(len.next_multiple_of(16).min(row));
         masked.fill(0.0);
         // The whole 16-value chunks in one plain loop, and the last, part-live chunk through a
-        // fixed 16-lane copy: both vectorise (a loop over a slice chunk of unknown length, as
-        // this was, ran scalar and took a quarter of the dense arm's training time).
+        // fixed 16-lane copy: both vectorise (a loop over slice chunks of unknown length runs
+        // scalar; here that was a quarter of the dense arm's training time).
         let (full, tail) = live.split_at_mut(len / 16 * 16);
         full.iter_mut().for_each(|v| *v = exp(*v - l));
         if !tail.is_empty() {
