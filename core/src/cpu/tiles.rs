@@ -24,14 +24,56 @@ fn check(x: &[f32], rows: usize, cols: usize, ld: usize, name: &str) {
     );
 }
 
+/// Rows of a block that share each load of the other operand: 4 rows of 16 lanes are 8
+/// AVX2 registers of independent sums, enough to keep both FMA units busy through their
+/// latency while the operand's 16 lanes and the rows' 4 broadcasts are the only loads.
+const R: usize = 4;
+
 /// `c[i][j] = Σ_d x[i][d] · yt[d][j]`, `j < n`: the block's scores from its rows `x`
 /// (`[ROWS, w]`) and the keys transposed, `yt` (`[w, ≥ n]`, leading dimension `ldy`);
 /// `c` is `[ROWS, n]`.
 pub fn scores(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]) {
-    check(x, ROWS, w, w, "scores x");
-    check(yt, w, n, ldy, "scores yt");
-    check(c, ROWS, n, n, "scores c");
-    simd_dispatch!(scores_loop(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]))
+    simd_dispatch!(product(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]))
+}
+
+/// `o[i][l] = Σ_j p[i][j] · y[j][l]`, `j < n`: the block's rows of `p` (`[ROWS, n]`, values
+/// or gradients over keys) times the pair's values or keys as rows (`y`, `[≥ n, w]`): the
+/// scores' product with the keys as its reduction. `o` is `[ROWS, w]`.
+pub fn mix(p: &[f32], n: usize, y: &[f32], w: usize, o: &mut [f32]) {
+    let ldy = w;
+    simd_dispatch!(product(p: &[f32], n: usize, y: &[f32], ldy: usize, w: usize, o: &mut [f32]))
+}
+
+/// `c = x · b` for `x` `[ROWS, k]` and `b` `[k, ≥ n]` (leading dimension `ldb`), `c`
+/// `[ROWS, n]`: [`R`] rows at a time broadcast their `k` values over 16 columns of `b`, one
+/// sum after another in `k`'s order.
+#[inline(always)]
+fn product(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]) {
+    // The bounds the unchecked reads rely on: bounds-checked reads cost half the speed
+    // (six compare-and-branch pairs beside every eight FMAs).
+    check(x, ROWS, k, k, "product x");
+    check(b, k, n, ldb, "product b");
+    check(c, ROWS, n, n, "product c");
+    for j in (0..n).step_by(L) {
+        for i0 in (0..ROWS).step_by(R) {
+            let mut acc = [[0f32; L]; R];
+            for d in 0..k {
+                // SAFETY: d < k and j + L ≤ n (n is whole 16s): inside b, checked above.
+                let bv: [f32; L] =
+                    std::array::from_fn(|l| unsafe { *b.get_unchecked(d * ldb + j + l) });
+                for (r, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: i0 + r < ROWS and d < k: inside x, checked above.
+                    let xv = unsafe { *x.get_unchecked((i0 + r) * k + d) };
+                    for l in 0..L {
+                        a[l] = xv.mul_add(bv[l], a[l]);
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                c[(i0 + r) * n + j..][..L].copy_from_slice(a);
+            }
+        }
+    }
 }
 
 /// The first 16 values of `x`, as one vector.
@@ -40,80 +82,18 @@ fn lanes(x: &[f32]) -> [f32; L] {
     x[..L].try_into().expect("16 values")
 }
 
-#[inline(always)]
-fn scores_loop(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]) {
-    for j in (0..n).step_by(L) {
-        for d0 in (0..w).step_by(L) {
-            // 16 key vectors stay in registers; each row broadcasts its 16 values over them.
-            let ys: [[f32; L]; L] = std::array::from_fn(|d| lanes(&yt[(d0 + d) * ldy + j..]));
-            for i in 0..ROWS {
-                let xi = &x[i * w + d0..][..L];
-                let ci = &mut c[i * n + j..][..L];
-                let mut acc = [0f32; L];
-                if d0 > 0 {
-                    acc.copy_from_slice(ci);
-                }
-                for d in 0..L {
-                    for l in 0..L {
-                        acc[l] = xi[d].mul_add(ys[d][l], acc[l]);
-                    }
-                }
-                ci.copy_from_slice(&acc);
-            }
-        }
-    }
-}
-
-/// `o[i][l] = Σ_j p[i][j] · yt[l][j]`, `j < n`: the block's rows of `p` (`[ROWS, n]`, values
-/// or gradients over keys) times the pair's values or keys, given transposed (`yt`,
-/// `[w, ≥ n]`, leading dimension `ldy`): dot products along the keys, 4 rows by 4 columns at a
-/// time. `o` is `[ROWS, w]`.
-pub fn mix(p: &[f32], n: usize, yt: &[f32], ldy: usize, w: usize, o: &mut [f32]) {
-    check(p, ROWS, n, n, "mix p");
-    check(yt, w, n, ldy, "mix yt");
-    check(o, ROWS, w, w, "mix o");
-    simd_dispatch!(mix_loop(p: &[f32], n: usize, yt: &[f32], ldy: usize, w: usize, o: &mut [f32]))
-}
-
-#[inline(always)]
-fn mix_loop(p: &[f32], n: usize, yt: &[f32], ldy: usize, w: usize, o: &mut [f32]) {
-    for i0 in (0..ROWS).step_by(4) {
-        for l0 in (0..w).step_by(4) {
-            let pr: [&[f32]; 4] = std::array::from_fn(|i| &p[(i0 + i) * n..][..n]);
-            let yr: [&[f32]; 4] = std::array::from_fn(|l| &yt[(l0 + l) * ldy..][..n]);
-            let mut acc = [[[0f32; L]; 4]; 4];
-            for j in (0..n).step_by(L) {
-                let pv: [[f32; L]; 4] = std::array::from_fn(|i| lanes(&pr[i][j..]));
-                let yv: [[f32; L]; 4] = std::array::from_fn(|l| lanes(&yr[l][j..]));
-                for i in 0..4 {
-                    for l in 0..4 {
-                        for k in 0..L {
-                            acc[i][l][k] = pv[i][k].mul_add(yv[l][k], acc[i][l][k]);
-                        }
-                    }
-                }
-            }
-            for i in 0..4 {
-                for l in 0..4 {
-                    o[(i0 + i) * w + l0 + l] = acc[i][l].iter().sum();
-                }
-            }
-        }
-    }
-}
-
 /// `acc[j][l] += Σ_i p[i][j] · x[i][l]`, `j < n`: the pair's key or value gradients (`acc`,
 /// `[≥ n, w]`) from a block's `p` (`[ROWS, n]`) and its rows `x` (`[ROWS, w]`), which stay in
 /// registers while each key's column of `p` is broadcast over them.
 pub fn gather(p: &[f32], n: usize, x: &[f32], w: usize, acc: &mut [f32]) {
-    check(p, ROWS, n, n, "gather p");
-    check(x, ROWS, w, w, "gather x");
-    check(acc, n, w, w, "gather acc");
     simd_dispatch!(gather_loop(p: &[f32], n: usize, x: &[f32], w: usize, acc: &mut [f32]))
 }
 
 #[inline(always)]
 fn gather_loop(p: &[f32], n: usize, x: &[f32], w: usize, acc: &mut [f32]) {
+    check(p, ROWS, n, n, "gather p");
+    check(x, ROWS, w, w, "gather x");
+    check(acc, n, w, w, "gather acc");
     // Four keys at a time share each load of the rows' values (a quarter faster on AVX2).
     const C: usize = 4;
     for l0 in (0..w).step_by(L) {
@@ -122,7 +102,8 @@ fn gather_loop(p: &[f32], n: usize, x: &[f32], w: usize, acc: &mut [f32]) {
             let mut s = [[0f32; L]; C];
             for (i, xi) in xs.iter().enumerate() {
                 for (c, sc) in s.iter_mut().enumerate() {
-                    let pij = p[i * n + j0 + c];
+                    // SAFETY: i < ROWS and j0 + c < n: inside p, checked above.
+                    let pij = unsafe { *p.get_unchecked(i * n + j0 + c) };
                     for l in 0..L {
                         sc[l] = pij.mul_add(xi[l], sc[l]);
                     }
@@ -155,8 +136,10 @@ mod tests {
             let (x, yt) = (values(ROWS * w, 0.37), values(w * ldy, 0.11));
             let mut c = vec![0f32; ROWS * n];
             scores(&x, w, &yt, ldy, n, &mut c);
+            // The values as rows, one more than the keys used.
+            let y = values((n + 1) * w, 0.13);
             let mut o = vec![0f32; ROWS * w];
-            mix(&c, n, &yt, ldy, w, &mut o);
+            mix(&c, n, &y, w, &mut o);
             let mut acc = values(n * w, 0.05);
             let before = acc.clone();
             gather(&c, n, &x, w, &mut acc);
@@ -170,7 +153,7 @@ mod tests {
                 }
                 for l in 0..w {
                     let s: f64 = (0..n)
-                        .map(|j| c[i * n + j] as f64 * yt[l * ldy + j] as f64)
+                        .map(|j| c[i * n + j] as f64 * y[j * w + l] as f64)
                         .sum();
                     worst = worst.max((s - o[i * w + l] as f64).abs() / n as f64);
                 }
@@ -185,5 +168,16 @@ mod tests {
             }
             assert!(worst < 1e-5, "width {w}: Δ {worst}");
         }
+    }
+
+    /// The products read without bounds checks, so an operand too short for its extents
+    /// must stop them before the first read.
+    #[test]
+    #[should_panic(expected = "product b")]
+    fn a_short_operand_is_refused() {
+        let (w, n) = (16, 32);
+        let x = values(ROWS * w, 0.37);
+        let keys = values(w * n - 1, 0.11);
+        scores(&x, w, &keys, n, n, &mut vec![0f32; ROWS * n]);
     }
 }

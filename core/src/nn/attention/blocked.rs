@@ -10,7 +10,7 @@
 //! counter-based hash of (seed, pair, row, column) ([`dropout_row`]), drawn again in the
 //! backward pass. Under the causal mask a block reads only the keys up to its last row, half
 //! the products of the full square. The products are [`tiles`]' (a pair's keys and values
-//! transposed once, the head width and window padded to whole 16s), not a general sgemm's,
+//! laid out once, the head width and window padded to whole 16s), not a general sgemm's,
 //! which spends as long packing such thin operands as multiplying them.
 
 use super::Dims;
@@ -143,12 +143,12 @@ impl CustomOp3 for BlockedOp {
         let mut y = scratch(q.len());
         let out = Disjoint::new(&mut y);
         par_rows(&mut lse, t, |units, lse| {
-            let (mut kt, mut vt) = (pad.keys(), pad.keys());
+            let (mut kt, mut vr) = (pad.keys(), pad.keys());
             let (mut s, mut m) = (pad.block(), pad.block());
             let (mut qb, mut o, mut rows_out) = (pad.rows(), pad.rows(), pad.rows());
             for (u, lse) in units.zip(lse.chunks_exact_mut(t)) {
                 pad.transpose(d, k, u, &mut kt);
-                pad.transpose(d, v, u, &mut vt);
+                pad.rows_of(d, v, u, 0, t, 1.0, &mut vr);
                 for (r0, rows, n) in self.blocks(t) {
                     let n16 = n.next_multiple_of(16);
                     pad.rows_of(d, q, u, r0, rows, self.scale, &mut qb);
@@ -161,7 +161,7 @@ impl CustomOp3 for BlockedOp {
                         dr.block(u, r0, n16, m);
                         live.iter_mut().zip(m.iter()).for_each(|(p, m)| *p *= m);
                     }
-                    tiles::mix(s, n16, &vt, pad.t, pad.w, &mut o);
+                    tiles::mix(s, n16, &vr, pad.w, &mut o);
                     let o = pad.narrow(d, &o, rows, 1.0, &mut rows_out);
                     // SAFETY: y holds [B, T, C]; pair u is this thread's alone.
                     unsafe { d.put(&out, u, r0, o) };
@@ -251,7 +251,7 @@ impl Pad {
         }
     }
 
-    /// A pair's keys or values transposed, `[w, t]`.
+    /// A pair's keys or values, transposed (`[w, t]`) or as rows (`[t, w]`).
     fn keys(&self) -> Vec<f32> {
         vec![0f32; self.w * self.t]
     }
@@ -277,8 +277,8 @@ impl Pad {
         }
     }
 
-    /// Rows `r0..r0 + rows` of pair `u`'s head of `x`, times `scale`, into `out` (`[ROWS, w]`,
-    /// zero past them).
+    /// Rows `r0..r0 + rows` of pair `u`'s head of `x`, times `scale`, into `out` (a block's
+    /// `[ROWS, w]` or a pair's `[t, w]`, zero past them).
     #[allow(clippy::too_many_arguments)]
     fn rows_of(
         &self,
@@ -321,8 +321,10 @@ impl Pad {
 
 /// One thread's scratch for the backward pass.
 struct Bufs {
+    /// The pair's keys and values transposed (for the scores), and its keys as rows (for dQ).
     kt: Vec<f32>,
     vt: Vec<f32>,
+    kr: Vec<f32>,
     /// The block's probabilities, dropout multipliers and score gradients.
     p: Vec<f32>,
     m: Vec<f32>,
@@ -340,6 +342,7 @@ impl Bufs {
         Bufs {
             kt: pad.keys(),
             vt: pad.keys(),
+            kr: pad.keys(),
             p: pad.block(),
             m: pad.block(),
             ds: pad.block(),
@@ -374,6 +377,7 @@ impl BlockedOp {
         let hd = d.hd;
         pad.transpose(d, k, u, &mut b.kt);
         pad.transpose(d, v, u, &mut b.vt);
+        pad.rows_of(d, k, u, 0, d.t, 1.0, &mut b.kr);
         for (r0, rows, n) in self.blocks(d.t) {
             let n16 = n.next_multiple_of(16);
             let (p, m, ds) = (
@@ -409,7 +413,7 @@ impl BlockedOp {
             // dS = P ⊙ ((dY·Vᵀ) ⊙ M − D); dQ = scale · dS·K, dK += scale · dSᵀ·Q.
             tiles::scores(&b.gb, pad.w, &b.vt, pad.t, n16, ds);
             softmax_dropout_backward_rows(&p[..live], &m[..live], &mut ds[..live], &b.dd[..rows]);
-            tiles::mix(ds, n16, &b.kt, pad.t, pad.w, &mut b.o);
+            tiles::mix(ds, n16, &b.kr, pad.w, &mut b.o);
             d.put(
                 &outs[0],
                 u,
