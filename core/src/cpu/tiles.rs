@@ -3,10 +3,11 @@
 //!
 //! At 16 rows and a 16-wide reduction a general sgemm spends about as long packing its
 //! operands as multiplying them (a perf profile of the dense arm's training: 38 % of its time
-//! in MKL's sgemm kernel, 17 % more in its copy routines). These loops keep one operand in
-//! vector registers and broadcast the other, without packing; a training step of the dense
-//! arm is 8–14 % faster for it (README, "The blocked attention's own products"). Plain loops
-//! that the compiler vectorises, through [`simd_dispatch`] like the other kernels.
+//! in MKL's sgemm kernel, 17 % more in its copy routines). These loops broadcast one operand
+//! over 16-lane loads of the other, without packing (README, "The blocked attention's own
+//! products" and "The products without bounds checks"). Plain loops that the compiler
+//! vectorises, through [`simd_dispatch`] like the other kernels, reading unchecked inside
+//! extents checked once per call.
 
 use super::kernels::simd_dispatch;
 
