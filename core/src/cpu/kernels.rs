@@ -15,7 +15,7 @@ macro_rules! simd_dispatch {
             unsafe fn avx512$(<$g: $b>)?($($a: $t),*) $(-> $r)? { $kernel($($a),*) }
             #[target_feature(enable = "avx2,fma")]
             unsafe fn avx2$(<$g: $b>)?($($a: $t),*) $(-> $r)? { $kernel($($a),*) }
-            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
+            if $crate::cpu::kernels::avx512() {
                 // SAFETY: this CPU has the features the copy was compiled for.
                 return unsafe { avx512($($a),*) };
             }
@@ -28,6 +28,14 @@ macro_rules! simd_dispatch {
     }};
 }
 pub(crate) use simd_dispatch;
+
+/// Whether [`simd_dispatch`] takes the AVX-512 copies on this CPU.
+pub(crate) fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
 
 /// `erf(x)` in f32: the rational minimax approximation that Eigen and XLA use for f32
 /// (odd degree-13 numerator over even degree-8 denominator, inputs clamped to ±4 where erf is

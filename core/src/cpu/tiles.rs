@@ -9,7 +9,7 @@
 //! vectorises, through [`simd_dispatch`] like the other kernels, reading unchecked inside
 //! extents checked once per call.
 
-use super::kernels::simd_dispatch;
+use super::kernels::{avx512, simd_dispatch};
 
 /// Query rows per block: three `[ROWS, T]` buffers of a block stay in a core's L2 (384 KB at
 /// T = 2,000).
@@ -25,31 +25,48 @@ fn check(x: &[f32], rows: usize, cols: usize, ld: usize, name: &str) {
     );
 }
 
-/// Rows of a block that share each load of the other operand: 4 rows of 16 lanes are 8
-/// AVX2 registers of independent sums, enough to keep both FMA units busy through their
-/// latency while the operand's 16 lanes and the rows' 4 broadcasts are the only loads.
-const R: usize = 4;
-
 /// `c[i][j] = Σ_d x[i][d] · yt[d][j]`, `j < n`: the block's scores from its rows `x`
 /// (`[ROWS, w]`) and the keys transposed, `yt` (`[w, ≥ n]`, leading dimension `ldy`);
 /// `c` is `[ROWS, n]`.
 pub fn scores(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]) {
-    simd_dispatch!(product(x: &[f32], w: usize, yt: &[f32], ldy: usize, n: usize, c: &mut [f32]))
+    products(x, w, yt, ldy, n, c)
 }
 
 /// `o[i][l] = Σ_j p[i][j] · y[j][l]`, `j < n`: the block's rows of `p` (`[ROWS, n]`, values
 /// or gradients over keys) times the pair's values or keys as rows (`y`, `[≥ n, w]`): the
 /// scores' product with the keys as its reduction. `o` is `[ROWS, w]`.
 pub fn mix(p: &[f32], n: usize, y: &[f32], w: usize, o: &mut [f32]) {
-    let ldy = w;
-    simd_dispatch!(product(p: &[f32], n: usize, y: &[f32], ldy: usize, w: usize, o: &mut [f32]))
+    products(p, n, y, w, w, o)
+}
+
+/// [`product`] with as many rows at a time as leave 8 vector registers of independent sums
+/// (4 rows of two 8-lane halves on AVX2, 8 rows of one 16-lane vector on AVX-512): enough to
+/// keep two FMA units busy through their latency, with room for the operand's load and the
+/// rows' broadcasts, which are the only other loads. (The AVX-512 count is from that register
+/// budget, not measured: the machines of this change had AVX2 only.)
+fn products(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]) {
+    if avx512() {
+        simd_dispatch!(product8(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]))
+    } else {
+        simd_dispatch!(product4(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]))
+    }
+}
+
+#[inline(always)]
+fn product4(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]) {
+    product::<4>(x, k, b, ldb, n, c)
+}
+
+#[inline(always)]
+fn product8(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]) {
+    product::<8>(x, k, b, ldb, n, c)
 }
 
 /// `c = x · b` for `x` `[ROWS, k]` and `b` `[k, ≥ n]` (leading dimension `ldb`), `c`
-/// `[ROWS, n]`: [`R`] rows at a time broadcast their `k` values over 16 columns of `b`, one
-/// sum after another in `k`'s order.
+/// `[ROWS, n]`: `R` rows at a time broadcast their `k` values over 16 columns of `b`, one
+/// sum after another in `k`'s order (so `R` does not change the bits).
 #[inline(always)]
-fn product(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]) {
+fn product<const R: usize>(x: &[f32], k: usize, b: &[f32], ldb: usize, n: usize, c: &mut [f32]) {
     // The bounds the unchecked reads rely on: bounds-checked reads cost half the speed
     // (six compare-and-branch pairs beside every eight FMAs).
     check(x, ROWS, k, k, "product x");
@@ -169,6 +186,21 @@ mod tests {
             }
             assert!(worst < 1e-5, "width {w}: Δ {worst}");
         }
+    }
+
+    /// The row count per pass is the CPU's choice; each output's sum runs in the same order
+    /// whatever it is.
+    #[test]
+    fn both_row_counts_give_the_same_bits() {
+        let (k, n, ldb) = (48, 32, 40);
+        let (x, b) = (values(ROWS * k, 0.37), values(k * ldb, 0.11));
+        let (mut c4, mut c8) = (vec![0f32; ROWS * n], vec![0f32; ROWS * n]);
+        product::<4>(&x, k, &b, ldb, n, &mut c4);
+        product::<8>(&x, k, &b, ldb, n, &mut c8);
+        assert_eq!(c4, c8);
+        let mut c = vec![0f32; ROWS * n];
+        scores(&x, k, &b, ldb, n, &mut c);
+        assert_eq!(c, c4, "this CPU's copy");
     }
 
     /// The products read without bounds checks, so an operand too short for its extents
