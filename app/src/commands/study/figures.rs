@@ -3,8 +3,10 @@
 
 use super::report::{Row, CLASSES};
 use anyhow::{Context, Result};
-use plotters::coord::ranged1d::SegmentValue;
+use plotters::coord::ranged1d::{SegmentValue, SegmentedCoord};
+use plotters::coord::types::{RangedCoordf64, RangedCoordi32};
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::path::Path;
 
 const FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
@@ -65,6 +67,34 @@ fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
     }
 }
 
+/// "pending" near the foot (above a paper cross at ~1 %) of each column whose arm has no score yet, so that an empty
+/// column does not read as 0 %.
+fn mark_pending<DB: DrawingBackend>(
+    chart: &mut ChartContext<'_, DB, Cartesian2d<SegmentedCoord<RangedCoordi32>, RangedCoordf64>>,
+    rows: &[Row],
+    pending: impl Fn(&Row) -> bool,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let style = TextStyle::from(("sans-serif", 15).into_font())
+        .color(&RGBColor(90, 90, 90))
+        .pos(Pos::new(HPos::Center, VPos::Bottom));
+    chart.draw_series(
+        rows.iter()
+            .enumerate()
+            .filter(|(_, r)| pending(r))
+            .map(|(i, _)| {
+                Text::new(
+                    "pending",
+                    (SegmentValue::CenterOf(i as i32), 5.0),
+                    style.clone(),
+                )
+            }),
+    )?;
+    Ok(())
+}
+
 fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
     let (width, height) = size(rows);
     let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
@@ -123,6 +153,7 @@ fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
                 )
             }),
     )?;
+    mark_pending(&mut chart, rows, |r| !r.done)?;
     chart.draw_series(rows.iter().enumerate().filter_map(|(i, r)| {
         r.paper_mean.map(|m| {
             Cross::new(
@@ -208,6 +239,80 @@ fn taxonomy(name: &str, rows: &[Row], path: &Path) -> Result<()> {
         strip.draw(&Rectangle::new([(x, 8), (x + 14, 22)], color.filled()))?;
         strip.draw(&Text::new(*name, (x + 20, 7), ("sans-serif", 15)))?;
     }
+    mark_pending(&mut chart, rows, |r| r.episodes == 0)?;
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(arm: &str, done: bool) -> Row {
+        Row {
+            arm: arm.into(),
+            encoder: "dense".into(),
+            goal: "2d-approx".into(),
+            env: "PickCube-v1".into(),
+            seed: 0,
+            tokens_per_frame: 392,
+            done,
+            success_rates: if done { vec![0.0; 3] } else { Vec::new() },
+            mean: if done { 0.0 } else { f64::NAN },
+            std: if done { 0.0 } else { f64::NAN },
+            checkpoint: None,
+            // Scored: 60 episodes, every one No-Grasp (red, no grey in its column).
+            episodes: if done { 60 } else { 0 },
+            successes: 0,
+            failures: CLASSES
+                .iter()
+                .map(|c| (c.to_string(), if done && *c == "No-Grasp" { 60 } else { 0 }))
+                .collect(),
+            grasped: 0,
+            closest_median_m: f64::NAN,
+            final_loss: f64::NAN,
+            seconds: Default::default(),
+            paper_mean: None,
+            paper_std: None,
+        }
+    }
+
+    /// Pixels of the mark's grey (antialiased): neutral, between the black labels' cores and
+    /// the light grid lines.
+    fn grey_pixels(path: &Path) -> usize {
+        let img = image::open(path).unwrap().to_rgb8();
+        img.pixels()
+            .filter(|p| {
+                let [r, g, b] = p.0;
+                (60..=150).contains(&r) && r.abs_diff(g) < 8 && g.abs_diff(b) < 8
+            })
+            .count()
+    }
+
+    /// An arm without a score is marked "pending" in both figures, so its empty column does
+    /// not read as 0 %: the same arm scored 0 % (no success bar; all No-Grasp) has no mark.
+    #[test]
+    fn a_pending_arm_is_marked_not_drawn_as_zero() {
+        let dir = std::env::temp_dir().join(format!("slotscope-figures-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut grey = Vec::new();
+        for done in [false, true] {
+            let (s, t) = (
+                dir.join(format!("s{done}.png")),
+                dir.join(format!("t{done}.png")),
+            );
+            write("plan", &[row("dense", done)], &s, &t).unwrap();
+            grey.push((grey_pixels(&s), grey_pixels(&t)));
+        }
+        std::fs::remove_dir_all(&dir).ok();
+        let ((sp, tp), (sd, td)) = (grey[0], grey[1]);
+        assert!(
+            sp > sd + 40,
+            "success figure: {sp} grey pixels pending, {sd} scored"
+        );
+        assert!(
+            tp > td + 40,
+            "taxonomy figure: {tp} grey pixels pending, {td} scored"
+        );
+    }
 }

@@ -99,7 +99,7 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<()> {
     if !join.intro.trim().is_empty() {
         let _ = writeln!(md, "{}\n", join.intro.trim());
     }
-    let mut sections = Vec::new();
+    let mut picked_all = Vec::new();
     for s in &join.section {
         if s.id.is_empty() || !s.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') {
             bail!(
@@ -108,9 +108,19 @@ pub fn run(file: &Path, out: Option<&Path>) -> Result<()> {
                 s.id
             );
         }
-        let picked = s.arm.iter().map(pick).collect::<Result<Vec<_>>>()?;
+        picked_all.push(s.arm.iter().map(pick).collect::<Result<Vec<_>>>()?);
+    }
+    // One budget label across the sections: B2 in (a) is B2 in (b).
+    let mut budgets: Vec<String> = Vec::new();
+    for p in picked_all.iter().flatten() {
+        if !budgets.contains(&p.budget) {
+            budgets.push(p.budget.clone());
+        }
+    }
+    let mut sections = Vec::new();
+    for (s, picked) in join.section.iter().zip(picked_all) {
         let pooled = pool(&picked);
-        section_md(&mut md, s, &picked, &pooled, &stem);
+        section_md(&mut md, s, &picked, &pooled, &budgets, &stem);
         let rows: Vec<Row> = picked
             .iter()
             .map(|p| Row {
@@ -279,13 +289,16 @@ fn pool(picked: &[Picked]) -> Vec<Pooled> {
     out
 }
 
-fn section_md(md: &mut String, s: &Section, picked: &[Picked], pooled: &[Pooled], stem: &str) {
-    let mut budgets: Vec<&str> = Vec::new();
-    for p in picked {
-        if !budgets.contains(&p.budget.as_str()) {
-            budgets.push(&p.budget);
-        }
-    }
+/// One section's table, its budgets (labelled by their place in `budgets`, the join's), the
+/// table over seeds, its note and the links to its figures.
+fn section_md(
+    md: &mut String,
+    s: &Section,
+    picked: &[Picked],
+    pooled: &[Pooled],
+    budgets: &[String],
+    stem: &str,
+) {
     let letter = |b: &str| {
         let i = budgets.iter().position(|x| *x == b).unwrap_or(0);
         format!("B{}", i + 1)
@@ -340,7 +353,9 @@ fn section_md(md: &mut String, s: &Section, picked: &[Picked], pooled: &[Pooled]
     }
     let _ = writeln!(md);
     for (i, b) in budgets.iter().enumerate() {
-        let _ = writeln!(md, "- B{}: {b}", i + 1);
+        if picked.iter().any(|p| p.budget == *b) {
+            let _ = writeln!(md, "- B{}: {b}", i + 1);
+        }
     }
     let _ = writeln!(
         md,
@@ -423,6 +438,25 @@ mod tests {
                 paper_std: None,
             },
         }
+    }
+
+    /// A budget's label is its place among all the join's budgets, so the same budget reads
+    /// the same in every section, and a section lists only the budgets its rows use.
+    #[test]
+    fn a_budget_keeps_its_label_across_sections() {
+        let budgets = ["first".to_string(), "second".to_string()];
+        let s = Section {
+            id: "b".into(),
+            title: "t".into(),
+            note: String::new(),
+            arm: Vec::new(),
+        };
+        let rows = [picked("spot-small", 0, 11.7, 7, "second")];
+        let mut md = String::new();
+        section_md(&mut md, &s, &rows, &pool(&rows), &budgets, "report");
+        assert!(md.contains("- B2: second"), "{md}");
+        assert!(md.contains("| B2 |"), "{md}");
+        assert!(!md.contains("B1"), "{md}");
     }
 
     #[test]
