@@ -4,8 +4,9 @@
 #   bash scripts/carry.sh save    runs/study/representation-pos dense-pos
 #   bash scripts/carry.sh restore runs/study/representation-pos dense-pos
 # `save` copies the arm's run folder — its ckpt_* and newest snapshot_* (weights, AdamW moments,
-# trainer.json: kilobytes to a few MB for the `small` policy), loss curve and seeds — and its
-# stage seconds into assets/carry/<study>/<arm>/; `restore` puts them back where the study
+# trainer.json: kilobytes to a few MB for the `small` policy), loss curve and seeds — its
+# stage seconds and the study's plan.toml (which a `trained_in` plan checks) into
+# assets/carry/<study>/<arm>/; `restore` puts them back where the study
 # looks, never over a run that is already there. Demos, frames and features are not carried:
 # they are made again from their seeds, and `train --resume` refuses to continue on features
 # whose normalisation differs from the run's. Save after the study has stopped (a SIGTERM to it
@@ -31,6 +32,7 @@ case "$what" in
     snap="$(ls -d "$arm_dir"/run/snapshot_*/ 2>/dev/null | sort | tail -1 || true)"
     [ -n "$snap" ] && [ -f "$snap/trainer.json" ] && cp -rp "$snap" "$tmp/run/"
     [ -f "$arm_dir/logs/seconds.json" ] && cp -p "$arm_dir/logs/seconds.json" "$tmp/logs/"
+    [ -f "$out/plan.toml" ] && cp -p "$out/plan.toml" "$tmp/plan.toml"
     rm -rf "$carry"; mv "$tmp" "$carry"; trap - EXIT
     echo "carry: saved $arm_dir → $carry ($(du -sh "$carry" | cut -f1))"
     ;;
@@ -48,6 +50,11 @@ case "$what" in
       else
         cp -p "$carry/logs/seconds.json" "$arm_dir/logs/"
       fi
+    fi
+    # The study's own record of its plan, so that a plan scoring this run (`trained_in`) can
+    # check it before the study itself runs here; one already there is the study's, kept.
+    if [ -f "$carry/plan.toml" ] && [ ! -e "$out/plan.toml" ]; then
+      cp -p "$carry/plan.toml" "$out/plan.toml"
     fi
     echo "carry: restored $carry → $arm_dir (the study resumes it: scripts/slotscope study PLAN --arm $arm)"
     ;;

@@ -82,6 +82,30 @@ fn a_study_runs_its_arms_resumes_after_a_kill_and_draws_its_figures() {
         "{t}"
     );
 
+    // A trained run needs no features (a run carried to a new machine has none): the rerun
+    // neither makes them nor trains, and the report stands.
+    std::fs::remove_dir_all(out.join("features")).unwrap();
+    let arms_of = || -> serde_json::Value {
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap();
+        r["arms"].clone()
+    };
+    let before = arms_of();
+    let o = run(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.contains("state-none: features not made: its run is trained"),
+        "{t}"
+    );
+    assert!(
+        !t.contains("features (log:") && !t.contains("train (log:"),
+        "{t}"
+    );
+    assert!(!out.join("features").exists(), "no features made");
+    assert_eq!(arms_of(), before);
+
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     let arms = r["arms"].as_array().unwrap();

@@ -365,6 +365,8 @@ fn train_carried_to_a_new_machine_resumes_to_the_same_weights() {
             .output()
             .unwrap()
     };
+    // The study's record of its plan travels too (a `trained_in` plan checks it).
+    std::fs::write(study.join("plan.toml"), "name = \"the study\"\n").unwrap();
     let o = carry_sh("save");
     assert!(o.status.success(), "{}", text(&o));
     let kept = carry.join("study/arm/run");
@@ -381,6 +383,10 @@ fn train_carried_to_a_new_machine_resumes_to_the_same_weights() {
     let o = carry_sh("restore");
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(snapshot_dirs(&cut), [newest]);
+    assert_eq!(
+        std::fs::read_to_string(study.join("plan.toml")).unwrap(),
+        "name = \"the study\"\n"
+    );
     cut_args.push("--resume");
     let o = ok(&cut_args);
     assert!(text(&o).contains("resuming"), "{}", text(&o));

@@ -238,6 +238,16 @@ fn features_and_train(
     let b = &plan.budget;
     let s = |p: &Path| p.to_string_lossy().into_owned();
     bar.set_message(format!("{}: features", arm.name));
+    if run_finished(&d.run, b.epochs) && !features_done(&d.features, b.demos) {
+        // Only training reads the features: a trained run (one carried to a new machine by
+        // scripts/carry.sh) goes to its evaluation without demos or renders.
+        eprintln!(
+            "study: {}: features not made: its run is trained (train done earlier, kept)",
+            arm.name
+        );
+        bar.inc(2);
+        return Ok(());
+    }
     if features_done(&d.features, b.demos) {
         skipped(arm, "features");
     } else {
