@@ -67,8 +67,8 @@ fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
     }
 }
 
-/// "pending" near the foot (above a paper cross at ~1 %) of each column whose arm has no score yet, so that an empty
-/// column does not read as 0 %.
+/// "pending" near the foot of each column whose arm has no score yet (above a paper cross at
+/// ~1 %), so that an empty column does not read as 0 %.
 fn mark_pending<DB: DrawingBackend>(
     chart: &mut ChartContext<'_, DB, Cartesian2d<SegmentedCoord<RangedCoordi32>, RangedCoordf64>>,
     rows: &[Row],
@@ -248,32 +248,22 @@ fn taxonomy(name: &str, rows: &[Row], path: &Path) -> Result<()> {
 mod tests {
     use super::*;
 
-    fn row(arm: &str, done: bool) -> Row {
-        Row {
-            arm: arm.into(),
-            encoder: "dense".into(),
-            goal: "2d-approx".into(),
-            env: "PickCube-v1".into(),
-            seed: 0,
-            tokens_per_frame: 392,
-            done,
-            success_rates: if done { vec![0.0; 3] } else { Vec::new() },
-            mean: if done { 0.0 } else { f64::NAN },
-            std: if done { 0.0 } else { f64::NAN },
-            checkpoint: None,
-            // Scored: 60 episodes, every one No-Grasp (red, no grey in its column).
-            episodes: if done { 60 } else { 0 },
-            successes: 0,
-            failures: CLASSES
-                .iter()
-                .map(|c| (c.to_string(), if done && *c == "No-Grasp" { 60 } else { 0 }))
-                .collect(),
-            grasped: 0,
-            closest_median_m: f64::NAN,
-            final_loss: f64::NAN,
-            seconds: Default::default(),
-            paper_mean: None,
-            paper_std: None,
+    /// The arm pending, or scored 0 % with every episode No-Grasp (red, no grey in its column).
+    fn row(done: bool) -> Row {
+        let scored = Row::example("dense");
+        if done {
+            let mut failures = scored.failures.clone();
+            failures.insert("No-Grasp".into(), scored.episodes);
+            Row { failures, ..scored }
+        } else {
+            Row {
+                done: false,
+                success_rates: Vec::new(),
+                mean: f64::NAN,
+                std: f64::NAN,
+                episodes: 0,
+                ..scored
+            }
         }
     }
 
@@ -301,7 +291,7 @@ mod tests {
                 dir.join(format!("s{done}.png")),
                 dir.join(format!("t{done}.png")),
             );
-            write("plan", &[row("dense", done)], &s, &t).unwrap();
+            write("plan", &[row(done)], &s, &t).unwrap();
             grey.push((grey_pixels(&s), grey_pixels(&t)));
         }
         std::fs::remove_dir_all(&dir).ok();

@@ -407,7 +407,6 @@ fn section_md(
 
 #[cfg(test)]
 mod tests {
-    use super::super::report::CLASSES;
     use super::*;
 
     fn picked(encoder: &str, seed: u64, mean: f64, successes: u64, budget: &str) -> Picked {
@@ -416,26 +415,13 @@ mod tests {
             report: "r".into(),
             budget: budget.into(),
             row: Row {
-                arm: format!("{encoder}-{seed}"),
                 encoder: encoder.into(),
-                goal: "2d-approx".into(),
-                env: "PickCube-v1".into(),
                 seed,
-                tokens_per_frame: 14,
-                done: true,
                 success_rates: vec![mean; 3],
                 mean,
-                std: 0.0,
-                checkpoint: None,
-                episodes: 60,
                 successes,
-                failures: CLASSES.iter().map(|c| (c.to_string(), 0)).collect(),
                 grasped: successes + 1,
-                closest_median_m: 0.05,
-                final_loss: 0.08,
-                seconds: Default::default(),
-                paper_mean: None,
-                paper_std: None,
+                ..Row::example(&format!("{encoder}-{seed}"))
             },
         }
     }

@@ -49,6 +49,36 @@ pub struct Row {
     pub paper_std: Option<f64>,
 }
 
+/// A scored arm for the study's unit tests: 60 episodes, none succeeding, no failure counted;
+/// tests override the fields they are about.
+#[cfg(test)]
+impl Row {
+    pub fn example(arm: &str) -> Row {
+        Row {
+            arm: arm.into(),
+            encoder: "spot-small".into(),
+            goal: "2d-approx".into(),
+            env: "PickCube-v1".into(),
+            seed: 0,
+            tokens_per_frame: 14,
+            done: true,
+            success_rates: vec![0.0; 3],
+            mean: 0.0,
+            std: 0.0,
+            checkpoint: None,
+            episodes: 60,
+            successes: 0,
+            failures: CLASSES.iter().map(|c| (c.to_string(), 0)).collect(),
+            grasped: 0,
+            closest_median_m: 0.05,
+            final_loss: 0.08,
+            seconds: Default::default(),
+            paper_mean: None,
+            paper_std: None,
+        }
+    }
+}
+
 /// JSON writes NaN (an arm not yet scored) as null: read it back as NaN.
 fn nan_if_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
