@@ -9,8 +9,13 @@
 # assets/carry/<study>/<arm>/; `restore` puts them back where the study
 # looks, never over a run that is already there. Demos, frames and features are not carried:
 # they are made again from their seeds, and `train --resume` refuses to continue on features
-# whose normalisation differs from the run's. Save after the study has stopped (a SIGTERM to it
-# saves a snapshot where training was); remove the carried folder once the arm is scored.
+# whose normalisation differs from the run's. An evaluation under way travels too: its finished
+# episodes (episodes.jsonl, its workers' and earlier runs' as well), their trajectories and
+# settings, so `eval` resumes there and runs only the rest — but not its failures.rrd (camera
+# frames: MBs an episode); `slotscope replay EVAL/…/episodes.h5 --label L` rebuilds a carried
+# failure's recording from its trajectory. Save after the study has stopped (a SIGTERM to it
+# saves a snapshot where training was; an HDF5 file open for writing can tear, and its episodes
+# then run again); remove the carried folder once the arm is scored.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 usage() { echo "usage: bash scripts/carry.sh save|restore STUDY_OUT ARM  (e.g. runs/study/representation-pos dense-pos)" >&2; exit 2; }
@@ -33,6 +38,11 @@ case "$what" in
     [ -n "$snap" ] && [ -f "$snap/trainer.json" ] && cp -rp "$snap" "$tmp/run/"
     [ -f "$arm_dir/logs/seconds.json" ] && cp -p "$arm_dir/logs/seconds.json" "$tmp/logs/"
     [ -f "$out/plan.toml" ] && cp -p "$out/plan.toml" "$tmp/plan.toml"
+    if [ -d "$arm_dir/eval" ]; then
+      mkdir -p "$tmp/eval"
+      (cd "$arm_dir/eval" && find . -type f ! -name '*.rrd' ! -name '.*' -exec cp -p --parents {} "$tmp/eval/" \;)
+      echo "carry: $arm_dir/eval: $(find "$tmp/eval" -name episodes.jsonl -exec cat {} + | grep -c . || true) finished episode line(s) and their trajectories carried; its failures.rrd is not (replay rebuilds a failure's recording from episodes.h5)"
+    fi
     rm -rf "$carry"; mv "$tmp" "$carry"; trap - EXIT
     echo "carry: saved $arm_dir → $carry ($(du -sh "$carry" | cut -f1))"
     ;;
@@ -44,6 +54,13 @@ case "$what" in
     fi
     mkdir -p "$arm_dir/logs"
     cp -rp "$carry/run" "$arm_dir/run"
+    if [ -d "$carry/eval" ]; then
+      if [ -e "$arm_dir/eval" ]; then
+        echo "carry: kept $arm_dir/eval (an evaluation ran here before the restore): the carried episodes are not added" >&2
+      else
+        cp -rp "$carry/eval" "$arm_dir/eval"
+      fi
+    fi
     if [ -f "$carry/logs/seconds.json" ]; then
       if [ -e "$arm_dir/logs/seconds.json" ]; then
         echo "carry: kept $arm_dir/logs/seconds.json (the study ran here before the restore): the carried stage seconds are not added" >&2

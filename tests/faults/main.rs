@@ -509,6 +509,101 @@ fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
     each_episode_once(&out, &[10000, 10001, 10002]);
 }
 
+/// A machine replaced mid-evaluation: `scripts/carry.sh save` keeps the arm's finished
+/// episodes and their trajectories (not failures.rrd: camera frames), `restore` on the next
+/// machine puts them back, and `eval` runs only the rest — each episode once in the report and
+/// the trajectories, and the new failures' recordings once.
+#[test]
+fn eval_carried_to_a_new_machine_runs_only_the_rest() {
+    fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap().flatten() {
+            if e.path().is_dir() {
+                copy_dir(&e.path(), &to.join(e.file_name()));
+            } else {
+                std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+            }
+        }
+    }
+    let dir = scratch("faults-eval-carry");
+    let study = dir.join("study");
+    let run = study.join("arms/arm/run");
+    copy_dir(&state_run().join("run"), &run);
+    let ckpt = run.join("ckpt_0002");
+    let out = study.join("arms/arm/eval");
+    let args = [
+        "eval",
+        "--policy",
+        s(&ckpt),
+        "--episodes",
+        "3",
+        "--max-steps",
+        "12",
+        "--out",
+        s(&out),
+    ];
+    // One episode finished, the second recorded but not marked: the machine goes.
+    killed_at("eval:episode-recorded@2", &args);
+    let carry = dir.join("carry");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/carry.sh");
+    let carry_sh = |what: &str| {
+        std::process::Command::new("bash")
+            .arg(&script)
+            .args([what, s(&study), "arm"])
+            .env("SLOTSCOPE_CARRY", &carry)
+            .output()
+            .unwrap()
+    };
+    let o = carry_sh("save");
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("1 finished episode line"), "{}", text(&o));
+    let kept = carry.join("study/arm/eval");
+    assert!(kept.join("episodes.jsonl").is_file());
+    fn files(dir: &Path, found: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            if e.path().is_dir() {
+                files(&e.path(), found);
+            } else {
+                found.push(e.path());
+            }
+        }
+    }
+    let mut carried = Vec::new();
+    files(&kept, &mut carried);
+    assert!(
+        carried.iter().all(|f| f.extension().is_none_or(|x| x != "rrd")),
+        "recordings carried: {carried:?}"
+    );
+    assert!(carried.iter().any(|f| f.extension().is_some_and(|x| x == "h5")));
+    std::fs::remove_dir_all(&study).unwrap();
+    let o = carry_sh("restore");
+    assert!(o.status.success(), "{}", text(&o));
+    let o = ok(&args);
+    assert!(text(&o).contains("resuming: 1 episodes"), "{}", text(&o));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let mut reported: Vec<u64> = r["blocks"][0]["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seed"].as_u64().unwrap())
+        .collect();
+    reported.sort();
+    assert_eq!(reported, [10000, 10001, 10002], "each episode once");
+    let traj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
+    let mut trajectories: Vec<u64> = traj["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["episode_seed"].as_u64().unwrap())
+        .collect();
+    trajectories.sort();
+    assert_eq!(trajectories, [10000, 10001, 10002], "each trajectory once");
+    // The two episodes run here failed and are recorded; the carried one is not.
+    assert_eq!(recordings(&out.join("failures.rrd")).len(), 2);
+}
+
 #[test]
 fn eval_killed_while_its_workers_run_keeps_their_episodes_and_takes_them_down() {
     let dir = scratch("faults-eval-workers");
