@@ -571,10 +571,14 @@ fn eval_carried_to_a_new_machine_runs_only_the_rest() {
     let mut carried = Vec::new();
     files(&kept, &mut carried);
     assert!(
-        carried.iter().all(|f| f.extension().is_none_or(|x| x != "rrd")),
+        carried
+            .iter()
+            .all(|f| f.extension().is_none_or(|x| x != "rrd")),
         "recordings carried: {carried:?}"
     );
-    assert!(carried.iter().any(|f| f.extension().is_some_and(|x| x == "h5")));
+    assert!(carried
+        .iter()
+        .any(|f| f.extension().is_some_and(|x| x == "h5")));
     std::fs::remove_dir_all(&study).unwrap();
     let o = carry_sh("restore");
     assert!(o.status.success(), "{}", text(&o));
