@@ -38,10 +38,12 @@ case "$what" in
     [ -n "$snap" ] && [ -f "$snap/trainer.json" ] && cp -rp "$snap" "$tmp/run/"
     [ -f "$arm_dir/logs/seconds.json" ] && cp -p "$arm_dir/logs/seconds.json" "$tmp/logs/"
     [ -f "$out/plan.toml" ] && cp -p "$out/plan.toml" "$tmp/plan.toml"
-    if [ -d "$arm_dir/eval" ]; then
+    # (an evaluation stopped before its first episode leaves nothing worth carrying)
+    finished="$( (find "$arm_dir/eval" -name episodes.jsonl -exec cat {} + 2>/dev/null || true) | grep -c . || true)"
+    if [ "$finished" -gt 0 ]; then
       mkdir -p "$tmp/eval"
       (cd "$arm_dir/eval" && find . -type f ! -name '*.rrd' ! -name '.*' -exec cp -p --parents {} "$tmp/eval/" \;)
-      echo "carry: $arm_dir/eval: $(find "$tmp/eval" -name episodes.jsonl -exec cat {} + | grep -c . || true) finished episode line(s) and their trajectories carried; its failures.rrd is not (replay rebuilds a failure's recording from episodes.h5)"
+      echo "carry: $arm_dir/eval: $finished finished episode line(s) and their trajectories carried; its failures.rrd is not (replay rebuilds a failure's recording from episodes.h5)"
     fi
     rm -rf "$carry"; mv "$tmp" "$carry"; trap - EXIT
     echo "carry: saved $arm_dir → $carry ($(du -sh "$carry" | cut -f1))"
