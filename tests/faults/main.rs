@@ -323,6 +323,17 @@ fn train_killed_mid_epoch_resumes_from_its_snapshot_to_the_same_weights() {
     same_run_files(&cut, &whole, "ckpt_0002");
 }
 
+/// `bash scripts/carry.sh WHAT STUDY arm`, carrying through `carry` (not assets/carry/).
+fn carry_sh(what: &str, study: &Path, carry: &Path) -> Output {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/carry.sh");
+    std::process::Command::new("bash")
+        .arg(&script)
+        .args([what, s(study), "arm"])
+        .env("SLOTSCOPE_CARRY", carry)
+        .output()
+        .unwrap()
+}
+
 /// A machine replaced mid-run: `scripts/carry.sh save` keeps the arm's finished checkpoint and
 /// newest snapshot (not the older one a kill left), the folder goes, `restore` puts them back,
 /// and `--resume` ends where an unbroken run does.
@@ -356,15 +367,7 @@ fn train_carried_to_a_new_machine_resumes_to_the_same_weights() {
     assert_eq!(snapshot_dirs(&cut).len(), 2, "{:?}", snapshot_dirs(&cut));
     let newest = snapshot_dirs(&cut).pop().unwrap();
     let carry = dir.join("carry");
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/carry.sh");
-    let carry_sh = |what: &str| {
-        std::process::Command::new("bash")
-            .arg(&script)
-            .args([what, s(&study), "arm"])
-            .env("SLOTSCOPE_CARRY", &carry)
-            .output()
-            .unwrap()
-    };
+    let carry_sh = |what: &str| carry_sh(what, &study, &carry);
     // The study's record of its plan travels too (a `trained_in` plan checks it).
     std::fs::write(study.join("plan.toml"), "name = \"the study\"\n").unwrap();
     let o = carry_sh("save");
@@ -425,9 +428,8 @@ fn train_stopped_by_sigterm_saves_where_it_stopped_and_resumes_to_the_same_weigh
     same_run_files(&cut, &whole, "ckpt_0015");
 }
 
-/// An eval folder of failed episodes: each of `seeds` once in the report, in failures.rrd
-/// and in the trajectories.
-fn each_episode_once(out: &Path, seeds: &[u64]) {
+/// An eval folder's episodes: each of `seeds` once in the report and in the trajectories.
+fn reported_and_kept_once(out: &Path, seeds: &[u64]) {
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     let mut reported: Vec<u64> = r["blocks"][0]["episodes"]
@@ -438,11 +440,6 @@ fn each_episode_once(out: &Path, seeds: &[u64]) {
         .collect();
     reported.sort();
     assert_eq!(reported, seeds, "each episode once");
-    assert_eq!(
-        recordings(&out.join("failures.rrd")).len(),
-        seeds.len(),
-        "each failed episode recorded once"
-    );
     let traj: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
     let mut kept: Vec<u64> = traj["episodes"]
@@ -455,22 +452,38 @@ fn each_episode_once(out: &Path, seeds: &[u64]) {
     assert_eq!(kept, seeds, "each trajectory once");
 }
 
-#[test]
-fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
-    let dir = scratch("faults-eval");
-    let ckpt = state_run().join("run/ckpt_0002");
-    let out = dir.join("eval");
-    let args = [
+/// An eval folder of failed episodes: each of `seeds` once in the report, in failures.rrd
+/// and in the trajectories.
+fn each_episode_once(out: &Path, seeds: &[u64]) {
+    reported_and_kept_once(out, seeds);
+    assert_eq!(
+        recordings(&out.join("failures.rrd")).len(),
+        seeds.len(),
+        "each failed episode recorded once"
+    );
+}
+
+/// `eval` of the state run's checkpoint `ckpt` on 3 episodes of 12 steps (all fail) into `out`.
+fn three_episodes<'a>(ckpt: &'a Path, out: &'a Path) -> [&'a str; 9] {
+    [
         "eval",
         "--policy",
-        s(&ckpt),
+        s(ckpt),
         "--episodes",
         "3",
         "--max-steps",
         "12",
         "--out",
-        s(&out),
-    ];
+        s(out),
+    ]
+}
+
+#[test]
+fn eval_killed_between_recording_and_marking_an_episode_keeps_each_once() {
+    let dir = scratch("faults-eval");
+    let ckpt = state_run().join("run/ckpt_0002");
+    let out = dir.join("eval");
+    let args = three_episodes(&ckpt, &out);
     // The second episode is in failures.rrd and episodes.h5, not yet in episodes.jsonl.
     killed_at("eval:episode-recorded@2", &args);
     // The resumed run is killed the same way: it has finished one episode (its trajectory
@@ -531,29 +544,11 @@ fn eval_carried_to_a_new_machine_runs_only_the_rest() {
     copy_dir(&state_run().join("run"), &run);
     let ckpt = run.join("ckpt_0002");
     let out = study.join("arms/arm/eval");
-    let args = [
-        "eval",
-        "--policy",
-        s(&ckpt),
-        "--episodes",
-        "3",
-        "--max-steps",
-        "12",
-        "--out",
-        s(&out),
-    ];
+    let args = three_episodes(&ckpt, &out);
     // One episode finished, the second recorded but not marked: the machine goes.
     killed_at("eval:episode-recorded@2", &args);
     let carry = dir.join("carry");
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/carry.sh");
-    let carry_sh = |what: &str| {
-        std::process::Command::new("bash")
-            .arg(&script)
-            .args([what, s(&study), "arm"])
-            .env("SLOTSCOPE_CARRY", &carry)
-            .output()
-            .unwrap()
-    };
+    let carry_sh = |what: &str| carry_sh(what, &study, &carry);
     let o = carry_sh("save");
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("1 finished episode line"), "{}", text(&o));
@@ -584,26 +579,7 @@ fn eval_carried_to_a_new_machine_runs_only_the_rest() {
     assert!(o.status.success(), "{}", text(&o));
     let o = ok(&args);
     assert!(text(&o).contains("resuming: 1 episodes"), "{}", text(&o));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    let mut reported: Vec<u64> = r["blocks"][0]["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["seed"].as_u64().unwrap())
-        .collect();
-    reported.sort();
-    assert_eq!(reported, [10000, 10001, 10002], "each episode once");
-    let traj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("episodes.json")).unwrap()).unwrap();
-    let mut trajectories: Vec<u64> = traj["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["episode_seed"].as_u64().unwrap())
-        .collect();
-    trajectories.sort();
-    assert_eq!(trajectories, [10000, 10001, 10002], "each trajectory once");
+    reported_and_kept_once(&out, &[10000, 10001, 10002]);
     // The two episodes run here failed and are recorded; the carried one is not.
     assert_eq!(recordings(&out.join("failures.rrd")).len(), 2);
 }
