@@ -43,7 +43,7 @@ case "$what" in
     if [ "$finished" -gt 0 ]; then
       mkdir -p "$tmp/eval"
       (cd "$arm_dir/eval" && find . -type f ! -name '*.rrd' ! -name '.*' -exec cp -p --parents {} "$tmp/eval/" \;)
-      echo "carry: $arm_dir/eval: $finished finished episode line(s) and their trajectories carried; its failures.rrd is not (replay rebuilds a failure's recording from episodes.h5)"
+      echo "carry: $arm_dir/eval: $finished finished episode line(s) across its episodes.jsonl files (a worker's repeat in the merged one once its phase ends) and their trajectories carried; its failures.rrd is not (replay rebuilds a failure's recording from episodes.h5)"
     fi
     rm -rf "$carry"; mv "$tmp" "$carry"; trap - EXIT
     echo "carry: saved $arm_dir → $carry ($(du -sh "$carry" | cut -f1))"
