@@ -5,6 +5,7 @@ use super::report::{Row, CLASSES};
 use anyhow::{Context, Result};
 use plotters::coord::ranged1d::{SegmentValue, SegmentedCoord};
 use plotters::coord::types::{RangedCoordf64, RangedCoordi32};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::path::Path;
@@ -60,11 +61,56 @@ fn title_size(name: &str, width: u32) -> u32 {
     (width - 60).div_euclid(chars * 11 / 20).clamp(12, 24)
 }
 
-fn label(rows: &[Row]) -> impl Fn(&SegmentValue<i32>) -> String + '_ {
-    move |v| match v {
-        SegmentValue::CenterOf(i) if (*i as usize) < rows.len() => rows[*i as usize].arm.clone(),
-        _ => String::new(),
+type Columns<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<SegmentedCoord<RangedCoordi32>, RangedCoordf64>,
+>;
+
+/// Each arm's name under its column, wrapped at spaces to the column's width: plotters' axis
+/// labels are one line, and a joined report's names ("3d-oracle s0 3×100 (retrained)") are
+/// wider than a column.
+fn draw_labels(
+    root: &DrawingArea<BitMapBackend<'_>, Shift>,
+    chart: &Columns<'_, '_>,
+    rows: &[Row],
+) -> Result<()> {
+    let style =
+        TextStyle::from(("sans-serif", 15).into_font()).pos(Pos::new(HPos::Center, VPos::Top));
+    let width = |s: &str| root.estimate_text_size(s, &style).map(|(w, _)| w as i32);
+    for (i, row) in rows.iter().enumerate() {
+        let i = i as i32;
+        let (left, y) = chart.backend_coord(&(SegmentValue::Exact(i), 0.0));
+        let (right, _) = chart.backend_coord(&(SegmentValue::Exact(i + 1), 0.0));
+        let (x, _) = chart.backend_coord(&(SegmentValue::CenterOf(i), 0.0));
+        for (k, line) in wrap(&row.arm, right - left - 8, width)?
+            .into_iter()
+            .enumerate()
+        {
+            root.draw(&Text::new(line, (x, y + 10 + 17 * k as i32), style.clone()))?;
+        }
     }
+    Ok(())
+}
+
+/// Greedy wrap: as many pieces to a line as fit `max` px, breaking at spaces (dropped) and
+/// after hyphens (kept), since study arms are named like "slots-pos-2d-exact-seed1"; a piece
+/// wider than `max` gets a line alone.
+fn wrap<E>(text: &str, max: i32, width: impl Fn(&str) -> Result<i32, E>) -> Result<Vec<String>, E> {
+    let mut lines: Vec<String> = Vec::new();
+    for (w, word) in text.split_whitespace().enumerate() {
+        for (p, piece) in word.split_inclusive('-').enumerate() {
+            let glue = if w > 0 && p == 0 { " " } else { "" };
+            match lines.last_mut() {
+                Some(line) if width(&format!("{line}{glue}{piece}"))? <= max => {
+                    line.push_str(glue);
+                    line.push_str(piece);
+                }
+                _ => lines.push(piece.to_string()),
+            }
+        }
+    }
+    Ok(lines)
 }
 
 /// "pending" near the foot of each column whose arm has no score yet (above a paper cross at
@@ -108,7 +154,7 @@ fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
             ("sans-serif", title_size(name, width)),
         )
         .margin(16)
-        .x_label_area_size(60)
+        .x_label_area_size(64)
         .y_label_area_size(56)
         .build_cartesian_2d((0..(n - 1).max(0)).into_segmented(), 0f64..100f64)?;
     chart
@@ -116,7 +162,7 @@ fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
         .disable_x_mesh()
         .light_line_style(WHITE)
         .x_labels(rows.len())
-        .x_label_formatter(&label(rows))
+        .x_label_formatter(&|_| String::new())
         .y_desc("success (%), mean ± std over the blocks")
         .label_style(("sans-serif", 15))
         .draw()?;
@@ -154,6 +200,7 @@ fn success(name: &str, rows: &[Row], path: &Path) -> Result<()> {
             }),
     )?;
     mark_pending(&mut chart, rows, |r| !r.done)?;
+    draw_labels(&root, &chart, rows)?;
     chart.draw_series(rows.iter().enumerate().filter_map(|(i, r)| {
         r.paper_mean.map(|m| {
             Cross::new(
@@ -192,7 +239,7 @@ fn taxonomy(name: &str, rows: &[Row], path: &Path) -> Result<()> {
             ("sans-serif", title_size(name, width)),
         )
         .margin(16)
-        .x_label_area_size(60)
+        .x_label_area_size(64)
         .y_label_area_size(56)
         .build_cartesian_2d((0..(n - 1).max(0)).into_segmented(), 0f64..100f64)?;
     chart
@@ -200,7 +247,7 @@ fn taxonomy(name: &str, rows: &[Row], path: &Path) -> Result<()> {
         .disable_x_mesh()
         .light_line_style(WHITE)
         .x_labels(rows.len())
-        .x_label_formatter(&label(rows))
+        .x_label_formatter(&|_| String::new())
         .y_desc("share of the blocks' episodes (%)")
         .label_style(("sans-serif", 15))
         .draw()?;
@@ -240,6 +287,7 @@ fn taxonomy(name: &str, rows: &[Row], path: &Path) -> Result<()> {
         strip.draw(&Text::new(*name, (x + 20, 7), ("sans-serif", 15)))?;
     }
     mark_pending(&mut chart, rows, |r| r.episodes == 0)?;
+    draw_labels(&root, &chart, rows)?;
     root.present()?;
     Ok(())
 }
@@ -277,6 +325,24 @@ mod tests {
                 (60..=150).contains(&r) && r.abs_diff(g) < 8 && g.abs_diff(b) < 8
             })
             .count()
+    }
+
+    /// A name wider than its column breaks at spaces and hyphens into lines that each fit (a word wider than
+    /// the column stands alone); one that fits stays one line.
+    #[test]
+    fn long_arm_names_wrap_to_the_column() {
+        let width = |s: &str| Ok::<i32, ()>(8 * s.chars().count() as i32);
+        let lines = wrap("3d-oracle s0 3×100 (retrained)", 100, width).unwrap();
+        assert_eq!(lines, ["3d-oracle s0", "3×100", "(retrained)"]);
+        assert_eq!(wrap("slots s1", 100, width).unwrap(), ["slots s1"]);
+        assert_eq!(
+            wrap("a overlongwordhere b", 40, width).unwrap(),
+            ["a", "overlongwordhere", "b"]
+        );
+        assert_eq!(
+            wrap("slots-pos-2d-exact-seed1", 100, width).unwrap(),
+            ["slots-pos-", "2d-exact-", "seed1"]
+        );
     }
 
     /// An arm without a score is marked "pending" in both figures, so its empty column does
