@@ -67,7 +67,7 @@ type Columns<'a, 'b> = ChartContext<
     Cartesian2d<SegmentedCoord<RangedCoordi32>, RangedCoordf64>,
 >;
 
-/// Each arm's name under its column, wrapped at spaces to the column's width: plotters' axis
+/// Each arm's name under its column, wrapped to the column's width (`wrap`): plotters' axis
 /// labels are one line, and a joined report's names ("3d-oracle s0 3×100 (retrained)") are
 /// wider than a column.
 fn draw_labels(
@@ -327,8 +327,8 @@ mod tests {
             .count()
     }
 
-    /// A name wider than its column breaks at spaces and hyphens into lines that each fit (a word wider than
-    /// the column stands alone); one that fits stays one line.
+    /// A name wider than its column breaks at spaces and hyphens into lines that each fit (a
+    /// piece wider than the column stands alone); one that fits stays one line.
     #[test]
     fn long_arm_names_wrap_to_the_column() {
         let width = |s: &str| Ok::<i32, ()>(8 * s.chars().count() as i32);
